@@ -1,0 +1,470 @@
+"""Drive cycles: the built-in library and the CSV loader.
+
+A drive cycle is a speed trace v_c(t), linear between its samples. This module knows
+nothing of vehicles or models: it reads, checks and describes cycles.
+
+CSV format (the contract in DESIGN.md): ``#`` comment lines and blank lines anywhere; then
+a header line naming the columns; then one data row per sample.
+
+- ``time``: time [s], strictly increasing.
+- ``speed``: speed [km/h], or ``speed_mps``: speed [m/s] (exactly one of the two); finite
+  and non-negative.
+- Column names are matched case-insensitively after stripping white space; other columns
+  are ignored. A UTF-8 byte-order mark is tolerated.
+
+Every error found in a file is a :class:`CycleError` whose message starts with
+``"<file>:<line>: "``.
+
+Built-in cycles (:data:`BUILTIN`) are addressed by name; they live in the top-level
+``cycles/`` folder of the repository, installed as the package ``invdyn.cycle_data``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+KMH = 1.0 / 3.6
+"""One km/h. [m/s]"""
+
+MPH = 0.44704
+"""One mile per hour (exact by definition). [m/s]"""
+
+TOL_KMH2 = 2.0 * KMH
+"""Speed tolerance of the NEDC and WLTC, also the default for user cycles: 2 km/h. [m/s]"""
+
+TOL_MPH2 = 2.0 * MPH
+"""Speed tolerance of the EPA cycles (UDDS, FTP-75, HWFET, US06): 2 mph. [m/s]"""
+
+TIME_TOLERANCE = 1.0
+"""Time tolerance of all built-in cycles. [s]"""
+
+
+class CycleError(ValueError):
+    """A drive cycle that cannot be read or used.
+
+    When a line of a file is at fault, the message starts with ``"<file>:<line>: "``; when
+    the file as a whole is at fault, with ``"<file>: "``.
+    """
+
+
+@dataclass(frozen=True, eq=False)
+class Cycle:
+    """A drive cycle: speed linear between samples.
+
+    The arrays are stored as read-only float64 copies; construction checks them.
+
+    Parameters
+    ----------
+    name
+        Built-in name (e.g. ``"NEDC"``) or the stem of the file read.
+    time
+        Sample times, strictly increasing. [s]
+    speed
+        Vehicle speed at the sample times, finite and non-negative. [m/s]
+    source
+        Absolute path of the file read (empty for a cycle made in memory).
+    speed_tolerance
+        Half-width of the cycle's speed tolerance band. [m/s]
+    time_tolerance
+        Half-width of the cycle's time tolerance band. [s]
+    idle_prepended
+        Rest added in front of the cycle by :func:`with_rest_lead_in`. [s]
+    first_row_line
+        Line number of the first data row in `source` (0 if unknown), for error messages.
+    """
+
+    name: str
+    time: np.ndarray
+    speed: np.ndarray
+    source: str
+    speed_tolerance: float = TOL_KMH2
+    time_tolerance: float = TIME_TOLERANCE
+    idle_prepended: float = 0.0
+    first_row_line: int = field(default=0, repr=False)
+
+    def __post_init__(self) -> None:
+        time = np.array(self.time, dtype=np.float64)
+        speed = np.array(self.speed, dtype=np.float64)
+        where = self.source or self.name
+        if time.ndim != 1 or time.shape != speed.shape:
+            raise CycleError(f"{where}: time and speed must be 1-D arrays of equal length")
+        if time.size < 2:
+            raise CycleError(f"{where}: a cycle needs at least 2 samples, got {time.size}")
+        if not (np.all(np.isfinite(time)) and np.all(np.isfinite(speed))):
+            raise CycleError(f"{where}: time and speed must be finite")
+        if np.any(np.diff(time) <= 0.0):
+            raise CycleError(f"{where}: time must be strictly increasing")
+        if np.any(speed < 0.0):
+            raise CycleError(f"{where}: speed must be non-negative")
+        if not (self.speed_tolerance > 0.0 and self.time_tolerance >= 0.0):
+            raise CycleError(f"{where}: tolerances must be positive")
+        time.flags.writeable = False
+        speed.flags.writeable = False
+        object.__setattr__(self, "time", time)
+        object.__setattr__(self, "speed", speed)
+
+    @property
+    def duration(self) -> float:
+        """Time from the first to the last sample. [s]"""
+        return float(self.time[-1] - self.time[0])
+
+    @property
+    def distance(self) -> float:
+        """Distance driven: the exact integral of the piecewise-linear speed. [m]"""
+        return float(np.sum(0.5 * (self.speed[1:] + self.speed[:-1]) * np.diff(self.time)))
+
+    @property
+    def max_speed(self) -> float:
+        """Highest speed of the cycle. [m/s]"""
+        return float(np.max(self.speed))
+
+    def speed_at(self, t) -> np.ndarray:
+        """Cycle speed at arbitrary times.
+
+        Parameters
+        ----------
+        t
+            Times, scalar or array. [s]
+
+        Returns
+        -------
+        numpy.ndarray
+            Speed, linear between samples, 0 before the first sample and the last value
+            held after the last one. [m/s]
+        """
+        t = np.asarray(t, dtype=np.float64)
+        return np.interp(t, self.time, self.speed, left=0.0, right=float(self.speed[-1]))
+
+
+# --------------------------------------------------------------------------- built-ins
+
+BUILTIN: dict[str, tuple[str, float]] = {
+    "NEDC": ("NEDC.csv", TOL_KMH2),
+    "UDDS": ("UDDS.csv", TOL_MPH2),
+    "FTP75": ("FTP75.csv", TOL_MPH2),
+    "HWFET": ("HWFET.csv", TOL_MPH2),
+    "US06": ("US06.csv", TOL_MPH2),
+    "WLTC3b": ("WLTC3b.csv", TOL_KMH2),
+}
+"""Built-in cycle name -> (file name in the cycle data folder, speed tolerance [m/s])."""
+
+_ALIASES = {"FTP-75": "FTP75", "WLTC": "WLTC3b"}
+"""Other accepted names of built-in cycles -> the name in :data:`BUILTIN`."""
+
+_LOOKUP = {name.lower(): name for name in BUILTIN} | {
+    alias.lower(): name for alias, name in _ALIASES.items()
+}
+
+
+def builtin_names() -> list[str]:
+    """Names of the built-in cycles, as in :data:`BUILTIN`."""
+    return list(BUILTIN)
+
+
+def _builtin_name(name_or_path) -> str | None:
+    """The :data:`BUILTIN` name that `name_or_path` addresses, or None for a path."""
+    if isinstance(name_or_path, str):
+        return _LOOKUP.get(name_or_path.strip().lower())
+    return None
+
+
+def _default_builtin_dir() -> Path:
+    """Folder of the built-in cycle files.
+
+    The installed package ``invdyn.cycle_data``; in a source tree that is not installed,
+    the repository's ``cycles/`` folder.
+    """
+    from importlib import resources
+
+    try:
+        return Path(str(resources.files("invdyn.cycle_data")))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[2] / "cycles"
+
+
+def load_cycle(
+    name_or_path: str | os.PathLike, *, builtin_dir: str | os.PathLike | None = None
+) -> Cycle:
+    """Load a built-in cycle by name, or any cycle CSV by path.
+
+    Parameters
+    ----------
+    name_or_path
+        A built-in name (case-insensitive; see :func:`builtin_names`, also ``"FTP-75"`` and
+        ``"WLTC"``), which wins over a file of the same name; anything else is a path, a
+        relative one resolved against the current working directory.
+    builtin_dir
+        Folder holding the built-in files; default: the installed cycle data.
+
+    Returns
+    -------
+    Cycle
+        Built-ins carry their regulation's tolerance band; files get 2 km/h / 1 s.
+
+    Raises
+    ------
+    CycleError
+        If the file does not exist or is not a valid cycle CSV.
+    """
+    name = _builtin_name(name_or_path)
+    if name is not None:
+        file_name, speed_tolerance = BUILTIN[name]
+        folder = Path(builtin_dir) if builtin_dir is not None else _default_builtin_dir()
+        return read_cycle_csv(folder / file_name, name=name, speed_tolerance=speed_tolerance)
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise CycleError(
+            f"{path}: no such cycle file (built-in cycles: {', '.join(builtin_names())})"
+        )
+    return read_cycle_csv(path)
+
+
+# --------------------------------------------------------------------------- CSV reader
+
+_TIME_COLUMN = "time"
+_SPEED_COLUMNS = {"speed": KMH, "speed_mps": 1.0}
+"""Accepted speed column name -> factor to m/s."""
+
+_ACCEPTED_SPEED = "'speed' [km/h] or 'speed_mps' [m/s]"
+_TIMEISH = re.compile(r"^(time|t)\b|^(time|t)[_\s\[(]|^(secs?|seconds)$")
+_SPEEDISH = re.compile(r"^(speed|velocity|vel|v)(\b|[_\s\[(])")
+
+
+def _content_lines(text: str):
+    """Yield (line number, line) of the lines that are neither blank nor comments."""
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped and not stripped.startswith("#"):
+            yield number, line
+
+
+def _split(line: str) -> list[str]:
+    """Fields of one CSV line, white space stripped."""
+    return [f.strip() for f in next(csv.reader([line]))]
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _parse_header(where: str, number: int, line: str) -> tuple[int, int, float, int]:
+    """Locate the time and speed columns in the header line.
+
+    Returns
+    -------
+    tuple
+        (time column index, speed column index, speed factor to m/s, number of columns)
+    """
+    names = [f.lower() for f in _split(line)]
+    at = f"{where}:{number}: "
+    if all(_is_number(n) for n in names if n):
+        raise CycleError(
+            f"{at}expected a header line with columns 'time' and {_ACCEPTED_SPEED}, "
+            f"found data {line.strip()!r}"
+        )
+    if names.count(_TIME_COLUMN) > 1:
+        raise CycleError(f"{at}column 'time' appears more than once")
+    if _TIME_COLUMN not in names:
+        other = [n for n in names if _TIMEISH.search(n)]
+        if other:
+            raise CycleError(
+                f"{at}time column {other[0]!r} has another unit or form: "
+                "expected a column named exactly 'time', in seconds"
+            )
+        raise CycleError(f"{at}missing 'time' column [s] in header {line.strip()!r}")
+    speed_cols = [n for n in names if n in _SPEED_COLUMNS]
+    if len(speed_cols) > 1:
+        raise CycleError(
+            f"{at}more than one speed column ({', '.join(speed_cols)}): give exactly one of "
+            f"{_ACCEPTED_SPEED}"
+        )
+    if not speed_cols:
+        other = [n for n in names if _SPEEDISH.search(n)]
+        if other:
+            raise CycleError(
+                f"{at}speed column {other[0]!r} has another unit or form: expected "
+                f"{_ACCEPTED_SPEED}"
+            )
+        raise CycleError(
+            f"{at}missing speed column in header {line.strip()!r}: expected {_ACCEPTED_SPEED}"
+        )
+    speed_name = speed_cols[0]
+    return names.index(_TIME_COLUMN), names.index(speed_name), _SPEED_COLUMNS[speed_name], len(names)
+
+
+def _parse_value(at: str, column: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise CycleError(f"{at}non-numeric {column} value {text!r}") from None
+    if not math.isfinite(value):
+        raise CycleError(f"{at}{column} value {text!r} is not finite")
+    return value
+
+
+def read_cycle_csv(
+    path: str | os.PathLike,
+    *,
+    name: str | None = None,
+    speed_tolerance: float = TOL_KMH2,
+    time_tolerance: float = TIME_TOLERANCE,
+) -> Cycle:
+    """Read a drive cycle from a CSV file (format in the module docstring).
+
+    Parameters
+    ----------
+    path
+        The file; a relative path is resolved against the current working directory.
+    name
+        Name of the cycle; default: the file stem.
+    speed_tolerance
+        Half-width of the speed tolerance band. [m/s]
+    time_tolerance
+        Half-width of the time tolerance band. [s]
+
+    Returns
+    -------
+    Cycle
+        Speed converted to m/s; `source` is the absolute path.
+
+    Raises
+    ------
+    CycleError
+        For any fault, with the file and line number when a line is at fault.
+    """
+    path = Path(path).resolve()
+    where = str(path)
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as exc:
+        raise CycleError(f"{where}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CycleError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+    lines = _content_lines(text)
+    try:
+        header_number, header = next(lines)
+    except StopIteration:
+        raise CycleError(f"{where}:1: empty file: no header line and no data") from None
+    i_time, i_speed, factor, n_columns = _parse_header(where, header_number, header)
+
+    times: list[float] = []
+    speeds: list[float] = []
+    first_row_line = 0
+    previous_number = header_number
+    for number, line in lines:
+        at = f"{where}:{number}: "
+        fields = _split(line)
+        if len(fields) != n_columns:
+            raise CycleError(
+                f"{at}wrong number of fields: {len(fields)}, the header has {n_columns}"
+            )
+        t = _parse_value(at, "time", fields[i_time])
+        v = _parse_value(at, "speed", fields[i_speed])
+        if v < 0.0:
+            raise CycleError(f"{at}negative speed {fields[i_speed]}")
+        if times and t == times[-1]:
+            raise CycleError(f"{at}duplicate time {fields[i_time]} s (also on line {previous_number})")
+        if times and t < times[-1]:
+            raise CycleError(
+                f"{at}time decreases: {fields[i_time]} s after {times[-1]:g} s on line "
+                f"{previous_number}"
+            )
+        if not times:
+            first_row_line = number
+        times.append(t)
+        speeds.append(v * factor)
+        previous_number = number
+    if len(times) < 2:
+        raise CycleError(
+            f"{where}:{previous_number}: a cycle needs at least 2 data rows, found {len(times)}"
+        )
+    return Cycle(
+        name=name if name is not None else path.stem,
+        time=np.array(times),
+        speed=np.array(speeds),
+        source=where,
+        speed_tolerance=speed_tolerance,
+        time_tolerance=time_tolerance,
+        first_row_line=first_row_line,
+    )
+
+
+# --------------------------------------------------------------------------- lead-in
+
+
+def rest_at_start(cycle: Cycle) -> float:
+    """How long the cycle stays at rest from its first sample. [s]
+
+    The vehicle is at rest up to the last zero sample before the first moving one (speed
+    is linear between samples); a cycle that never moves is at rest for its whole duration.
+    """
+    moving = np.flatnonzero(cycle.speed > 0.0)
+    if moving.size == 0:
+        return cycle.duration
+    if moving[0] == 0:
+        return 0.0
+    return float(cycle.time[moving[0] - 1] - cycle.time[0])
+
+
+def with_rest_lead_in(cycle: Cycle, rest: float) -> Cycle:
+    """Make sure the cycle is at rest for at least `rest` from its start.
+
+    The implicit driver's smoothed speed at the start is at rest only if the cycle is at
+    rest for at least the kernel half-width after its start (it is taken at rest before).
+
+    Parameters
+    ----------
+    cycle
+        A cycle that starts at rest (first sample speed 0).
+    rest
+        Required rest at the start. [s]
+
+    Returns
+    -------
+    Cycle
+        `cycle` itself if it already rests long enough; otherwise a copy with idle
+        prepended, time shifted so that it starts at t = 0, and `idle_prepended` increased
+        by the idle added. [s]
+
+    Raises
+    ------
+    CycleError
+        If the first sample has speed > 0 (a cycle must start at rest; prepending idle
+        would put a jump in the speed), or if `rest` is negative or not finite.
+    """
+    if not (math.isfinite(rest) and rest >= 0.0):
+        raise CycleError(f"{cycle.name}: rest lead-in must be finite and >= 0, got {rest}")
+    if cycle.speed[0] > 0.0:
+        where = cycle.source or cycle.name
+        line = f":{cycle.first_row_line}" if cycle.source and cycle.first_row_line else ""
+        raise CycleError(
+            f"{where}{line}: cycle must start at rest (speed 0), but its first sample has "
+            f"speed {cycle.speed[0] / KMH:g} km/h at t = {cycle.time[0]:g} s"
+        )
+    idle = rest - rest_at_start(cycle)
+    if idle <= 0.0:
+        return cycle
+    time = np.concatenate(([0.0], cycle.time - cycle.time[0] + idle))
+    speed = np.concatenate(([0.0], cycle.speed))
+    return Cycle(
+        name=cycle.name,
+        time=time,
+        speed=speed,
+        source=cycle.source,
+        speed_tolerance=cycle.speed_tolerance,
+        time_tolerance=cycle.time_tolerance,
+        idle_prepended=cycle.idle_prepended + idle,
+        first_row_line=cycle.first_row_line,
+    )

@@ -1,0 +1,178 @@
+"""Implicit driver model (Froberg & Nielsen 2008, eqs. 28-30).
+
+The drive cycle v_c(t) is smoothed by convolution with the compact bump kernel
+g(t) = exp(-a^2 / (a^2 - t^2)) for |t| < a, normalised by C = int g (eq. 30 as printed omits
+the 1/C). The tracking time constant ``a`` [s] sets how alert the driver is.
+
+The cycle is piecewise linear, so v_c'' is a sum of Diracs of weight ds_j (the slope change at
+breakpoint tau_j) and the convolution has a closed form with compact-support kernels:
+
+    v_d(t)     = v_c(t)  + sum_j ds_j [R(t - tau_j) - max(t - tau_j, 0)]
+    v_d'(t)    = v_c'(t) + sum_j ds_j [K0(t - tau_j) - H(t - tau_j)]
+    v_d^(r)(t) =           sum_j ds_j k^(r-2)(t - tau_j)            (r >= 2)
+
+with k = g / C, K0 = int k (a smooth step), R = s K0 - int s k (a smoothed ramp). The sums run
+only over breakpoints within a of t, so the cost is linear in the cycle length, and on a stretch
+farther than a from any breakpoint v_d equals v_c exactly. Derivatives of order >= 2 use the
+analytic kernel derivatives; K0 and R come from a cubic Hermite table of the kernel's integrals
+built with the exact derivatives (error below 1e-12). No numerical differentiation anywhere.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from scipy.interpolate import CubicHermiteSpline
+
+MAX_ORDER = 4
+
+
+def bump(u: np.ndarray, order: int = 0) -> np.ndarray:
+    """Unnormalised bump phi(u) = exp(-1/(1-u^2)) on |u| < 1 and its derivatives in u.
+
+    (1 - u^2) is kept factored: expanding it loses the sign near |u| = 1 and turns
+    0 * inf into NaN.
+    """
+    u = np.asarray(u, dtype=float)
+    inside = np.abs(u) < 1.0
+    w = np.where(inside, (1.0 - u) * (1.0 + u), 1.0)
+    phi = np.where(inside, np.exp(-1.0 / w), 0.0)
+    if order == 0:
+        return phi
+    p = -2.0 * u / w**2                      # phi' = phi p
+    if order == 1:
+        return phi * p
+    dp = -2.0 * (w + 4.0 * u**2) / w**3
+    if order == 2:
+        return phi * (p**2 + dp)
+    ddp = -24.0 * u * (w + 2.0 * u**2) / w**4
+    if order == 3:
+        return phi * (p**3 + 3.0 * p * dp + ddp)
+    raise ValueError(f"bump derivatives are implemented up to order 3, not {order}")
+
+
+@lru_cache(maxsize=1)
+def _integral_tables():
+    """Normalisation I0 = int phi and Hermite splines of Phi0 = int phi / I0, Phi1 = int u phi / I0."""
+    nodes, weights = np.polynomial.legendre.leggauss(10)
+    edges = np.linspace(-1.0, 1.0, 4001)
+    mid, half = 0.5 * (edges[1:] + edges[:-1]), 0.5 * np.diff(edges)
+    uq = mid[:, None] + half[:, None] * nodes[None, :]
+    wq = half[:, None] * weights[None, :]
+    phi = bump(uq)
+    i0_panels = (phi * wq).sum(axis=1)
+    i1_panels = (uq * phi * wq).sum(axis=1)
+    norm = i0_panels.sum()
+    phi0 = np.concatenate([[0.0], np.cumsum(i0_panels)]) / norm
+    phi1 = np.concatenate([[0.0], np.cumsum(i1_panels)]) / norm
+    phi0[-1] = 1.0          # exact: the smooth step ends at one
+    phi1[-1] = 0.0          # exact: the kernel is even
+    d_edges = bump(edges) / norm
+    return norm, CubicHermiteSpline(edges, phi0, d_edges), CubicHermiteSpline(edges, phi1, edges * d_edges)
+
+
+def kernel(s: np.ndarray, a: float, order: int = 0) -> np.ndarray:
+    """Normalised kernel k(s) = g(s)/C and its derivatives in s, for the time constant ``a`` [s]."""
+    norm = _integral_tables()[0]
+    return bump(np.asarray(s) / a, order) / (norm * a ** (order + 1))
+
+
+def _smooth_step(s: np.ndarray, a: float) -> np.ndarray:
+    """K0(s) = int_{-inf}^{s} k: 0 below -a, 1 above a."""
+    u = np.clip(np.asarray(s) / a, -1.0, 1.0)
+    return _integral_tables()[1](u)
+
+
+def _smooth_ramp(s: np.ndarray, a: float) -> np.ndarray:
+    """R(s) = int k(sigma) max(s - sigma, 0) dsigma = s K0(s) - int_{-inf}^{s} sigma k."""
+    u = np.clip(np.asarray(s) / a, -1.0, 1.0)
+    _, phi0, phi1 = _integral_tables()
+    return a * (u * phi0(u) - phi1(u))
+
+
+class ImplicitDriver:
+    """Smoothed desired speed v_d and its derivatives for one piecewise-linear cycle.
+
+    Parameters
+    ----------
+    time : array_like
+        Breakpoint times of the cycle, strictly increasing. [s]
+    speed : array_like
+        Cycle speed at the breakpoints, linear in between; the cycle is at rest before its
+        first breakpoint and holds its last value after the end. [m/s]
+    a : float
+        Tracking time constant: the half-width of the bump kernel. [s]
+    """
+
+    def __init__(self, time, speed, a: float = 5.0):
+        time = np.asarray(time, dtype=float)
+        speed = np.asarray(speed, dtype=float)
+        if not (np.isfinite(a) and a > 0.0):
+            raise ValueError(f"tracking time constant a must be a positive number of seconds, got {a}")
+        if time.ndim != 1 or time.shape != speed.shape or len(time) < 2:
+            raise ValueError("time and speed must be 1-D arrays of equal length >= 2")
+        if np.any(np.diff(time) <= 0.0):
+            raise ValueError("cycle time must be strictly increasing")
+        self.a = float(a)
+        self.time, self.speed = time, speed
+        slopes = np.concatenate([[0.0], np.diff(speed) / np.diff(time), [0.0]])
+        ds = np.diff(slopes)
+        keep = np.abs(ds) > 1e-12 * max(1.0, np.abs(slopes).max())
+        self._tau = time[keep]
+        self._ds = ds[keep]
+        self._slope_after = np.cumsum(self._ds)   # slope of v_c just after each kept breakpoint
+        if speed[0] != 0.0:
+            # a jump at the start is no ramp: the smoothed speed would not start at rest
+            raise ValueError("the cycle must start at rest (speed 0 at its first sample)")
+
+    def cycle_speed(self, t) -> np.ndarray:
+        """Raw cycle v_c(t): linear between samples, 0 before the start, held after the end. [m/s]"""
+        return np.interp(t, self.time, self.speed, left=0.0, right=self.speed[-1])
+
+    def _cycle_slope(self, t) -> np.ndarray:
+        n_before = np.searchsorted(self._tau, t, side="left")   # breakpoints strictly before t
+        return np.where(n_before > 0, self._slope_after[np.maximum(n_before - 1, 0)], 0.0)
+
+    def derivatives(self, t, max_order: int = 2) -> list:
+        """[v_d, v_d', ..., v_d^(max_order)] at the times ``t`` [s]; units m/s, m/s2, m/s3, ..."""
+        if not 0 <= max_order <= MAX_ORDER:
+            raise ValueError(f"max_order must be in 0..{MAX_ORDER}")
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        a, tau, ds = self.a, self._tau, self._ds
+        # all (sample, breakpoint) pairs closer than a: compact support makes this linear in size
+        lo = np.searchsorted(tau, t - a, side="right")
+        hi = np.searchsorted(tau, t + a, side="left")
+        counts = hi - lo
+        rows = np.repeat(np.arange(len(t)), counts)
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        cols = lo[rows] + np.arange(len(rows)) - first
+        s = t[rows] - tau[cols]
+        w = ds[cols]
+
+        def gather(values):
+            return np.bincount(rows, weights=w * values, minlength=len(t))
+
+        out = [self.cycle_speed(t) + gather(_smooth_ramp(s, a) - np.maximum(s, 0.0))]
+        if max_order >= 1:
+            out.append(self._cycle_slope(t) + gather(_smooth_step(s, a) - (s > 0.0)))
+        for r in range(2, max_order + 1):
+            out.append(gather(kernel(s, a, r - 2)))
+        return out
+
+    def __call__(self, t, order: int = 0) -> np.ndarray:
+        """v_d^(order)(t). [m/s^(order+1)]"""
+        return self.derivatives(t, order)[order]
+
+
+def smooth_step_down(x: np.ndarray, order: int = 0) -> np.ndarray:
+    """S(x) = 1 - K0 on [0, 1]: a C-infinity step from 1 at x = 0 to 0 at x = 1 (and its derivatives).
+
+    All its derivatives vanish at both ends; used to blend a disturbed trajectory back onto
+    the smoothed cycle.
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.clip(2.0 * x - 1.0, -1.0, 1.0)
+    norm, phi0, _ = _integral_tables()
+    if order == 0:
+        return 1.0 - phi0(u)
+    return -(2.0 ** order) * bump(u, order - 1) / norm

@@ -1,0 +1,93 @@
+"""Result containers shared by the simulations, the FMU slaves and the CLI."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A time interval with the largest deviation inside it.
+
+    Attributes
+    ----------
+    start, end : float
+        Interval bounds. [s]
+    max_deviation : float
+        Largest absolute deviation inside the interval (meaning given by the owner). [m/s]
+    """
+
+    start: float
+    end: float
+    max_deviation: float
+
+
+@dataclass
+class InverseResult:
+    """Inverse simulation of one cycle, sampled on a uniform grid.
+
+    All arrays share the grid ``t``. Names and units are the FMU output names.
+    """
+
+    t: np.ndarray              # [s]
+    v_ref: np.ndarray          # smoothed cycle [m/s]
+    v: np.ndarray              # achieved speed [m/s]
+    A_eff: np.ndarray          # effective throttle area [m2]
+    brake_force: np.ndarray    # [N], >= 0
+    gear: np.ndarray           # int, 0 = neutral
+    omega_e: np.ndarray        # [rad/s]
+    p_i: np.ndarray            # [Pa]
+    F_wheel: np.ndarray        # tractive force at the wheels [N]
+    fuel_rate: np.ndarray      # floored at idle flow [kg/s]
+    fuel_mass: np.ndarray      # cumulative [kg]
+    distance: np.ndarray       # cumulative [m]
+    saturations: list[Interval] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+    def fuel_l_per_100km(self, fuel_density: float) -> float:
+        """Fuel consumption over the run. [L/100 km]"""
+        return fuel_per_100km(self.fuel_mass[-1], self.distance[-1], fuel_density)
+
+
+def fuel_per_100km(fuel_mass: float, distance: float, fuel_density: float) -> float:
+    """Fuel consumption from burnt mass [kg], distance [m] and density [kg/L]. [L/100 km]"""
+    if distance <= 0.0:
+        raise ValueError("distance travelled is zero: fuel consumption per distance undefined")
+    return fuel_mass / fuel_density / (distance / 1e5)
+
+
+#: Outputs of an inverse simulation, in FMU order: (name, unit, description).
+INVERSE_OUTPUTS = (
+    ("v_ref", "m/s", "Smoothed drive cycle: the implicit driver's desired speed"),
+    ("v", "m/s", "Speed achieved by the inverse solution (v_ref except during and after a saturation until it rejoins)"),
+    ("A_eff", "m2", "Effective throttle area required to follow v"),
+    ("brake_force", "N", "Brake force required to follow v (>= 0, opposing motion)"),
+    ("gear", "1", "Engaged gear; 0 = neutral, clutch open"),
+    ("omega_e", "rad/s", "Engine speed"),
+    ("p_i", "Pa", "Intake manifold pressure"),
+    ("F_wheel", "N", "Tractive force at the wheels, > 0 when propelling"),
+    ("fuel_rate", "kg/s", "Fuel mass flow floored at the idle flow: the integrand of the fuel figure"),
+    ("fuel_mass", "kg", "Fuel burnt since the start"),
+    ("distance", "m", "Distance travelled since the start"),
+)
+
+
+def sample(result: InverseResult, t: float) -> dict:
+    """All outputs of ``result`` at time ``t`` [s].
+
+    Real outputs are interpolated linearly between grid points; the gear is the value at the
+    last grid point at or before ``t`` (it changes only on the grid). Outside the grid the end
+    values are held.
+    """
+    k = int(np.searchsorted(result.t, t, side="right")) - 1
+    k = min(max(k, 0), len(result.t) - 1)
+    out = {}
+    for name, _, _ in INVERSE_OUTPUTS:
+        arr = getattr(result, name)
+        if name == "gear":
+            out[name] = int(arr[k])
+        else:
+            out[name] = float(np.interp(t, result.t, arr))
+    return out

@@ -1,0 +1,324 @@
+"""Stiff power train (SP), Froberg & Nielsen 2008 eqs. (41)-(43), as one physical definition.
+
+States x = (v, p_i): vehicle speed and intake manifold pressure. Inputs: effective throttle
+area A_eff, brake force F_b and the gear (0 = neutral, clutch open). Output y = v.
+The engine is a mean-value model: throttle flow through A_eff with the compressible-flow
+function Psi (choked below the critical ratio, regularised near p_i = p_a), isothermal intake
+manifold, cylinder air flow through the volumetric efficiency, fuel at a fixed air-fuel ratio,
+indicated torque from fuel energy, pumping and friction (Heywood-type FMEP polynomial).
+The driveline is stiff; clutch slip at launch is a smooth maximum between the wheel-side engine
+speed and idle, so the engine never runs below idle and standstill in gear is an equilibrium.
+
+Every function takes numpy arrays or floats and the frozen parameter set ``SPParams``.
+Forward simulation, inverse simulation and both FMUs use these functions and nothing else.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+
+def _p(default, unit, doc, lo=None, hi=None):
+    """A parameter field with its unit, its one-line justification and its valid range."""
+    return field(default=default, metadata={"unit": unit, "description": doc, "min": lo, "max": hi})
+
+
+@dataclass(frozen=True)
+class SPParams:
+    """Parameters of the stiff power train: a typical 2.0 L petrol sedan with a 5-speed manual.
+
+    Every field carries its SI unit, a one-line justification and its valid range in
+    ``dataclasses.fields(SPParams)[i].metadata``. Change values with :meth:`replace`.
+    """
+
+    # --- vehicle and road load
+    vehicle_mass: float = _p(1500.0, "kg", "Mid-size sedan kerb mass plus driver and test load (paper: 1700 kg).", 300.0, 5000.0)
+    wheel_radius: float = _p(0.30, "m", "Dynamic rolling radius of a 205/55 R16 tyre (paper: 0.3 and 0.45 m).", 0.15, 0.8)
+    drag_coefficient: float = _p(0.30, "1", "Aerodynamic drag coefficient c_d of a modern sedan.", 0.1, 1.5)
+    frontal_area: float = _p(2.2, "m2", "Frontal area of a mid-size sedan.", 0.5, 10.0)
+    air_density: float = _p(1.2, "kg/m3", "Air density at 20 degC, sea level.", 0.5, 1.5)
+    rolling_coefficient: float = _p(0.011, "1", "Rolling resistance coefficient of passenger-car tyres on asphalt (0.008-0.013).", 0.0, 0.05)
+    rolling_speed_scale: float = _p(0.1, "m/s", "Speed scale of the tanh sign of rolling resistance: makes standstill an equilibrium.", 1e-3, 1.0)
+    road_grade: float = _p(0.0, "rad", "Road grade angle; the drive cycles are defined on level road.", -0.3, 0.3)
+    gravity: float = _p(9.81, "m/s2", "Standard gravity.", 9.7, 9.9)
+    wheel_inertia: float = _p(3.2, "kg.m2", "Four wheels with tyres and brake discs, 0.8 kg m2 each.", 0.0, 50.0)
+    brake_hold_force: float = _p(2000.0, "N", "Brake force the driver holds at standstill.", 0.0, 1e5)
+    # --- driveline
+    gear_ratios: tuple = _p((3.58, 2.02, 1.35, 1.03, 0.81), "1", "5-speed manual gearbox ratios, 1st to 5th (typical compact/mid-size sedan).")
+    final_drive_ratio: float = _p(3.94, "1", "Final drive ratio matching the gearbox above.", 1.0, 10.0)
+    driveline_efficiency: float = _p(0.94, "1", "Gearbox and final drive mechanical efficiency (constant, both directions).", 0.5, 1.0)
+    upshift_speeds: tuple = _p((17.0, 34.0, 53.0, 73.0), "km/h", "Upshift speed from gear n to n+1; 1->2 above 15 km/h so NEDC's 15 km/h cruise is in 1st.")
+    downshift_speeds: tuple = _p((11.0, 27.0, 45.0, 62.0), "km/h", "Downshift speed from gear n+1 to n (hysteresis below the upshift speeds).")
+    declutch_speed: float = _p(10.0, "km/h", "Below this speed a braking driver opens the clutch (neutral) to avoid stalling.", 0.0, 50.0)
+    launch_slip_width: float = _p(20.0, "rad/s", "Width of the smooth maximum between wheel-side engine speed and idle (clutch slip at launch).", 1.0, 100.0)
+    # --- engine
+    engine_displacement: float = _p(2.0e-3, "m3", "2.0 L four-cylinder naturally aspirated petrol engine (paper: 2.3 and 1.6 L).", 0.5e-3, 8e-3)
+    engine_inertia: float = _p(0.15, "kg.m2", "Crankshaft, flywheel and clutch of a 2 L engine.", 0.01, 2.0)
+    idle_speed: float = _p(83.8, "rad/s", "Idle speed 800 rpm.", 40.0, 150.0)
+    intake_manifold_volume: float = _p(2.5e-3, "m3", "Intake manifold and plenum, about 1.25 times the displacement.", 0.2e-3, 20e-3)
+    intake_temperature: float = _p(300.0, "K", "Isothermal intake manifold temperature.", 230.0, 400.0)
+    ambient_pressure: float = _p(101325.0, "Pa", "Standard atmosphere upstream of the throttle.", 5e4, 1.2e5)
+    ambient_temperature: float = _p(298.0, "K", "Ambient air temperature upstream of the throttle (25 degC).", 230.0, 330.0)
+    exhaust_pressure: float = _p(1.05e5, "Pa", "Exhaust manifold pressure for the pumping loss (ambient plus back pressure).", 5e4, 2e5)
+    gas_constant: float = _p(287.0, "J/(kg.K)", "Specific gas constant of air.", 280.0, 295.0)
+    heat_capacity_ratio: float = _p(1.4, "1", "Ratio of specific heats of air.", 1.2, 1.45)
+    volumetric_efficiency: float = _p(0.88, "1", "Volumetric efficiency of a 4-valve NA engine, held constant.", 0.3, 1.2)
+    air_fuel_ratio: float = _p(14.7, "1", "Stoichiometric air-fuel ratio of petrol (lambda = 1 operation).", 10.0, 20.0)
+    fuel_heating_value: float = _p(44.0e6, "J/kg", "Lower heating value of petrol.", 3e7, 5e7)
+    indicated_efficiency: float = _p(0.37, "1", "Gross indicated efficiency of a port-injected SI engine at lambda = 1.", 0.1, 0.6)
+    friction_mep_0: float = _p(45e3, "Pa", "Friction mean effective pressure, constant part (modern 2 L SI engine).", 0.0, 3e5)
+    friction_mep_1: float = _p(95.5, "Pa.s/rad", "FMEP linear in engine speed: 0.1 bar per 1000 rpm.", 0.0, 1e4)
+    friction_mep_2: float = _p(0.365, "Pa.s2/rad2", "FMEP quadratic in engine speed: 0.04 bar per (1000 rpm)^2.", 0.0, 100.0)
+    throttle_area_min: float = _p(6.0e-6, "m2", "Effective area of the closed throttle (leakage and idle bypass).", 1e-7, 1e-3)
+    throttle_area_max: float = _p(8.0e-4, "m2", "Effective area of the wide-open throttle (about 32 mm effective diameter).", 1e-5, 1e-2)
+    psi_linear_ratio: float = _p(0.9, "1", "Pressure ratio above which Psi is linearised to 0 at p_i = p_a (removes Psi' -> -inf).", 0.6, 0.999)
+    idle_fuel_rate: float = _p(1.2e-4, "kg/s", "Idle fuel flow, floor of the fuel integrand (0.58 L/h, the model's own idle flow).", 0.0, 1e-2)
+    fuel_density: float = _p(0.745, "kg/L", "Density of petrol for L/100 km.", 0.6, 0.9)
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            lo, hi = f.metadata.get("min"), f.metadata.get("max")
+            if isinstance(value, tuple):
+                if not all(np.isfinite(x) and x > 0 for x in value):
+                    raise ValueError(f"{f.name} must hold positive finite numbers, got {value}")
+                continue
+            if not np.isfinite(value):
+                raise ValueError(f"{f.name} must be finite, got {value}")
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                raise ValueError(f"{f.name} = {value} {f.metadata['unit']} is outside [{lo}, {hi}]")
+        n = len(self.gear_ratios)
+        if len(self.upshift_speeds) != n - 1 or len(self.downshift_speeds) != n - 1:
+            raise ValueError(f"upshift_speeds and downshift_speeds need {n - 1} entries for {n} gears")
+        if any(d >= u for d, u in zip(self.downshift_speeds, self.upshift_speeds)):
+            raise ValueError("each downshift speed must be below the upshift speed of the same gear pair")
+        if list(self.upshift_speeds) != sorted(self.upshift_speeds):
+            raise ValueError("upshift_speeds must increase with the gear")
+        if self.throttle_area_min >= self.throttle_area_max:
+            raise ValueError("throttle_area_min must be below throttle_area_max")
+
+    def replace(self, **changes) -> "SPParams":
+        """A copy with some values changed (validated again)."""
+        return replace(self, **changes)
+
+    @property
+    def n_gears(self) -> int:
+        return len(self.gear_ratios)
+
+
+def scalar_parameters() -> list:
+    """The dataclass fields that are plain floats (those an FMU exposes one by one)."""
+    return [f for f in fields(SPParams) if not isinstance(f.default, tuple)]
+
+
+# ----------------------------------------------------------------------------- engine
+def psi(pressure_ratio, P: SPParams):
+    """Compressible-flow function Psi(Pi) of the throttle, Pi = p_i / p_a. [1]
+
+    Choked (constant) below the critical ratio; above ``psi_linear_ratio`` it is a straight
+    line to zero at Pi = 1 (the exact Psi has an infinite slope there), and negative beyond
+    (reverse flow) on the same line.
+    """
+    g = P.heat_capacity_ratio
+    crit = (2.0 / (g + 1.0)) ** (g / (g - 1.0))
+    pr = np.clip(pressure_ratio, crit, P.psi_linear_ratio)
+    subsonic = np.sqrt(2.0 * g / (g - 1.0) * (pr ** (2.0 / g) - pr ** ((g + 1.0) / g)))
+    lin = P.psi_linear_ratio
+    psi_lin = np.sqrt(2.0 * g / (g - 1.0) * (lin ** (2.0 / g) - lin ** ((g + 1.0) / g)))
+    linear = psi_lin * (1.0 - pressure_ratio) / (1.0 - lin)
+    return np.where(pressure_ratio > lin, linear, subsonic)
+
+
+def throttle_flow(A_eff, p_i, P: SPParams):
+    """Air mass flow through the throttle. [kg/s]"""
+    return A_eff * P.ambient_pressure / np.sqrt(P.gas_constant * P.ambient_temperature) * psi(p_i / P.ambient_pressure, P)
+
+
+def cylinder_air_flow(omega_e, p_i, P: SPParams):
+    """Air mass flow into the cylinders (four-stroke, speed-density). [kg/s]"""
+    return P.volumetric_efficiency * P.engine_displacement * omega_e * p_i / (4.0 * np.pi * P.gas_constant * P.intake_temperature)
+
+
+def fuel_flow(omega_e, p_i, P: SPParams):
+    """Fuel mass flow of the model at lambda = 1 (not floored). [kg/s]"""
+    return cylinder_air_flow(omega_e, p_i, P) / P.air_fuel_ratio
+
+
+def fuel_rate(omega_e, p_i, P: SPParams):
+    """Fuel integrand: max(model fuel flow, idle flow). [kg/s]"""
+    return np.maximum(fuel_flow(omega_e, p_i, P), P.idle_fuel_rate)
+
+
+def manifold_pressure_rate(omega_e, p_i, A_eff, P: SPParams):
+    """dp_i/dt of the isothermal intake manifold. [Pa/s]"""
+    gain = P.gas_constant * P.intake_temperature / P.intake_manifold_volume
+    return gain * (throttle_flow(A_eff, p_i, P) - cylinder_air_flow(omega_e, p_i, P))
+
+
+def _torque_coefficients(omega_e, P: SPParams):
+    """Engine torque is affine in p_i: T_e = c1 p_i + c0(omega_e). Returns (c1, c0, dc0/domega)."""
+    per_cycle = P.engine_displacement / (4.0 * np.pi)
+    indicated = (P.indicated_efficiency * P.fuel_heating_value * P.volumetric_efficiency
+                 / (P.gas_constant * P.intake_temperature * P.air_fuel_ratio))
+    c1 = per_cycle * (indicated + 1.0)          # indicated work plus the intake side of pumping
+    fmep = P.friction_mep_0 + P.friction_mep_1 * omega_e + P.friction_mep_2 * omega_e**2
+    c0 = -per_cycle * (P.exhaust_pressure + fmep)
+    dc0 = -per_cycle * (P.friction_mep_1 + 2.0 * P.friction_mep_2 * omega_e)
+    return c1, c0, dc0
+
+
+def engine_torque(omega_e, p_i, P: SPParams):
+    """Net engine torque: indicated minus pumping minus friction. [N m]"""
+    c1, c0, _ = _torque_coefficients(omega_e, P)
+    return c1 * p_i + c0
+
+
+# ----------------------------------------------------------------------------- driveline
+def total_ratio(gear, P: SPParams):
+    """Gearbox times final drive ratio; 0 in neutral. [1]"""
+    ratios = np.concatenate([[0.0], np.asarray(P.gear_ratios, dtype=float)]) * P.final_drive_ratio
+    return ratios[np.asarray(gear, dtype=int)]
+
+
+def _smooth_max(x, floor, width):
+    """0.5 (x + m + sqrt((x - m)^2 + w^2)) and its first two derivatives in x."""
+    d = x - floor
+    root = np.sqrt(d * d + width * width)
+    return 0.5 * (x + floor + root), 0.5 * (1.0 + d / root), 0.5 * width * width / root**3
+
+
+def engine_speed(v, gear, P: SPParams):
+    """Engine speed and its first two derivatives with respect to v.
+
+    In gear the engine turns with the wheels above idle and slips the clutch to stay at idle
+    below it (a smooth maximum of width ``launch_slip_width``); in neutral it idles at the
+    same smooth maximum taken at standstill, so engaging first gear at rest changes nothing.
+
+    Returns
+    -------
+    omega_e : engine speed [rad/s]; domega_dv [rad/m]; d2omega_dv2 [rad s/m2]
+    """
+    ratio = total_ratio(gear, P) / P.wheel_radius
+    omega, d1, d2 = _smooth_max(ratio * v, P.idle_speed, P.launch_slip_width)
+    return omega, d1 * ratio, d2 * ratio * ratio
+
+
+def effective_mass(v, gear, P: SPParams):
+    """Vehicle mass plus the rotating inertias seen at the wheels, and its derivative in v.
+
+    The engine inertia enters through d(omega_e)/dv, so it vanishes while the clutch slips.
+    Returns (m_eff [kg], dm_eff/dv [kg s/m]).
+    """
+    ratio = total_ratio(gear, P) / P.wheel_radius
+    _, d1, d2 = engine_speed(v, gear, P)
+    base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+    coupling = P.engine_inertia * P.driveline_efficiency * ratio
+    return base + coupling * d1, coupling * d2
+
+
+def road_load(v, P: SPParams):
+    """Air drag, rolling resistance (smooth sign) and grade force against motion, and its derivative in v.
+
+    Returns (F_road [N], dF_road/dv [N s/m]).
+    """
+    drag = 0.5 * P.air_density * P.drag_coefficient * P.frontal_area
+    weight = P.vehicle_mass * P.gravity
+    th = np.tanh(v / P.rolling_speed_scale)
+    force = drag * v * np.abs(v) + P.rolling_coefficient * weight * np.cos(P.road_grade) * th + weight * np.sin(P.road_grade)
+    dforce = 2.0 * drag * np.abs(v) + P.rolling_coefficient * weight * np.cos(P.road_grade) * (1.0 - th * th) / P.rolling_speed_scale
+    return force, dforce
+
+
+def traction_force(v, p_i, gear, P: SPParams):
+    """Engine torque brought to the wheels (before the engine-inertia term). [N]"""
+    omega, _, _ = engine_speed(v, gear, P)
+    return engine_torque(omega, p_i, P) * total_ratio(gear, P) * P.driveline_efficiency / P.wheel_radius
+
+
+def acceleration(v, p_i, gear, brake_force, P: SPParams):
+    """dv/dt of the forward model for given state and inputs. [m/s2]
+
+    The brake is dry friction: it opposes motion and at standstill holds the vehicle unless
+    the other forces exceed it (the vehicle never rolls backwards).
+    """
+    road, _ = road_load(v, P)
+    net = traction_force(v, p_i, gear, P) - road
+    m_eff, _ = effective_mass(v, gear, P)
+    moving = (v > 0.0) | (net > brake_force)
+    return np.where(moving, (net - brake_force) / m_eff, 0.0)
+
+
+def idle_state(P: SPParams):
+    """Idle operating point in neutral: (omega_idle [rad/s], p_i [Pa], A_eff [m2]).
+
+    The idle controller holds zero net torque at idle speed; its throttle area is the one that
+    keeps that manifold pressure stationary.
+    """
+    omega, _, _ = engine_speed(0.0, 0, P)
+    c1, c0, _ = _torque_coefficients(omega, P)
+    p = -c0 / c1
+    area = cylinder_air_flow(omega, p, P) / throttle_flow(1.0, p, P)
+    return float(omega), float(p), float(area)
+
+
+def throttle_for_pressure_rate(omega_e, p_i, dp_dt, P: SPParams):
+    """Effective throttle area that gives the manifold pressure rate dp_dt (eq. 14 for SP). [m2]"""
+    gain = P.gas_constant * P.intake_temperature / P.intake_manifold_volume
+    return (dp_dt / gain + cylinder_air_flow(omega_e, p_i, P)) / throttle_flow(1.0, p_i, P)
+
+
+def traction_inverse(v, dv, ddv, gear, P: SPParams):
+    """Static inversion in traction (relative degree 2): the state and input that give v(t).
+
+    From v, v' and v'' of the desired trajectory: the manifold pressure that gives the required
+    wheel force (engine torque is affine in p_i), its time derivative by the chain rule, and the
+    throttle area that produces that pressure rate. No numerical differentiation.
+
+    Returns
+    -------
+    dict with p_i [Pa], A_eff [m2], omega_e [rad/s], F_wheel [N]
+    """
+    omega, domega, ddomega = engine_speed(v, gear, P)
+    m_eff, dm_eff = effective_mass(v, gear, P)
+    road, droad = road_load(v, P)
+    ratio = total_ratio(gear, P) * P.driveline_efficiency / P.wheel_radius
+    c1, c0, dc0 = _torque_coefficients(omega, P)
+    force = m_eff * dv + road                                  # engine side force at the wheels
+    dforce = dm_eff * dv * dv + m_eff * ddv + droad * dv
+    p = (force / ratio - c0) / c1
+    dp = (dforce / ratio - dc0 * domega * dv) / c1
+    area = throttle_for_pressure_rate(omega, p, dp, P)
+    wheel = (P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2) * dv + road
+    return {"p_i": p, "dp_i": dp, "A_eff": area, "omega_e": omega, "F_wheel": wheel}
+
+
+# ----------------------------------------------------------------------------- gear selector
+def gear_for_speed(v: float, P: SPParams) -> int:
+    """Lowest gear whose upshift speed lies above v (the gear engaged from neutral)."""
+    kmh, gear = 3.6 * v, 1
+    while gear < P.n_gears and kmh > P.upshift_speeds[gear - 1]:
+        gear += 1
+    return gear
+
+
+def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPParams) -> int:
+    """Speed-based gear selector, sampled on the simulation grid (both inverse and forward use it).
+
+    Parameters
+    ----------
+    gear : current gear, 0 = neutral
+    v : vehicle speed [m/s]
+    braking : the driver is braking (closed throttle, brake pedal)
+    wants_drive : in neutral, the driver wants propulsion (pull away or accelerate again)
+    """
+    kmh = 3.6 * v
+    if gear == 0:
+        return gear_for_speed(v, P) if wants_drive else 0
+    if braking and kmh < P.declutch_speed:
+        return 0
+    if gear < P.n_gears and kmh > P.upshift_speeds[gear - 1]:
+        return gear + 1
+    if gear > 1 and kmh < P.downshift_speeds[gear - 2]:
+        return gear - 1
+    return gear
