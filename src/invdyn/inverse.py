@@ -35,7 +35,7 @@ from scipy.optimize import brentq
 from . import sp
 from .cycles import Cycle, with_rest_lead_in
 from .driver import ImplicitDriver, smooth_step_down
-from .results import InverseResult, Interval
+from .results import SimulationResult, Interval
 from .tracking import check_tracking
 
 TRACTION, BRAKING, NEUTRAL, SATURATED = "traction", "braking", "neutral", "saturated"
@@ -342,7 +342,7 @@ class _Walker:
 
 
 def simulate_inverse(cycle: Cycle, params: sp.SPParams | None = None, *, a: float = 5.0, dt: float = 0.1,
-                     rejoin_time: float = 2.0, rtol: float = 1e-8) -> InverseResult:
+                     rejoin_time: float = 2.0, rtol: float = 1e-8) -> SimulationResult:
     """Inverse dynamic simulation of SP over ``cycle``.
 
     Parameters
@@ -382,7 +382,7 @@ def simulate_inverse(cycle: Cycle, params: sp.SPParams | None = None, *, a: floa
     stats = dict(walker.stats, wall_time=_time.perf_counter() - started, grid_points=n,
                  modes={m: int(np.sum(walker.mode_of == m)) for m in (TRACTION, BRAKING, NEUTRAL, SATURATED)},
                  tracking=tracking)
-    return InverseResult(t=t, v_ref=walker.vd, v=o["v"], A_eff=o["A_eff"], brake_force=o["brake_force"],
+    return SimulationResult(t=t, v_ref=walker.vd, v=o["v"], A_eff=o["A_eff"], brake_force=o["brake_force"],
                          gear=o["gear"], omega_e=o["omega_e"], p_i=o["p_i"], F_wheel=o["F_wheel"],
                          fuel_rate=fuel, fuel_mass=fuel_mass, distance=distance,
                          saturations=walker.saturations, notes=notes, stats=stats)

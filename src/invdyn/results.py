@@ -24,14 +24,14 @@ class Interval:
 
 
 @dataclass
-class InverseResult:
-    """Inverse simulation of one cycle, sampled on a uniform grid.
+class SimulationResult:
+    """Simulation of one cycle (inverse or forward), sampled on a uniform grid.
 
     All arrays share the grid ``t``. Names and units are the FMU output names.
     """
 
     t: np.ndarray              # [s]
-    v_ref: np.ndarray          # smoothed cycle [m/s]
+    v_ref: np.ndarray          # reference: smoothed cycle (inverse) or raw cycle (forward) [m/s]
     v: np.ndarray              # achieved speed [m/s]
     A_eff: np.ndarray          # effective throttle area [m2]
     brake_force: np.ndarray    # [N], >= 0
@@ -74,7 +74,7 @@ INVERSE_OUTPUTS = (
 )
 
 
-def sample(result: InverseResult, t: float) -> dict:
+def sample(result: SimulationResult, t: float) -> dict:
     """All outputs of ``result`` at time ``t`` [s].
 
     Real outputs are interpolated linearly between grid points; the gear is the value at the

@@ -1,0 +1,231 @@
+"""Forward dynamic simulation of the stiff power train (SP).
+
+Two users of the same right-hand side (``sp.acceleration`` and ``sp.manifold_pressure_rate``):
+
+* ``SPForwardStepper`` advances the model over one communication step with the inputs held
+  (the forward FMU, the open-loop round trip).
+* ``simulate_forward_pid`` closes the loop with the paper's PID driver (Sec. III-A and V-A:
+  speed error [m/s] -> effective throttle area [m2], Kp = 8e-5, Ki = 1e-6, Kd = 0) tracking the
+  raw cycle; negative demand brakes; the same sampled gear selector as the inverse.
+"""
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from . import sp
+from .cycles import Cycle, with_rest_lead_in
+from .results import SimulationResult
+from .tracking import check_tracking
+
+_ATOL = np.array([1e-7, 1e-2, 1e-10, 1e-6])   # v [m/s], p_i [Pa], fuel [kg], distance [m]
+
+
+def model_rhs(v, p, A_eff, brake_force, gear, P: sp.SPParams):
+    """(dv/dt, dp_i/dt, fuel rate, dx/dt) of the forward model."""
+    omega = sp.engine_speed(v, gear, P)[0]
+    return (float(sp.acceleration(v, p, gear, brake_force, P)),
+            float(sp.manifold_pressure_rate(omega, p, A_eff, P)),
+            float(sp.fuel_rate(omega, p, P)),
+            float(v))
+
+
+def check_inputs(A_eff, brake_force, gear, P: sp.SPParams):
+    """Raise ValueError for inputs outside their physical range."""
+    if not (np.isfinite(A_eff) and 0.0 <= A_eff <= 1.5 * P.throttle_area_max):
+        raise ValueError(f"A_eff = {A_eff} m2 outside [0, {1.5 * P.throttle_area_max:g}] m2")
+    if not (np.isfinite(brake_force) and brake_force >= 0.0):
+        raise ValueError(f"brake_force = {brake_force} N must be finite and >= 0")
+    if not (0 <= int(gear) <= P.n_gears) or int(gear) != gear:
+        raise ValueError(f"gear = {gear} must be an integer in 0..{P.n_gears}")
+
+
+def advance(x, t0, t1, A_eff, brake_force, gear, P: sp.SPParams, rtol, counter=None):
+    """Integrate the state (v, p_i, fuel, distance) from t0 to t1 with the inputs held.
+
+    A stop is an event: once the brake has brought the car to rest it stays at rest (dry
+    friction) unless the drive force exceeds the brake, so the solver never chatters at v = 0.
+    """
+    def rhs(_, y):
+        return model_rhs(y[0], y[1], A_eff, brake_force, gear, P)
+
+    def rhs_at_rest(_, y):
+        return (0.0,) + model_rhs(0.0, y[1], A_eff, brake_force, gear, P)[1:]
+
+    def stops(_, y):
+        return y[0]
+
+    stops.terminal, stops.direction = True, -1.0
+    x = np.array(x, dtype=float)
+    held = x[0] <= 0.0 and _held_at_rest(x[1], A_eff, brake_force, gear, P)
+    while t0 < t1:
+        sol = solve_ivp(rhs_at_rest if held else rhs, (t0, t1), x, method="LSODA", rtol=rtol, atol=_ATOL,
+                        events=None if held else stops)
+        if not sol.success:
+            raise RuntimeError(f"forward model: solver failed at t = {t0:.3f} s: {sol.message}")
+        if counter is not None:
+            counter.rhs_evaluations += sol.nfev
+        x = sol.y[:, -1].copy()
+        t0 = sol.t[-1]
+        if held or sol.status == 0:
+            break
+        x[0] = 0.0                                   # stopped inside the step
+        held = _held_at_rest(x[1], A_eff, brake_force, gear, P)
+        if not held:
+            break
+    x[0] = max(x[0], 0.0)
+    return x
+
+
+def _held_at_rest(p, A_eff, brake_force, gear, P):
+    return float(sp.acceleration(0.0, p, gear, brake_force, P)) == 0.0
+
+
+class SPForwardStepper:
+    """The forward SP model advanced step by step with the inputs held over each step.
+
+    State: speed v [m/s], manifold pressure p_i [Pa], fuel mass [kg], distance [m]. Starts at
+    rest with the engine idling in neutral.
+    """
+
+    def __init__(self, params: sp.SPParams | None = None, rtol: float = 1e-8):
+        self.P = params or sp.SPParams()
+        self.rtol = rtol
+        self.rhs_evaluations = 0
+        self.reset()
+
+    def reset(self, v0: float = 0.0, p0: float | None = None):
+        self.t = 0.0
+        self.x = np.array([v0, sp.idle_state(self.P)[1] if p0 is None else p0, 0.0, 0.0])
+        self.inputs = (sp.idle_state(self.P)[2], 0.0, 0)
+
+    def step(self, t: float, h: float, A_eff: float, brake_force: float, gear: int):
+        """Advance from t to t + h with the inputs held."""
+        P = self.P
+        check_inputs(A_eff, brake_force, gear, P)
+        gear = int(gear)
+        self.inputs = (float(A_eff), float(brake_force), gear)
+        if h > 0.0:
+            self.x = advance(self.x, t, t + h, A_eff, brake_force, gear, P, self.rtol, self)
+        self.t = t + h
+
+    def outputs(self) -> dict:
+        P = self.P
+        v, p, fuel, dist = self.x
+        A_eff, brake_force, gear = self.inputs
+        omega = float(sp.engine_speed(v, gear, P)[0])
+        road = float(sp.road_load(v, P)[0])
+        accel = float(sp.acceleration(v, p, gear, brake_force, P))
+        base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+        wheel = base * accel + road + (brake_force if v > 0.0 or accel != 0.0 else 0.0) if gear > 0 else 0.0
+        return {"v": float(v), "omega_e": omega, "p_i": float(p), "fuel_rate": float(sp.fuel_rate(omega, p, P)),
+                "fuel_mass": float(fuel), "distance": float(dist), "F_wheel": float(wheel)}
+
+
+@dataclass(frozen=True)
+class PIDDriver:
+    """The forward driver: PID on the speed error with anti-windup, brake for negative demand.
+
+    Attributes
+    ----------
+    kp : proportional gain. [m2/(m/s)]
+    ki : integral gain. [m2/m]
+    kd : derivative gain (on the error rate from the cycle slope and the model's acceleration). [m2/(m/s2)]
+    brake_gain : brake force per unit of negative demand below the closed throttle. [N/m2]
+    """
+
+    kp: float = 8e-5
+    ki: float = 1e-6
+    kd: float = 0.0
+    brake_gain: float = 2.0e7
+
+    def __post_init__(self):
+        for name in ("kp", "ki", "kd", "brake_gain"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"PID {name} must be finite and >= 0, got {value}")
+
+
+def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver: PIDDriver | None = None, *,
+                         dt: float = 0.1, lead_in: float = 5.0, rtol: float = 1e-6) -> SimulationResult:
+    """Forward dynamic simulation of SP with the PID driver tracking the raw cycle.
+
+    The loop is integrated with LSODA between the gear-selector samples (every ``dt``).
+    ``lead_in`` [s] of rest are ensured at the start so the run compares with the inverse.
+    """
+    P = params or sp.SPParams()
+    drv = driver or PIDDriver()
+    started = _time.perf_counter()
+    cyc = with_rest_lead_in(cycle, lead_in)
+    n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
+    t = np.arange(n) * dt
+    omega_idle, p_idle, A_idle = sp.idle_state(P)
+    cyc_t, cyc_v = cyc.time, cyc.speed
+
+    def cycle_speed(tt):
+        return float(np.interp(tt, cyc_t, cyc_v))
+
+    def cycle_slope(tt):
+        j = min(max(int(np.searchsorted(cyc_t, tt, side="right")) - 1, 0), len(cyc_t) - 2)
+        return (cyc_v[j + 1] - cyc_v[j]) / (cyc_t[j + 1] - cyc_t[j]) if cyc_t[0] <= tt < cyc_t[-1] else 0.0
+
+    def controls(tt, v, p, integral, gear):
+        """Driver outputs (A_eff, brake_force, demand, error) at one instant."""
+        err = cycle_speed(tt) - v
+        accel_free = float(sp.acceleration(v, p, gear, 0.0, P))
+        demand = drv.kp * err + drv.ki * integral + drv.kd * (cycle_slope(tt) - accel_free)
+        if gear == 0:
+            area = A_idle
+        else:
+            area = min(max(demand, P.throttle_area_min), P.throttle_area_max)
+        brake = drv.brake_gain * max(P.throttle_area_min - demand, 0.0)
+        if cycle_speed(tt) <= 0.0 and v < 0.1:
+            brake = max(brake, P.brake_hold_force)
+        return area, brake, demand, err
+
+    def rhs(tt, x, gear):
+        v, p, integral = max(x[0], 0.0), x[1], x[2]
+        area, brake, demand, err = controls(tt, v, p, integral, gear)
+        winding = (demand >= P.throttle_area_max and err > 0.0) or gear == 0
+        dv, dp, fuel, dist = model_rhs(v, p, area, brake, gear, P)
+        return [dv, dp, 0.0 if winding else err, fuel, dist]
+
+    x = np.array([0.0, p_idle, 0.0, 0.0, 0.0])
+    gear = 0
+    out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "p_i", "omega_e", "F_wheel", "fuel_mass", "distance")}
+    gears = np.zeros(n, dtype=int)
+    nfev = steps = 0
+    base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+    for k in range(n):
+        v, p, integral = max(x[0], 0.0), x[1], x[2]
+        area, brake, demand, _ = controls(t[k], v, p, integral, gear)
+        gear = sp.select_gear(gear, v, braking=demand < P.throttle_area_min, wants_drive=demand > P.throttle_area_min, P=P)
+        area, brake, _, _ = controls(t[k], v, p, integral, gear)
+        accel = float(sp.acceleration(v, p, gear, brake, P))
+        out["v"][k], out["A_eff"][k], out["brake_force"][k], out["p_i"][k] = v, area, brake, p
+        out["omega_e"][k] = sp.engine_speed(v, gear, P)[0]
+        out["F_wheel"][k] = base * accel + float(sp.road_load(v, P)[0]) + brake if gear > 0 else 0.0
+        out["fuel_mass"][k], out["distance"][k] = x[3], x[4]
+        gears[k] = gear
+        if k == n - 1:
+            break
+        sol = solve_ivp(rhs, (t[k], t[k + 1]), x, method="LSODA", args=(gear,), rtol=rtol,
+                        atol=[1e-7, 1e-2, 1e-6, 1e-10, 1e-6])
+        if not sol.success:
+            raise RuntimeError(f"forward PID simulation: solver failed at t = {t[k]:.2f} s: {sol.message}")
+        nfev += sol.nfev
+        steps += len(sol.t) - 1
+        x = sol.y[:, -1].copy()
+        x[0] = max(x[0], 0.0)
+    fuel = sp.fuel_rate(out["omega_e"], out["p_i"], P)
+    tracking = check_tracking(cyc, t, out["v"])
+    stats = {"wall_time": _time.perf_counter() - started, "ode_rhs_evaluations": nfev, "ode_steps": steps,
+             "grid_points": n, "solver": "LSODA", "tracking": tracking}
+    notes = ["tracking: " + tracking.summary()]
+    return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],
+                            gear=gears, omega_e=out["omega_e"], p_i=out["p_i"], F_wheel=out["F_wheel"],
+                            fuel_rate=fuel, fuel_mass=out["fuel_mass"], distance=out["distance"],
+                            notes=notes, stats=stats)
