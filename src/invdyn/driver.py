@@ -120,7 +120,8 @@ class ImplicitDriver:
         keep = np.abs(ds) > 1e-12 * max(1.0, np.abs(slopes).max())
         self._tau = time[keep]
         self._ds = ds[keep]
-        self._slope_after = np.cumsum(self._ds)   # slope of v_c just after each kept breakpoint
+        self._slope_after = slopes[1:][keep]      # slope of v_c just after each kept breakpoint
+        # (the cycle's own slopes: a running sum of the changes would leave round-off on plateaus)
         if speed[0] != 0.0:
             # a jump at the start is no ramp: the smoothed speed would not start at rest
             raise ValueError("the cycle must start at rest (speed 0 at its first sample)")

@@ -43,45 +43,35 @@ def check_inputs(A_eff, brake_force, gear, P: sp.SPParams):
         raise ValueError(f"gear = {gear} must be an integer in 0..{P.n_gears}")
 
 
-def advance(x, t0, t1, A_eff, brake_force, gear, P: sp.SPParams, rtol, counter=None):
-    """Integrate the state (v, p_i, fuel, distance) from t0 to t1 with the inputs held.
+def integrate_with_stops(rhs, held_at_rest, x, t0, t1, rtol, atol):
+    """Integrate dx/dt = rhs(t, x, at_rest) from t0 to t1; x[0] is the vehicle speed.
 
-    A stop is an event: once the brake has brought the car to rest it stays at rest (dry
-    friction) unless the drive force exceeds the brake, so the solver never chatters at v = 0.
+    The brake is dry friction, so a stop is an event: once the car has come to rest it stays
+    there (speed derivative 0) while ``held_at_rest(t, x)`` is true, and the solver never
+    chatters on the kink at v = 0. Returns (x at t1, RHS evaluations).
     """
-    def rhs(_, y):
-        return model_rhs(y[0], y[1], A_eff, brake_force, gear, P)
-
-    def rhs_at_rest(_, y):
-        return (0.0,) + model_rhs(0.0, y[1], A_eff, brake_force, gear, P)[1:]
-
-    def stops(_, y):
+    def stops(_, y, *args):
         return y[0]
 
     stops.terminal, stops.direction = True, -1.0
     x = np.array(x, dtype=float)
-    held = x[0] <= 0.0 and _held_at_rest(x[1], A_eff, brake_force, gear, P)
+    nfev = 0
+    at_rest = x[0] <= 0.0 and held_at_rest(t0, x)
     while t0 < t1:
-        sol = solve_ivp(rhs_at_rest if held else rhs, (t0, t1), x, method="LSODA", rtol=rtol, atol=_ATOL,
-                        events=None if held else stops)
+        sol = solve_ivp(rhs, (t0, t1), x, method="LSODA", rtol=rtol, atol=atol, args=(at_rest,),
+                        events=None if at_rest else stops)
         if not sol.success:
             raise RuntimeError(f"forward model: solver failed at t = {t0:.3f} s: {sol.message}")
-        if counter is not None:
-            counter.rhs_evaluations += sol.nfev
-        x = sol.y[:, -1].copy()
-        t0 = sol.t[-1]
-        if held or sol.status == 0:
+        nfev += sol.nfev
+        x, t0 = sol.y[:, -1].copy(), sol.t[-1]
+        if at_rest or sol.status == 0:
             break
         x[0] = 0.0                                   # stopped inside the step
-        held = _held_at_rest(x[1], A_eff, brake_force, gear, P)
-        if not held:
+        at_rest = held_at_rest(t0, x)
+        if not at_rest:
             break
     x[0] = max(x[0], 0.0)
-    return x
-
-
-def _held_at_rest(p, A_eff, brake_force, gear, P):
-    return float(sp.acceleration(0.0, p, gear, brake_force, P)) == 0.0
+    return x, nfev
 
 
 class SPForwardStepper:
@@ -109,7 +99,15 @@ class SPForwardStepper:
         gear = int(gear)
         self.inputs = (float(A_eff), float(brake_force), gear)
         if h > 0.0:
-            self.x = advance(self.x, t, t + h, A_eff, brake_force, gear, P, self.rtol, self)
+            def rhs(_, x, at_rest):
+                rates = model_rhs(0.0 if at_rest else x[0], x[1], A_eff, brake_force, gear, P)
+                return (0.0,) + rates[1:] if at_rest else rates
+
+            def held(_, x):
+                return float(sp.acceleration(0.0, x[1], gear, brake_force, P)) == 0.0
+
+            self.x, nfev = integrate_with_stops(rhs, held, self.x, t, t + h, self.rtol, _ATOL)
+            self.rhs_evaluations += nfev
         self.t = t + h
 
     def outputs(self) -> dict:
@@ -186,18 +184,22 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
             brake = max(brake, P.brake_hold_force)
         return area, brake, demand, err
 
-    def rhs(tt, x, gear):
-        v, p, integral = max(x[0], 0.0), x[1], x[2]
+    def rhs(tt, x, at_rest):
+        v, p, integral = (0.0 if at_rest else max(x[0], 0.0)), x[1], x[2]
         area, brake, demand, err = controls(tt, v, p, integral, gear)
         winding = (demand >= P.throttle_area_max and err > 0.0) or gear == 0
         dv, dp, fuel, dist = model_rhs(v, p, area, brake, gear, P)
-        return [dv, dp, 0.0 if winding else err, fuel, dist]
+        return [0.0 if at_rest else dv, dp, 0.0 if winding else err, fuel, dist]
+
+    def held(tt, x):
+        area, brake, _, _ = controls(tt, 0.0, x[1], x[2], gear)
+        return float(sp.acceleration(0.0, x[1], gear, brake, P)) == 0.0
 
     x = np.array([0.0, p_idle, 0.0, 0.0, 0.0])
     gear = 0
     out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "p_i", "omega_e", "F_wheel", "fuel_mass", "distance")}
     gears = np.zeros(n, dtype=int)
-    nfev = steps = 0
+    nfev = 0
     base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
     for k in range(n):
         v, p, integral = max(x[0], 0.0), x[1], x[2]
@@ -212,17 +214,11 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
         gears[k] = gear
         if k == n - 1:
             break
-        sol = solve_ivp(rhs, (t[k], t[k + 1]), x, method="LSODA", args=(gear,), rtol=rtol,
-                        atol=[1e-7, 1e-2, 1e-6, 1e-10, 1e-6])
-        if not sol.success:
-            raise RuntimeError(f"forward PID simulation: solver failed at t = {t[k]:.2f} s: {sol.message}")
-        nfev += sol.nfev
-        steps += len(sol.t) - 1
-        x = sol.y[:, -1].copy()
-        x[0] = max(x[0], 0.0)
+        x, nfev_k = integrate_with_stops(rhs, held, x, t[k], t[k + 1], rtol, [1e-7, 1e-2, 1e-6, 1e-10, 1e-6])
+        nfev += nfev_k
     fuel = sp.fuel_rate(out["omega_e"], out["p_i"], P)
     tracking = check_tracking(cyc, t, out["v"])
-    stats = {"wall_time": _time.perf_counter() - started, "ode_rhs_evaluations": nfev, "ode_steps": steps,
+    stats = {"wall_time": _time.perf_counter() - started, "ode_rhs_evaluations": nfev,
              "grid_points": n, "solver": "LSODA", "tracking": tracking}
     notes = ["tracking: " + tracking.summary()]
     return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],

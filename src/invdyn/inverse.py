@@ -66,6 +66,36 @@ class Blend:
         return np.where(on, e, 0.0), np.where(on, de, 0.0), np.where(on, dde, 0.0)
 
 
+def _above_wide_open(inv, P):
+    """Where the static solution asks for more than the wide-open throttle can give.
+
+    That is a throttle area above the maximum, or a manifold pressure at or above ambient
+    (no throttle area reaches it: the static formula then returns a negative area).
+    """
+    return (inv["A_eff"] > P.throttle_area_max) | (inv["p_i"] >= P.ambient_pressure)
+
+
+class _GridHermite:
+    """y(t) and y'(t) between the points of a uniform grid, from y, y', y'' on the grid."""
+
+    def __init__(self, t0, dt, y, y1, y2):
+        self.t0, self.dt = t0, dt
+        self.y, self.y1, self.y2 = (np.asarray(arr, dtype=float) for arr in (y, y1, y2))
+        self.last = len(self.y) - 2
+
+    def __call__(self, tt):
+        if self.last < 0:
+            return float(self.y[0]), float(self.y1[0])
+        dt = self.dt
+        j = min(max(int((tt - self.t0) / dt), 0), self.last)
+        s = (tt - self.t0) / dt - j
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        y, y1, y2 = self.y, self.y1, self.y2
+        value = h00 * y[j] + h10 * dt * y1[j] + h01 * y[j + 1] + h11 * dt * y1[j + 1]
+        rate = h00 * y1[j] + h10 * dt * y2[j] + h01 * y1[j + 1] + h11 * dt * y2[j + 1]
+        return float(value), float(rate)
+
+
 class _Walker:
     """Walks the grid mode by mode; fills the output arrays of one inverse simulation."""
 
@@ -154,7 +184,8 @@ class _Walker:
             y, y1, y2 = self.ref_grid(k, hi)
             inv = sp.traction_inverse(y, y1, y2, gear, P)
             A = inv["A_eff"]
-            bad = np.flatnonzero((A < P.throttle_area_min) | (A > P.throttle_area_max))
+            above = _above_wide_open(inv, P)
+            bad = np.flatnonzero((A < P.throttle_area_min) | above)
             j_bad = k + bad[0] if len(bad) else hi
             j_gear = self.scan_gear(k + 1 if decided else k, j_bad, gear, y[(1 if decided else 0):], braking=False)
             j_end = min(j_bad, j_gear)
@@ -165,14 +196,14 @@ class _Walker:
                 return self.t[j_gear], j_gear, TRACTION, gear, y[jj], inv["p_i"][jj]
             if j_bad < hi:
                 jj = j_bad - k
-                too_low = A[jj] < P.throttle_area_min
-                limit = P.throttle_area_min if too_low else P.throttle_area_max
+                too_low = not above[jj]
                 new_mode = BRAKING if too_low else SATURATED
                 if j_bad == k and (decided or t_cur >= self.t[k] - 1e-9 * self.dt):
                     t_sw = t_cur           # infeasible right at the start: switch now
                 else:
                     t_lo = max(t_cur, self.t[j_bad - 1]) if j_bad > 0 else t_cur
-                    f = lambda tt: self._static_at(tt, gear)["A_eff"] - limit
+                    f = (lambda tt: self._static_at(tt, gear)["A_eff"] - P.throttle_area_min) if too_low \
+                        else (lambda tt: self._margin_to_wide_open(tt, gear))
                     t_sw = brentq(f, t_lo, self.t[j_bad], xtol=1e-10) if f(t_lo) * f(self.t[j_bad]) < 0 else t_lo
                 st = self._static_at(t_sw, gear)
                 ys = self.ref([t_sw])[0][0]
@@ -181,6 +212,13 @@ class _Walker:
             if hi == n:
                 return self.t[-1], n, TRACTION, gear, y[-1], inv["p_i"][-1]
         return self.t[-1], n, TRACTION, gear, None, None
+
+    def _margin_to_wide_open(self, tt, gear):
+        """A_eff - A_max where the static solution exists, +1 where it needs p_i >= p_a."""
+        st = self._static_at(tt, gear)
+        if st["p_i"] >= self.P.ambient_pressure:
+            return 1.0
+        return st["A_eff"] - self.P.throttle_area_max
 
     def _static_at(self, tt, gear):
         y, y1, y2 = self.ref([tt])
@@ -203,23 +241,27 @@ class _Walker:
         t_stop = self.t[j_gear] if j_gear < n else self.t[-1]
         area = self.A_idle if neutral else P.throttle_area_min
 
+        # The reference between grid points: cubic Hermite in (y, y') and (y', y''); its error,
+        # about dt^4 max|y^(4)| / 384, is far below the solver tolerance, at 1/50 of the cost
+        # of evaluating the driver.
+        lo_i, hi_i = max(k - 1, 0), min(n, j_gear + 1)
+        ref_at = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i))
+
         def pressure_rate(tt, x):
-            if neutral:
-                omega = self.omega_idle
-            else:
-                omega = sp.engine_speed(self.ref([tt])[0], gear, P)[0]
-            return np.atleast_1d(sp.manifold_pressure_rate(omega, x[0], area, P))
+            omega = self.omega_idle if neutral else sp.engine_speed(ref_at(tt)[0], gear, P)[0]
+            return [float(sp.manifold_pressure_rate(omega, x[0], area, P))]
 
         def brake(tt, x):
-            yy, yy1, _ = self.ref([tt])
-            return self._brake_force(yy, yy1, x[0], gear, neutral)[0]
+            yy, yy1 = ref_at(tt)
+            return float(self._brake_force(yy, yy1, x[0], gear, neutral))
 
         brake.terminal, brake.direction = True, -1.0
         grid_eval = self.t[k:j_gear]
         grid_eval = grid_eval[grid_eval >= t_cur]
         if t_stop > t_cur:
             sol = self.ode(pressure_rate, t_cur, t_stop, [p0], grid_eval, events=None if neutral else [brake])
-            p_grid, t_end_seg = sol.y[0], sol.t[-1] if len(sol.t) else t_cur
+            p_grid = np.asarray(sol.y[0]) if np.size(sol.y) else np.array([])
+            t_end_seg = sol.t[-1] if len(sol.t) else t_cur
             ended_by_event = (not neutral) and len(sol.t_events[0]) > 0
             if ended_by_event:
                 t_end_seg = float(sol.t_events[0][0])
@@ -244,7 +286,7 @@ class _Walker:
         k_next = k_first + m
         if j_gear >= n:
             return self.t[-1], n, NEUTRAL if neutral else BRAKING, gear, y[-1], p_end
-        return t_stop, j_gear, NEUTRAL if neutral else BRAKING, gear, y[j_gear - k], p_end
+        return t_stop, j_gear, NEUTRAL if neutral else BRAKING, gear, float(self.ref([t_stop])[0][0]), p_end
 
     def _pressure_at(self, sol, p_grid, t_stop, t_cur, p0, rhs):
         """p_i at t_stop (the grid point after the last one evaluated)."""
@@ -272,8 +314,7 @@ class _Walker:
             self.start_blend(self.t[k], v, accel)
             hi = min(n, k + int(np.ceil(self.rejoin_time / self.dt)) + 1)
             y, y1, y2 = self.ref_grid(k, hi)
-            A = sp.traction_inverse(y, y1, y2, gear, P)["A_eff"]
-            if np.all(A <= P.throttle_area_max):
+            if not np.any(_above_wide_open(sp.traction_inverse(y, y1, y2, gear, P), P)):
                 return self.t[k], k, TRACTION, gear, v, p
             self.blend = old
             self.fill(k, SATURATED, gear, v, P.throttle_area_max, 0.0, p, accel)

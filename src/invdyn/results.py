@@ -81,7 +81,8 @@ def sample(result: SimulationResult, t: float) -> dict:
     last grid point at or before ``t`` (it changes only on the grid). Outside the grid the end
     values are held.
     """
-    k = int(np.searchsorted(result.t, t, side="right")) - 1
+    # a host's t may miss a grid point by round-off: snap within 1e-9 of a step
+    k = int(np.searchsorted(result.t, t + 1e-9 * (result.t[1] - result.t[0]), side="right")) - 1
     k = min(max(k, 0), len(result.t) - 1)
     out = {}
     for name, _, _ in INVERSE_OUTPUTS:

@@ -259,6 +259,9 @@ def idle_state(P: SPParams):
     c1, c0, _ = _torque_coefficients(omega, P)
     p = -c0 / c1
     area = cylinder_air_flow(omega, p, P) / throttle_flow(1.0, p, P)
+    if area <= P.throttle_area_min:
+        raise ValueError(f"throttle_area_min = {P.throttle_area_min:g} m2 lets more air through than the engine "
+                         f"needs at idle ({area:g} m2 holds idle): choose a smaller closed-throttle area")
     return float(omega), float(p), float(area)
 
 

@@ -1,0 +1,274 @@
+"""Build every FMU in ``fmu_src/`` into ``dist/fmus/<ModelIdentifier>.fmu``.
+
+Usage::
+
+    python build_fmus.py [--out dist/fmus]
+
+Each ``fmu_src/*.py`` whose name does not start with ``_`` is one FMU. The FMU carries, in
+its ``resources/`` folder (which pythonfmu puts first on ``sys.path``): the slave, the
+shared ``fmu_src/_*.py`` plumbing, the ``invdyn`` package and the built-in drive cycles
+(``resources/cycles/*.csv``), so that it runs with only numpy and scipy installed.
+
+pythonfmu's ``modelDescription.xml`` is incomplete (no ``InitialUnknowns``, no units, no
+ranges, 16-digit start values that do not round-trip); :func:`complete_model_description`
+rewrites it from the variable tables in :mod:`invdyn.fmu_spec`, after checking that the slave
+registered exactly the variables of its table. Every FMU built must pass
+``fmpy.validation.validate_fmu``.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import zipfile
+from contextlib import contextmanager
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+ROOT = Path(__file__).resolve().parent
+FMU_SRC = ROOT / "fmu_src"
+PACKAGE = ROOT / "src" / "invdyn"
+CYCLES = ROOT / "cycles"
+DEFAULT_OUT = ROOT / "dist" / "fmus"
+
+if str(PACKAGE.parent) not in sys.path:  # run from a source tree that is not installed
+    sys.path.insert(0, str(PACKAGE.parent))
+
+from invdyn.fmu_spec import BASE_UNITS, SI_UNITS, SPECS, FmuSpec  # noqa: E402
+
+MODEL_DESCRIPTION = "modelDescription.xml"
+
+
+# --------------------------------------------------------------------------- discovery
+
+def discover(src_dir: Path = FMU_SRC) -> list[Path]:
+    """The slave scripts in `src_dir`: ``*.py`` not starting with ``_``, sorted."""
+    return sorted(p for p in Path(src_dir).glob("*.py") if not p.name.startswith("_"))
+
+
+def support_files(src_dir: Path = FMU_SRC) -> list[Path]:
+    """The shared plumbing in `src_dir` shipped with every FMU: ``_*.py``."""
+    return sorted(p for p in Path(src_dir).glob("_*.py") if p.name != "__init__.py")
+
+
+# --------------------------------------------------------------------------- building
+
+@contextmanager
+def _restored_imports(src_dir: Path, package_parent: Path):
+    """Put `src_dir` and `package_parent` first on ``sys.path`` for the build, then undo what
+    pythonfmu's builder leaves behind.
+
+    The builder imports the slave module and its ``fmu_src/`` siblings with a plain import
+    (so a module of that name already loaded, e.g. by an FMU run in this process, would be
+    used instead of ``fmu_src/``) and leaves them in ``sys.modules`` and ``fmu_src/`` on
+    ``sys.path`` (so a later in-process load of the FMU would use them instead of the files
+    in the FMU's ``resources/``). Those modules are forgotten before and after the build.
+    """
+    stems = [path.stem for path in Path(src_dir).glob("*.py")]
+    saved_path = list(sys.path)
+    for stem in stems:
+        sys.modules.pop(stem, None)
+    sys.path[:0] = [str(src_dir), str(package_parent)]
+    try:
+        yield
+    finally:
+        sys.path[:] = saved_path
+        for stem in stems:
+            sys.modules.pop(stem, None)
+
+
+def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = PACKAGE,
+              cycles_dir: Path = CYCLES) -> Path:
+    """Build one FMU from the slave `script` into `out_dir` and complete its description.
+
+    Parameters
+    ----------
+    script
+        A slave in ``fmu_src/``; its class name is the model identifier.
+    out_dir
+        Destination folder (created if missing).
+    package_dir
+        The ``invdyn`` package folder shipped in ``resources/invdyn``.
+    cycles_dir
+        Folder whose ``*.csv`` files become ``resources/cycles``.
+
+    Returns
+    -------
+    Path
+        ``out_dir/<ModelIdentifier>.fmu``.
+    """
+    from pythonfmu.builder import FmuBuilder
+
+    script = Path(script).resolve()
+    out_dir = Path(out_dir).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="invdyn_fmu_") as stage:
+        cycles = Path(stage) / "cycles"
+        cycles.mkdir()
+        csvs = sorted(Path(cycles_dir).glob("*.csv"))
+        if not csvs:
+            raise FileNotFoundError(f"no drive cycles (*.csv) in {cycles_dir}")
+        for data in [*csvs, *Path(cycles_dir).glob("README.md")]:  # with their provenance
+            shutil.copy2(data, cycles)
+        project_files = [Path(package_dir).resolve(), cycles, *support_files(script.parent)]
+        with _restored_imports(script.parent, Path(package_dir).resolve().parent):
+            fmu = Path(FmuBuilder.build_FMU(script, dest=out_dir, project_files=project_files))
+    spec = SPECS.get(fmu.stem)
+    if spec is None:
+        raise KeyError(f"{script.name}: no variable table for model {fmu.stem!r} in invdyn.fmu_spec.SPECS")
+    _rewrite_model_description(fmu, spec)
+    return fmu
+
+
+def build_all(out_dir: Path = DEFAULT_OUT, *, src_dir: Path = FMU_SRC, package_dir: Path = PACKAGE,
+              cycles_dir: Path = CYCLES) -> dict[str, Path]:
+    """Build every FMU in `src_dir`: model identifier -> path of the ``.fmu``."""
+    built = {}
+    for script in discover(src_dir):
+        fmu = build_fmu(script, out_dir, package_dir=package_dir, cycles_dir=cycles_dir)
+        built[fmu.stem] = fmu
+    return built
+
+
+# --------------------------------------------------------------------------- modelDescription.xml
+
+def _number(value) -> str:
+    """A float as the shortest text that reads back to the same double."""
+    return repr(float(value))
+
+
+def _unit_definitions(spec: FmuSpec) -> ET.Element:
+    defs = ET.Element("UnitDefinitions")
+    for name in spec.units:
+        unit = ET.SubElement(defs, "Unit", name=name)
+        exponents = SI_UNITS[name]
+        ET.SubElement(unit, "BaseUnit", {b: str(exponents[b]) for b in BASE_UNITS if exponents.get(b)})
+    return defs
+
+
+def _type_attributes(var) -> dict[str, str]:
+    """Attributes of the Real/Integer/String element, in schema order."""
+    attrib = {}
+    if var.unit is not None:
+        attrib["unit"] = var.unit
+    if var.type == "Real":
+        fmt = _number
+    elif var.type == "Integer":
+        fmt = lambda x: str(int(x))  # noqa: E731
+    else:
+        fmt = str
+    if var.min is not None:
+        attrib["min"] = fmt(var.min)
+    if var.max is not None:
+        attrib["max"] = fmt(var.max)
+    if var.start is not None:
+        attrib["start"] = fmt(var.start)
+    return attrib
+
+
+def complete_model_description(root: ET.Element, spec: FmuSpec) -> None:
+    """Rewrite pythonfmu's description `root` in place from `spec`.
+
+    Sets the model description, ``canHandleVariableCommunicationStepSize``, the
+    ``UnitDefinitions``, every variable's description, unit, range and start value, the
+    ``DefaultExperiment`` and the ``ModelStructure`` (``Outputs`` and ``InitialUnknowns``).
+
+    Raises
+    ------
+    ValueError
+        If the slave's variables differ from `spec` (names, order, causality, variability,
+        type or value reference).
+    """
+    model = spec.model_identifier
+    cs = root.find("CoSimulation")
+    if cs is None or cs.get("modelIdentifier") != model:
+        raise ValueError(f"{model}: modelDescription.xml has no CoSimulation for {model}")
+    root.set("description", spec.description)
+    cs.set("canHandleVariableCommunicationStepSize", "true")
+
+    variables = root.find("ModelVariables")
+    svs = list(variables)
+    found = [sv.get("name") for sv in svs]
+    expected = [v.name for v in spec.variables]
+    if found != expected:
+        raise ValueError(f"{model}: the slave registers {found}, the spec table lists {expected}")
+    for i, (sv, var) in enumerate(zip(svs, spec.variables)):
+        typed = list(sv)
+        checks = {
+            "valueReference": (sv.get("valueReference"), str(i)),
+            "causality": (sv.get("causality"), var.causality),
+            "variability": (sv.get("variability"), var.variability),
+            "initial": (sv.get("initial"), var.initial),
+            "type": (typed[0].tag if len(typed) == 1 else None, var.type),
+        }
+        for what, (got, want) in checks.items():
+            if got != want:
+                raise ValueError(f"{model}.{var.name}: {what} is {got!r} in the slave, {want!r} in the spec")
+        sv.set("description", var.description)
+        typed[0].attrib.clear()
+        typed[0].attrib.update(_type_attributes(var))
+
+    for tag in ("UnitDefinitions", "DefaultExperiment", "ModelStructure"):
+        for old in root.findall(tag):
+            root.remove(old)
+    root.insert(list(root).index(cs) + 1, _unit_definitions(spec))
+    start, stop, step = spec.default_experiment
+    root.insert(list(root).index(variables), ET.Element(
+        "DefaultExperiment", startTime=_number(start), stopTime=_number(stop), stepSize=_number(step)))
+
+    structure = ET.SubElement(root, "ModelStructure")
+    index = {var.name: str(i + 1) for i, var in enumerate(spec.variables)}
+    outputs = ET.SubElement(structure, "Outputs")
+    for var in spec.outputs:
+        ET.SubElement(outputs, "Unknown", index=index[var.name])
+    initial = ET.SubElement(structure, "InitialUnknowns")
+    for var in spec.outputs:
+        if var.initial in ("approx", "calculated"):
+            ET.SubElement(initial, "Unknown", index=index[var.name])
+
+
+def _rewrite_model_description(fmu: Path, spec: FmuSpec) -> None:
+    """Replace ``modelDescription.xml`` inside the zip `fmu` by its completed version."""
+    with zipfile.ZipFile(fmu) as zf:
+        entries = [(info, zf.read(info)) for info in zf.infolist()]
+    names = [info.filename for info, _ in entries]
+    if MODEL_DESCRIPTION not in names:
+        raise ValueError(f"{fmu}: no {MODEL_DESCRIPTION}")
+    root = ET.fromstring(dict(zip(names, (data for _, data in entries)))[MODEL_DESCRIPTION])
+    complete_model_description(root, spec)
+    ET.indent(root)
+    xml = ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+    tmp = fmu.with_suffix(".fmu.tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for info, data in entries:
+            if info.filename == MODEL_DESCRIPTION:
+                data = xml
+            zf.writestr(info.filename, data)
+    tmp.replace(fmu)
+
+
+# --------------------------------------------------------------------------- command line
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help=f"destination folder (default: {DEFAULT_OUT.relative_to(ROOT)})")
+    args = parser.parse_args(argv)
+
+    from fmpy.validation import validate_fmu
+
+    failed = False
+    for model, fmu in build_all(args.out).items():
+        problems = validate_fmu(str(fmu))
+        spec = SPECS[model]
+        print(f"built {fmu} ({len(spec.parameters)} parameters, {len(spec.inputs)} inputs, "
+              f"{len(spec.outputs)} outputs): " + ("valid" if not problems else "INVALID"))
+        for problem in problems:
+            print(f"  {problem}")
+        failed = failed or bool(problems)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

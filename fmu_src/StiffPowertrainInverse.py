@@ -1,0 +1,27 @@
+"""FMU ``StiffPowertrainInverse``: the stiff power train driven through a cycle by inversion.
+
+At initialisation the cycle is loaded (built-ins from the FMU's ``resources/cycles``) and the
+whole inverse simulation runs once; each step only reads the result off at ``t + h``.
+Variables: :data:`invdyn.fmu_spec.INVERSE`.
+"""
+from _slave_support import SpecSlave, bind_package
+
+bind_package("invdyn")  # before the package imports: see _slave_support
+
+from invdyn.cycles import load_cycle  # noqa: E402
+from invdyn.fmu_spec import INVERSE, params_from_values  # noqa: E402
+from invdyn.inverse import simulate_inverse  # noqa: E402
+from invdyn.results import sample  # noqa: E402
+
+
+class StiffPowertrainInverse(SpecSlave):
+    spec = INVERSE
+
+    def initialize(self, parameters):
+        params = params_from_values(self.spec, parameters)
+        cycle = load_cycle(parameters["cycle"], builtin_dir=self.resource_path("cycles"))
+        self.result = simulate_inverse(cycle, params, a=parameters["a"], dt=parameters["dt"])
+        self.set_outputs(sample(self.result, self.start_time))
+
+    def step(self, t, h):
+        self.set_outputs(sample(self.result, t + h))

@@ -1,0 +1,166 @@
+"""Generic pythonfmu plumbing shared by the slaves in this folder (no model knowledge).
+
+``build_fmus.py`` ships this file in every FMU's ``resources/`` next to the slave, the
+``invdyn`` package and the built-in cycles; pythonfmu puts ``resources/`` first on
+``sys.path``, so ``import _slave_support`` and ``import invdyn`` resolve there (unless the
+host process has imported a module of that name already: Python's module cache wins).
+
+Python's module cache is shared by every FMU in a process: the first FMU that imports
+``invdyn`` binds the package to *its* extracted folder, and a host that deletes that folder
+after the run (fmpy's ``simulate_fmu`` does) leaves a later FMU unable to import a submodule
+not loaded yet. Each slave therefore calls :func:`bind_package` before its ``invdyn`` imports.
+
+A slave declares ``spec`` (an :class:`invdyn.fmu_spec.FmuSpec`) and implements
+:meth:`SpecSlave.initialize` and :meth:`SpecSlave.step`; :class:`SpecSlave` registers the
+spec's variables, checks parameters and inputs against their ranges and turns every Python
+exception into an FMI error that the host can survive.
+
+How pythonfmu 0.7.0 treats a Python exception (its C++ export library, measured here):
+
+- Any exception escaping a slave method makes the FMI call return ``fmi2Fatal``; there is no
+  way for Python code to return ``fmi2Error`` from ``fmi2ExitInitializationMode``
+  (``do_step`` returning False gives ``fmi2Discard``).
+- The library's own message is ``"Fatal py exception encountered: ... unknown error"``: the
+  exception text is lost. Messages queued with :meth:`Fmi2Slave.log` before the exception
+  do reach the host, so the reason is logged first, with status ``fmi2Error``.
+- The library releases its references to the slave instance, its class and its log queue
+  when the exception reaches it, and again in ``fmi2FreeInstance``: a use-after-free that
+  corrupts the heap (under ``PYTHONMALLOC=debug`` the host segfaults). :func:`_pin` adds the
+  one reference each that the second release takes.
+- The library forwards log messages to the host only while debug logging is on
+  (``fmi2SetDebugLogging``/``loggingOn``), errors included; the reason is therefore also
+  written to ``sys.stderr``.
+- The library hands each message to the host's logger as the printf format string, so a
+  ``%`` in a message is doubled.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+from abc import abstractmethod
+from pathlib import Path
+from typing import ClassVar, Mapping
+
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.enums import Fmi2Initial, Fmi2Status
+
+from invdyn.fmu_spec import FmuSpec, Var
+
+_VARIABLE_CLASSES = {"Real": Real, "Integer": Integer, "String": String}
+_CASTS = {"Real": float, "Integer": int, "String": str}
+_UNSET_OUTPUT = {"Real": 0.0, "Integer": 0}
+
+
+def bind_package(name: str = "invdyn") -> None:
+    """Let an already imported package `name` also find its submodules in this FMU's copy.
+
+    pythonfmu puts the FMU's ``resources/`` on ``sys.path`` before it imports the slave;
+    every ``<entry>/<name>`` package folder on ``sys.path`` that the package does not search
+    yet is appended to its ``__path__`` (so the folder it was first imported from still wins).
+    """
+    package = sys.modules.get(name)
+    if package is None:
+        return
+    for entry in sys.path:
+        folder = os.path.join(entry, name)
+        if folder not in package.__path__ and os.path.isfile(os.path.join(folder, "__init__.py")):
+            package.__path__.append(folder)
+
+
+def _pin(*objects) -> None:
+    """Add one reference to each object, owned by nobody (see the module docstring)."""
+    for obj in objects:
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+
+
+def _register(slave: Fmi2Slave, var: Var) -> None:
+    cls = _VARIABLE_CLASSES[var.type]
+    slave.register_variable(cls(
+        var.name,
+        causality=Fmi2Causality[var.causality],
+        variability=Fmi2Variability[var.variability],
+        initial=Fmi2Initial[var.initial] if var.initial else None,
+        description=var.description,
+    ))
+
+
+class SpecSlave(Fmi2Slave):
+    """A co-simulation slave whose variables are the rows of ``spec``.
+
+    Every variable is an attribute of the slave with the variable's name. Parameters and
+    inputs start at their spec start values; outputs are 0 until :meth:`initialize` sets them.
+    """
+
+    spec: ClassVar[FmuSpec]
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.description = self.spec.description
+        self.start_time = 0.0
+        self._initialized = False
+        for var in self.spec.variables:
+            if hasattr(self, var.name):
+                raise AttributeError(f"variable {var.name!r} collides with an attribute of the slave")
+            start = _UNSET_OUTPUT[var.type] if var.causality == "output" else var.start
+            setattr(self, var.name, start)
+            _register(self, var)
+
+    # ---------------------------------------------------------------- what a slave writes
+
+    @abstractmethod
+    def initialize(self, parameters: Mapping[str, object]) -> None:
+        """Set up the model from the checked `parameters` (name -> value, FMU units) and set
+        the outputs at ``self.start_time`` with :meth:`set_outputs`."""
+
+    @abstractmethod
+    def step(self, t: float, h: float) -> None:
+        """Advance from `t` by `h` [s] with the inputs (attributes) held; set the outputs
+        at ``t + h`` with :meth:`set_outputs`."""
+
+    # ---------------------------------------------------------------- helpers for slaves
+
+    def resource_path(self, *parts: str) -> Path:
+        """A path inside the FMU's extracted ``resources/`` folder."""
+        return Path(self.resources, *parts)
+
+    def set_outputs(self, values: Mapping[str, object]) -> None:
+        """Set every output of the spec from `values` (name -> value; extra keys ignored)."""
+        for var in self.spec.outputs:
+            setattr(self, var.name, _CASTS[var.type](values[var.name]))
+
+    # ---------------------------------------------------------------- FMI calls
+
+    def setup_experiment(self, start_time, stop_time, tolerance):
+        self.start_time = float(start_time)
+
+    def exit_initialization_mode(self):
+        try:
+            parameters = {var.name: getattr(self, var.name) for var in self.spec.parameters}
+            for var in self.spec.parameters:
+                var.check(parameters[var.name])
+            self.initialize(parameters)
+            self._initialized = True
+        except Exception as exc:  # every failure goes to the host as an FMI error
+            self._fail("fmi2ExitInitializationMode", exc)
+
+    def do_step(self, current_time, step_size):
+        try:
+            if not self._initialized:
+                raise RuntimeError("not initialised (fmi2ExitInitializationMode failed or was not called)")
+            for var in self.spec.inputs:
+                var.check(getattr(self, var.name))
+            self.step(current_time, step_size)
+        except Exception as exc:
+            self._fail(f"fmi2DoStep at t = {current_time:g} s", exc)
+        return True
+
+    def _fail(self, where: str, exc: Exception):
+        """Log the reason as an FMI error, make the release safe and hand the error on."""
+        reason = f"{self.spec.model_identifier} {self.instance_name!r}: {where} failed: {exc}"
+        if not isinstance(exc, ValueError):  # a bug rather than bad user input: say what kind
+            reason += f" ({type(exc).__name__})"
+        self.log(reason.replace("%", "%%"), Fmi2Status.error)  # the FMI message is a printf format
+        print(reason, file=sys.stderr, flush=True)
+        _pin(self, type(self), self.log_queue)
+        raise exc
