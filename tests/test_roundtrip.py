@@ -1,0 +1,95 @@
+"""Round trip through the FMUs: the inverse FMU's inputs drive the forward FMU, open loop.
+
+fmpy simulates the inverse FMU over a whole cycle at a 0.1 s communication step; its
+``A_eff``, ``brake_force`` and ``gear`` become the forward FMU's input signal, which fmpy applies
+at the start of each step and holds over it. The forward speed must come back to the inverse
+speed everywhere on the cycle.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+
+from invdyn.cycles import load_cycle
+from invdyn.forward import simulate_forward_pid
+from invdyn.inverse import simulate_inverse
+from invdyn.sp import SPParams
+
+STEP = 0.1  # [s] communication step: the inverse grid, so every gear change lands on a step
+# A quarter of the +-2 km/h tracking band. The replay differs from the inverse only through the
+# zero-order hold of smooth inputs over 0.1 s (an O(h) error per step that telescopes) and the
+# solver tolerance; a quasi-static treatment of braking drifts by ~1 m/s, 7x beyond this.
+SPEED_TOL = 0.5 / 3.6  # [m/s]
+# Fuel integrates the same p_i and omega_e; the inverse integrates its grid by the trapezoid
+# rule, the forward FMU exactly with its state, and the held throttle shifts p_i by a
+# fraction of a step at each transient: 0.5 % of the cycle's fuel covers both with margin.
+FUEL_RTOL = 5e-3
+
+
+def _inverse_fmu(fmu_paths, cycle):
+    duration = load_cycle(cycle).duration
+    return simulate_fmu(str(fmu_paths["StiffPowertrainInverse"]), start_time=0.0, stop_time=duration,
+                        step_size=STEP, output_interval=STEP, start_values={"cycle": cycle},
+                        output=["v", "A_eff", "brake_force", "gear", "fuel_mass", "distance"])
+
+
+def _forward_fmu(fmu_paths, inverse):
+    signal = np.zeros(len(inverse), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
+    for name in signal.dtype.names:
+        signal[name] = inverse[name]
+    return simulate_fmu(str(fmu_paths["StiffPowertrainForward"]), start_time=0.0, stop_time=inverse["time"][-1],
+                        step_size=STEP, output_interval=STEP, input=signal,
+                        output=["v", "fuel_mass", "distance"])
+
+
+@pytest.mark.parametrize("cycle", ["NEDC", "FTP75"])
+def test_open_loop_round_trip_reproduces_the_inverse_speed(fmu_paths, cycle):
+    inverse = _inverse_fmu(fmu_paths, cycle)
+    forward = _forward_fmu(fmu_paths, inverse)
+    assert np.array_equal(forward["time"], inverse["time"])
+    error = np.abs(forward["v"] - inverse["v"])
+    worst = int(np.argmax(error))
+    assert error[worst] < SPEED_TOL, (
+        f"{cycle}: forward speed off by {error[worst] * 3.6:.3f} km/h at t = {inverse['time'][worst]:.1f} s")
+    assert forward["fuel_mass"][-1] == pytest.approx(inverse["fuel_mass"][-1], rel=FUEL_RTOL)
+    # distance is the integral of the speed, so it inherits the speed tolerance over the cycle
+    assert abs(forward["distance"][-1] - inverse["distance"][-1]) < SPEED_TOL * inverse["time"][-1]
+
+
+def test_round_trip_fails_when_braking_is_dropped(fmu_paths):
+    """The round trip can fail: without the brake input the forward car runs away."""
+    inverse = _inverse_fmu(fmu_paths, "NEDC")
+    inverse = inverse[inverse["time"] <= 200.0].copy()
+    inverse["brake_force"] = 0.0
+    forward = _forward_fmu(fmu_paths, inverse)
+    assert np.abs(forward["v"] - inverse["v"]).max() > 2.0 / 3.6
+
+
+def test_inverse_and_pid_forward_agree_on_fuel_and_distance():
+    """Two independent paths, the same model: the PID driver tracks the raw cycle, the inverse
+    the smoothed one, so fuel differs by their driving styles only (a few percent)."""
+    params = SPParams()
+    cycle = load_cycle("NEDC")
+    inverse = simulate_inverse(cycle, params)
+    forward = simulate_forward_pid(cycle, params)
+    # both drive the cycle's 11.01 km; the PID lags a little at the end
+    assert inverse.distance[-1] == pytest.approx(cycle.distance, rel=1e-3)
+    assert forward.distance[-1] == pytest.approx(cycle.distance, rel=1e-2)
+    fuel_inverse = inverse.fuel_l_per_100km(params.fuel_density)
+    fuel_forward = forward.fuel_l_per_100km(params.fuel_density)
+    assert 6.0 < fuel_inverse < 10.0          # DESIGN.md: a 1500 kg, 2 L sedan on NEDC
+    assert fuel_forward == pytest.approx(fuel_inverse, rel=0.08)
+
+
+def test_lighter_car_smaller_engine_keeps_inverse_tracking_identical():
+    """Paper Sec. V-C: with the driver kept, the inverse tracking does not depend on the car."""
+    cycle = load_cycle("NEDC")
+    heavy = simulate_inverse(cycle, SPParams(vehicle_mass=1700.0, engine_displacement=2.3e-3))
+    light = simulate_inverse(cycle, SPParams(vehicle_mass=1100.0, engine_displacement=1.6e-3))
+    assert not heavy.saturations and not light.saturations
+    assert np.array_equal(heavy.v_ref, light.v_ref)
+    # v leaves v_ref only in the rejoin blends after gear changes, whose size depends on the car
+    assert np.abs(heavy.v - heavy.v_ref).max() < 0.5 / 3.6
+    assert np.abs(light.v - light.v_ref).max() < 0.5 / 3.6
+    assert light.fuel_mass[-1] < heavy.fuel_mass[-1]
