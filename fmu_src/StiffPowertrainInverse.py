@@ -21,6 +21,8 @@ class StiffPowertrainInverse(SpecSlave):
         params = params_from_values(self.spec, parameters)
         cycle = load_cycle(parameters["cycle"], builtin_dir=self.resource_path("cycles"))
         self.result = simulate_inverse(cycle, params, a=parameters["a"], dt=parameters["dt"])
+        for note in self.result.notes:   # tracking band, saturations, prepended idle
+            self.report(f"{cycle.name}: {note}")
         self.set_outputs(sample(self.result, self.start_time))
 
     def step(self, t, h):

@@ -124,6 +124,10 @@ class SpecSlave(Fmi2Slave):
         """A path inside the FMU's extracted ``resources/`` folder."""
         return Path(self.resources, *parts)
 
+    def report(self, message: str) -> None:
+        """Log an informational message to the host (the FMI message is a printf format)."""
+        self.log(message.replace("%", "%%"), Fmi2Status.ok)
+
     def set_outputs(self, values: Mapping[str, object]) -> None:
         """Set every output of the spec from `values` (name -> value; extra keys ignored)."""
         for var in self.spec.outputs:

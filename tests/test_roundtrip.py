@@ -93,3 +93,22 @@ def test_lighter_car_smaller_engine_keeps_inverse_tracking_identical():
     assert np.abs(heavy.v - heavy.v_ref).max() < 0.5 / 3.6
     assert np.abs(light.v - light.v_ref).max() < 0.5 / 3.6
     assert light.fuel_mass[-1] < heavy.fuel_mass[-1]
+
+
+def test_saturation_is_clamped_reported_and_rejoined():
+    """US06 asks for more than the 2 L engine gives: the throttle is clamped at wide open, the
+    run reports where, and the achieved speed rejoins the smoothed cycle after the blend."""
+    params = SPParams()
+    result = simulate_inverse(load_cycle("US06"), params)
+    assert result.saturations, "US06 should saturate the default engine"
+    assert result.A_eff.max() <= params.throttle_area_max
+    assert result.A_eff.min() >= params.throttle_area_min
+    assert result.brake_force.min() >= 0.0
+    assert any("saturated" in note for note in result.notes)
+    for interval in result.saturations:
+        inside = (result.t >= interval.start) & (result.t <= interval.end)
+        assert np.allclose(result.A_eff[inside], params.throttle_area_max)
+        assert np.max(np.abs(result.v - result.v_ref)[inside]) == pytest.approx(interval.max_deviation)
+    # after the last saturation and its blend the vehicle is back on the smoothed cycle exactly
+    settled = result.t > result.saturations[-1].end + 2.0 + 1.0   # rejoin_time, plus 1 s for a shift in the blend
+    assert np.max(np.abs(result.v - result.v_ref)[settled]) < 1e-9

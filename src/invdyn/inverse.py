@@ -168,12 +168,12 @@ class _Walker:
 
     def ode(self, rhs, t0, t1, y0, t_eval, events=None):
         sol = solve_ivp(rhs, (t0, t1), y0, method="LSODA", t_eval=t_eval, events=events,
-                        rtol=self.rtol, atol=[1e-6] * len(y0) if len(y0) > 1 else 1e-3, dense_output=False)
+                        rtol=self.rtol, atol=[1e-6] * len(y0) if len(y0) > 1 else 1e-3, dense_output=True)
         if sol.status < 0:
             raise RuntimeError(f"inverse simulation: ODE solver failed at t = {t0:.2f} s: {sol.message}")
         self.stats["ode_rhs_evaluations"] += sol.nfev
         self.stats["ode_solves"] += 1
-        self.stats["ode_steps"] += len(sol.t) if t_eval is None else max(1, sol.nfev // 2)
+        self.stats["ode_steps"] += len(sol.sol.ts) - 1 if sol.sol is not None else 0
         return sol
 
     # -- segments: each starts at t_cur with next grid index k, returns (t, k, mode, gear, v, p)
