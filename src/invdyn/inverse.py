@@ -211,7 +211,7 @@ class _Walker:
             k, decided = hi, True   # the scan covered the decision at every filled point
             if hi == n:
                 return self.t[-1], n, TRACTION, gear, y[-1], inv["p_i"][-1]
-        return self.t[-1], n, TRACTION, gear, None, None
+        raise AssertionError("traction segment entered past the end of the grid")
 
     def _margin_to_wide_open(self, tt, gear):
         """A_eff - A_max where the static solution exists, +1 where it needs p_i >= p_a."""
@@ -283,7 +283,6 @@ class _Walker:
             st = self._static_at(t_end_seg, gear)
             self.stats["max_pressure_jump"] = max(self.stats["max_pressure_jump"], abs(st["p_i"] - p_end))
             return t_end_seg, k_first + m, TRACTION, gear, self.ref([t_end_seg])[0][0], p_end
-        k_next = k_first + m
         if j_gear >= n:
             return self.t[-1], n, NEUTRAL if neutral else BRAKING, gear, y[-1], p_end
         return t_stop, j_gear, NEUTRAL if neutral else BRAKING, gear, float(self.ref([t_stop])[0][0]), p_end
