@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from fmpy import simulate_fmu
 
+from invdyn.cli import forward_input_signal
 from invdyn.cycles import load_cycle
 from invdyn.forward import simulate_forward_pid
 from invdyn.inverse import simulate_inverse
@@ -35,11 +36,8 @@ def _inverse_fmu(fmu_paths, cycle):
 
 
 def _forward_fmu(fmu_paths, inverse):
-    signal = np.zeros(len(inverse), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
-    for name in signal.dtype.names:
-        signal[name] = inverse[name]
     return simulate_fmu(str(fmu_paths["StiffPowertrainForward"]), start_time=0.0, stop_time=inverse["time"][-1],
-                        step_size=STEP, output_interval=STEP, input=signal,
+                        step_size=STEP, output_interval=STEP, input=forward_input_signal(inverse),
                         output=["v", "fuel_mass", "distance"])
 
 

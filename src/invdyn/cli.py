@@ -92,6 +92,14 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def forward_input_signal(inverse) -> np.ndarray:
+    """fmpy input signal for the forward FMU from the inverse FMU's recorded outputs."""
+    signal = np.zeros(len(inverse), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
+    for name in signal.dtype.names:
+        signal[name] = inverse[name]
+    return signal
+
+
 def _cmd_fmu_run(args) -> int:
     from fmpy import simulate_fmu
 
@@ -114,11 +122,8 @@ def _cmd_fmu_run(args) -> int:
     print("  tracking: " + check_tracking(cycle, inv["time"], inv["v"]).summary())
     if args.round_trip:
         forward_fmu = fmu_dir / "StiffPowertrainForward.fmu"
-        signal = np.zeros(len(inv), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
-        for name in signal.dtype.names:
-            signal[name] = inv[name]
         fwd = simulate_fmu(str(forward_fmu), start_time=0.0, stop_time=inv["time"][-1], step_size=args.step,
-                           output_interval=args.step, input=signal, output=["v", "fuel_mass"])
+                           output_interval=args.step, input=forward_input_signal(inv), output=["v", "fuel_mass"])
         err = np.abs(fwd["v"] - inv["v"])
         print(f"  round trip (inverse inputs -> forward FMU, open loop): max |v_fwd - v_inv| = "
               f"{err.max() * 3.6:.3f} km/h at t = {inv['time'][err.argmax()]:.1f} s; "

@@ -116,7 +116,7 @@ class _Walker:
 
     # -- reference y = v_d + blend
     def ref(self, t):
-        """(y, y', y'') at times t (arrays), using the grid values where t is a grid slice."""
+        """(y, y', y'') at arbitrary times t (arrays), from the driver plus the active blend."""
         y, y1, y2 = self.drv.derivatives(t, 2)
         if self.blend is not None:
             e, de, dde = self.blend.terms(t)
