@@ -110,3 +110,6 @@ def test_saturation_is_clamped_reported_and_rejoined():
     # after the last saturation and its blend the vehicle is back on the smoothed cycle exactly
     settled = result.t > result.saturations[-1].end + 2.0 + 1.0   # rejoin_time, plus 1 s for a shift in the blend
     assert np.max(np.abs(result.v - result.v_ref)[settled]) < 1e-9
+    # the rejoin is a blend, not a jump: the achieved speed changes no faster than a car can
+    # accelerate or brake (5 m/s2, about 0.5 g; snapping back onto v_ref shows up as ~28 m/s2)
+    assert np.max(np.abs(np.diff(result.v)) / np.diff(result.t)) < 5.0
