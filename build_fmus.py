@@ -14,11 +14,23 @@ ranges, 16-digit start values that do not round-trip); :func:`complete_model_des
 rewrites it from the variable tables in :mod:`invdyn.fmu_spec`, after checking that the slave
 registered exactly the variables of its table. Every FMU built must pass
 ``fmpy.validation.validate_fmu``.
+
+pythonfmu's Linux binary loads only inside a Python process and aborts at exit once scipy
+was imported (``../shared/DESIGN.md``). On Linux it is replaced by our own FMI 2.0 export
+layer (``fmi_export/``), compiled here with the machine's C compiler (``$CC``, else ``cc``):
+it runs the same slave in any FMI 2.0 host, C tools included. The Python it starts in a host
+without Python is recorded at build time (``--python``, default: the Python running this
+script) and can be overridden on the target machine with ``INVDYN_FMU_PYTHON`` and
+``INVDYN_FMU_LIBPYTHON``; ``resources/python_runtime.txt`` in each FMU says what was recorded.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import zipfile
@@ -31,6 +43,7 @@ FMU_SRC = ROOT / "fmu_src"
 PACKAGE = ROOT / "src" / "invdyn"
 CYCLES = ROOT / "cycles"
 DEFAULT_OUT = ROOT / "dist" / "fmus"
+EXPORT_LAYER = ROOT / "fmi_export"
 
 if str(PACKAGE.parent) not in sys.path:  # run from a source tree that is not installed
     sys.path.insert(0, str(PACKAGE.parent))
@@ -79,7 +92,7 @@ def _restored_imports(src_dir: Path, package_parent: Path):
 
 
 def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = PACKAGE,
-              cycles_dir: Path = CYCLES) -> Path:
+              cycles_dir: Path = CYCLES, python: str | Path | None = None) -> Path:
     """Build one FMU from the slave `script` into `out_dir` and complete its description.
 
     Parameters
@@ -92,6 +105,9 @@ def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = 
         The ``invdyn`` package folder shipped in ``resources/invdyn``.
     cycles_dir
         Folder whose ``*.csv`` files become ``resources/cycles``.
+    python
+        Python executable (of an environment with numpy and scipy) that the FMU starts in a
+        host without Python; default: the running one (``sys.executable``).
 
     Returns
     -------
@@ -117,18 +133,143 @@ def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = 
     spec = SPECS.get(fmu.stem)
     if spec is None:
         raise KeyError(f"{script.name}: no variable table for model {fmu.stem!r} in invdyn.fmu_spec.SPECS")
-    _rewrite_model_description(fmu, spec)
+    _rewrite_fmu(fmu, spec, script.stem, python_runtime(python))
     return fmu
 
 
 def build_all(out_dir: Path = DEFAULT_OUT, *, src_dir: Path = FMU_SRC, package_dir: Path = PACKAGE,
-              cycles_dir: Path = CYCLES) -> dict[str, Path]:
+              cycles_dir: Path = CYCLES, python: str | Path | None = None) -> dict[str, Path]:
     """Build every FMU in `src_dir`: model identifier -> path of the ``.fmu``."""
     built = {}
     for script in discover(src_dir):
-        fmu = build_fmu(script, out_dir, package_dir=package_dir, cycles_dir=cycles_dir)
+        fmu = build_fmu(script, out_dir, package_dir=package_dir, cycles_dir=cycles_dir, python=python)
         built[fmu.stem] = fmu
     return built
+
+
+# --------------------------------------------------------------------------- FMI export layer
+
+# Run by the recorded Python: where it is, its libpython (what a C host must dlopen) and the
+# versions of what the slaves need.
+_RUNTIME_PROBE = r"""
+import json, os, sys, sysconfig
+get = sysconfig.get_config_var
+names = [get("INSTSONAME"), get("LDLIBRARY"), f"libpython{get('VERSION')}{sys.abiflags}.so.1.0",
+         f"libpython{get('VERSION')}{sys.abiflags}.so"]
+dirs = [get("LIBDIR"), os.path.join(sys.base_prefix, "lib"), get("LIBPL"),
+        os.path.join("/usr/lib", get("MULTIARCH") or ""), "/usr/lib", "/usr/lib64"]
+found = [os.path.join(d, n) for d in dirs if d for n in names
+         if n and ".so" in n and os.path.isfile(os.path.join(d, n))]
+versions = {}
+for module in ("numpy", "scipy"):
+    try:
+        versions[module] = __import__(module).__version__
+    except Exception as exc:
+        versions[module] = None
+print(json.dumps({"python": sys.executable, "libpython": found[0] if found else "",
+                  "version": sys.version.split()[0], "prefix": sys.prefix,
+                  "base_prefix": sys.base_prefix, "packages": versions}))
+"""
+
+
+def python_runtime(python: str | Path | None = None) -> dict:
+    """What an FMU built now records about the Python it starts in a host without Python.
+
+    Parameters
+    ----------
+    python
+        Python executable; default ``sys.executable``. Its environment needs numpy and scipy.
+
+    Returns
+    -------
+    dict
+        ``python`` (executable), ``libpython`` (shared library, "" if none was found),
+        ``version``, ``prefix``, ``base_prefix``, ``packages`` (module -> version or None).
+    """
+    exe = str(Path(python) if python else Path(sys.executable))
+    proc = subprocess.run([exe, "-I", "-c", _RUNTIME_PROBE], capture_output=True, text=True, timeout=120)
+    if proc.returncode != 0:
+        raise RuntimeError(f"cannot run the Python {exe}: {proc.stderr.strip()}")
+    runtime = json.loads(proc.stdout)
+    runtime["python"] = exe  # as given: a venv's python is found through its pyvenv.cfg
+    missing = [m for m, v in runtime["packages"].items() if v is None]
+    if missing:
+        raise RuntimeError(f"the Python {exe} has no {', '.join(missing)}: the FMUs need numpy and scipy")
+    return runtime
+
+
+def c_compiler() -> str:
+    """The C compiler: ``$CC``, else ``cc`` or ``gcc`` on the ``PATH``."""
+    for candidate in (os.environ.get("CC"), "cc", "gcc"):
+        if candidate and shutil.which(candidate.split()[0]):
+            return candidate
+    raise RuntimeError("no C compiler found (set CC): the FMI export layer in fmi_export/ is C")
+
+
+def _c_string(text: str) -> str:
+    """`text` as a C string literal (UTF-8 bytes; octal escapes where needed)."""
+    out = []
+    for byte in text.encode("utf-8"):
+        char = chr(byte)
+        if char == "\n":
+            out.append('\\n" \\\n"')  # a line break continues the #define
+        elif char in '"\\?':
+            out.append("\\" + char)
+        elif 32 <= byte < 127:
+            out.append(char)
+        else:
+            out.append(f"\\{byte:03o}")
+    return '"' + "".join(out) + '"'
+
+
+def compile_export_layer(model_identifier: str, guid: str, slave_module: str, runtime: dict,
+                         out: Path) -> Path:
+    """Compile ``fmi_export/fmi2_export.c`` for one FMU into the shared library `out`.
+
+    Parameters
+    ----------
+    model_identifier
+        FMI model identifier; also the name of the slave class.
+    guid
+        The FMU's GUID: ``fmi2Instantiate`` refuses any other.
+    slave_module
+        Module in ``resources/`` that defines the slave class.
+    runtime
+        :func:`python_runtime` of the Python to start in a host without Python.
+    out
+        The ``.so`` to write.
+    """
+    defines = {
+        "MODEL_IDENTIFIER": model_identifier, "MODEL_GUID": guid, "SLAVE_MODULE": slave_module,
+        "SLAVE_CLASS": model_identifier, "DEFAULT_PYTHON": runtime["python"],
+        "DEFAULT_LIBPYTHON": runtime["libpython"],
+        "BRIDGE_SOURCE": (EXPORT_LAYER / "fmi2_bridge.py").read_text(encoding="utf-8"),
+    }
+    with tempfile.TemporaryDirectory(prefix="invdyn_fmi2_") as stage:
+        header = Path(stage) / "fmi2_build.h"
+        header.write_text("/* written by build_fmus.py */\n" + "".join(
+            f"#define {name} {_c_string(value)}\n" for name, value in defines.items()))
+        command = [*c_compiler().split(), "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-Wextra",
+                   "-fvisibility=hidden", f"-I{stage}", f"-I{EXPORT_LAYER / 'fmi2'}",
+                   str(EXPORT_LAYER / "fmi2_export.c"), "-o", str(out),
+                   "-Wl,-z,nodelete", "-Wl,--no-undefined", "-ldl", "-lpthread"]
+        proc = subprocess.run(command, capture_output=True, text=True)
+        if proc.returncode != 0 or proc.stderr.strip():
+            raise RuntimeError(f"compiling the FMI export layer failed:\n{' '.join(command)}\n{proc.stderr}")
+    return out
+
+
+def _runtime_note(runtime: dict) -> str:
+    packages = ", ".join(f"{m} {v}" for m, v in runtime["packages"].items())
+    return (
+        "Python that this FMU starts when the host process has none (recorded by build_fmus.py)\n"
+        f"python     {runtime['python']}\n"
+        f"libpython  {runtime['libpython'] or '(none found)'}\n"
+        f"version    Python {runtime['version']}; {packages}\n"
+        "Override on the target machine: INVDYN_FMU_PYTHON=<python of an environment with numpy\n"
+        "and scipy>, INVDYN_FMU_LIBPYTHON=<its libpython3.X.so> (needed for another Python\n"
+        "installation). A host that is itself Python (fmpy) runs the FMU in its own interpreter.\n"
+    )
 
 
 # --------------------------------------------------------------------------- modelDescription.xml
@@ -228,23 +369,28 @@ def complete_model_description(root: ET.Element, spec: FmuSpec) -> None:
             ET.SubElement(initial, "Unknown", index=index[var.name])
 
 
-def _rewrite_model_description(fmu: Path, spec: FmuSpec) -> None:
-    """Replace ``modelDescription.xml`` inside the zip `fmu` by its completed version."""
+def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict) -> None:
+    """Complete ``modelDescription.xml`` inside the zip `fmu` and, on Linux, replace
+    pythonfmu's binary by the export layer compiled for this FMU."""
     with zipfile.ZipFile(fmu) as zf:
-        entries = [(info, zf.read(info)) for info in zf.infolist()]
-    names = [info.filename for info, _ in entries]
-    if MODEL_DESCRIPTION not in names:
+        entries = {info.filename: zf.read(info) for info in zf.infolist()}
+    if MODEL_DESCRIPTION not in entries:
         raise ValueError(f"{fmu}: no {MODEL_DESCRIPTION}")
-    root = ET.fromstring(dict(zip(names, (data for _, data in entries)))[MODEL_DESCRIPTION])
+    root = ET.fromstring(entries[MODEL_DESCRIPTION])
     complete_model_description(root, spec)
     ET.indent(root)
-    xml = ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+    entries[MODEL_DESCRIPTION] = ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+    if platform.system() == "Linux":  # elsewhere pythonfmu's binaries stay (Python hosts only)
+        binary = f"binaries/linux64/{spec.model_identifier}.so"
+        with tempfile.TemporaryDirectory(prefix="invdyn_so_") as stage:
+            so = compile_export_layer(spec.model_identifier, root.get("guid"), slave_module, runtime,
+                                      Path(stage) / "layer.so")
+            entries[binary] = so.read_bytes()
+        entries["resources/python_runtime.txt"] = _runtime_note(runtime).encode()
     tmp = fmu.with_suffix(".fmu.tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for info, data in entries:
-            if info.filename == MODEL_DESCRIPTION:
-                data = xml
-            zf.writestr(info.filename, data)
+        for name, data in entries.items():
+            zf.writestr(name, data)
     tmp.replace(fmu)
 
 
@@ -254,12 +400,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
                         help=f"destination folder (default: {DEFAULT_OUT.relative_to(ROOT)})")
+    parser.add_argument("--python", default=None,
+                        help="Python the FMUs start in hosts without Python (default: this one)")
     args = parser.parse_args(argv)
 
     from fmpy.validation import validate_fmu
 
     failed = False
-    for model, fmu in build_all(args.out).items():
+    for model, fmu in build_all(args.out, python=args.python).items():
         problems = validate_fmu(str(fmu))
         spec = SPECS[model]
         print(f"built {fmu} ({len(spec.parameters)} parameters, {len(spec.inputs)} inputs, "

@@ -15,27 +15,17 @@ A slave declares ``spec`` (an :class:`invdyn.fmu_spec.FmuSpec`) and implements
 spec's variables, checks parameters and inputs against their ranges and turns every Python
 exception into an FMI error that the host can survive.
 
-How pythonfmu 0.7.0 treats a Python exception (its C++ export library, measured here):
-
-- Any exception escaping a slave method makes the FMI call return ``fmi2Fatal``; there is no
-  way for Python code to return ``fmi2Error`` from ``fmi2ExitInitializationMode``
-  (``do_step`` returning False gives ``fmi2Discard``).
-- The library's own message is ``"Fatal py exception encountered: ... unknown error"``: the
-  exception text is lost. Messages queued with :meth:`Fmi2Slave.log` before the exception
-  do reach the host, so the reason is logged first, with status ``fmi2Error``.
-- The library releases its references to the slave instance, its class and its log queue
-  when the exception reaches it, and again in ``fmi2FreeInstance``: a use-after-free that
-  corrupts the heap (under ``PYTHONMALLOC=debug`` the host segfaults). :func:`_pin` adds the
-  one reference each that the second release takes.
-- The library forwards log messages to the host only while debug logging is on
-  (``fmi2SetDebugLogging``/``loggingOn``), errors included; the reason is therefore also
-  written to ``sys.stderr``.
-- The library hands each message to the host's logger as the printf format string, so a
-  ``%`` in a message is doubled.
+How a Python exception reaches the host: ``build_fmus.py`` replaces pythonfmu's C++ export
+library by our own (``fmi_export/``), which turns any exception escaping a slave method into
+``fmi2Error`` with the traceback in the FMI log, after the messages the slave queued with
+:meth:`Fmi2Slave.log`. :meth:`SpecSlave._fail` queues a one-line reason first (the FMI log
+always receives errors; the reason also goes to ``sys.stderr`` for hosts that show no log).
+Messages are passed to the host's logger as an argument of a ``"%s"`` format, so they reach
+it verbatim. (pythonfmu's own library returned ``fmi2Fatal``, lost the exception text,
+released the slave twice and used each message as a printf format; none of that applies.)
 """
 from __future__ import annotations
 
-import ctypes
 import os
 import sys
 from abc import abstractmethod
@@ -66,12 +56,6 @@ def bind_package(name: str = "invdyn") -> None:
         folder = os.path.join(entry, name)
         if folder not in package.__path__ and os.path.isfile(os.path.join(folder, "__init__.py")):
             package.__path__.append(folder)
-
-
-def _pin(*objects) -> None:
-    """Add one reference to each object, owned by nobody (see the module docstring)."""
-    for obj in objects:
-        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
 def _register(slave: Fmi2Slave, var: Var) -> None:
@@ -125,8 +109,8 @@ class SpecSlave(Fmi2Slave):
         return Path(self.resources, *parts)
 
     def report(self, message: str) -> None:
-        """Log an informational message to the host (the FMI message is a printf format)."""
-        self.log(message.replace("%", "%%"), Fmi2Status.ok)
+        """Log an informational message to the host (shown when debug logging is on)."""
+        self.log(message, Fmi2Status.ok)
 
     def set_outputs(self, values: Mapping[str, object]) -> None:
         """Set every output of the spec from `values` (name -> value; extra keys ignored)."""
@@ -160,11 +144,10 @@ class SpecSlave(Fmi2Slave):
         return True
 
     def _fail(self, where: str, exc: Exception):
-        """Log the reason as an FMI error, make the release safe and hand the error on."""
+        """Log the reason as an FMI error and hand the exception on (it becomes fmi2Error)."""
         reason = f"{self.spec.model_identifier} {self.instance_name!r}: {where} failed: {exc}"
         if not isinstance(exc, ValueError):  # a bug rather than bad user input: say what kind
             reason += f" ({type(exc).__name__})"
-        self.log(reason.replace("%", "%%"), Fmi2Status.error)  # the FMI message is a printf format
+        self.log(reason, Fmi2Status.error)
         print(reason, file=sys.stderr, flush=True)
-        _pin(self, type(self), self.log_queue)
         raise exc

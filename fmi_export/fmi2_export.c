@@ -1,0 +1,529 @@
+/*
+ * FMI 2.0 co-simulation export layer for pythonfmu slaves: C half.
+ *
+ * build_fmus.py compiles this file once per FMU into binaries/linux64/<modelIdentifier>.so,
+ * replacing pythonfmu's own export library, so that the FMU runs in any FMI 2.0 host: a
+ * Python process (fmpy) as well as a C/C++ tool that dlopen()s the binary with RTLD_LOCAL in
+ * a process with no Python in it (FMU Compliance Checker, fmusim, OMSimulator, libcosim).
+ *
+ * - Python is reached only through dlsym(): the library is not linked to libpython and needs
+ *   no Python headers. If the process already has Python (the host is Python, or another FMU
+ *   started it), that interpreter is used as it is. Otherwise libpython is dlopen()ed with
+ *   RTLD_GLOBAL, so that C extension modules (math, numpy, scipy) see its symbols, and the
+ *   interpreter is started with the recorded Python executable as its program name: Python
+ *   then finds its stdlib and, for a virtual environment, the environment's site-packages
+ *   exactly as that executable would. The environment variables INVDYN_FMU_PYTHON and
+ *   INVDYN_FMU_LIBPYTHON override the recorded executable and library.
+ * - An interpreter this layer started is never finalised (numpy and scipy do not survive a
+ *   restart) and the library is linked with -z nodelete, so nothing is left pointing into
+ *   unmapped code after the host unloads the FMU.
+ * - The FMI logic lives in fmi2_bridge.py (compiled in as BRIDGE_SOURCE); every Python
+ *   exception comes back as fmi2Error with its traceback in the FMI log.
+ *
+ * fmi2_build.h is written by build_fmus.py: MODEL_IDENTIFIER, MODEL_GUID, SLAVE_MODULE,
+ * SLAVE_CLASS, DEFAULT_PYTHON, DEFAULT_LIBPYTHON and BRIDGE_SOURCE, all C string literals.
+ */
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <pthread.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <unistd.h>
+#include <wchar.h>
+
+#include "fmi2Functions.h"
+#include "fmi2_build.h"
+
+#define ENV_PYTHON "INVDYN_FMU_PYTHON"
+#define ENV_LIBPYTHON "INVDYN_FMU_LIBPYTHON"
+#define MAGIC 0x46554d49u /* marks a live component; cleared at fmi2FreeInstance */
+
+/* ------------------------------------------------------------------ Python, by dlsym */
+
+typedef struct _object PyObject; /* opaque: only pointers cross this layer */
+typedef int PyGILState_STATE;
+enum { Py_file_input = 257 };
+
+static struct {
+    int (*IsInitialized)(void);
+    void (*InitializeEx)(int);
+    void (*SetProgramName)(const wchar_t *);
+    wchar_t *(*DecodeLocale)(const char *, size_t *);
+    int *IgnoreEnvironmentFlag;
+    int *NoUserSiteDirectory;
+    void *(*EvalSaveThread)(void);
+    PyGILState_STATE (*GILStateEnsure)(void);
+    void (*GILStateRelease)(PyGILState_STATE);
+    void (*DecRef)(PyObject *);
+    PyObject *(*DictNew)(void);
+    int (*DictSetItemString)(PyObject *, const char *, PyObject *);
+    PyObject *(*DictGetItemString)(PyObject *, const char *);
+    PyObject *(*EvalGetBuiltins)(void);
+    PyObject *(*UnicodeFromString)(const char *);
+    const char *(*UnicodeAsUTF8)(PyObject *);
+    PyObject *(*RunString)(const char *, int, PyObject *, PyObject *);
+    PyObject *(*CallFunction)(PyObject *, const char *, ...);
+    PyObject *(*CallMethod)(PyObject *, const char *, const char *, ...);
+    long (*LongAsLong)(PyObject *);
+    void (*ErrPrint)(void);
+    PyObject *None;
+} py;
+
+static pthread_mutex_t init_lock = PTHREAD_MUTEX_INITIALIZER;
+static int python_ready = 0;   /* py is resolved and an interpreter runs */
+static PyObject *bridge = NULL; /* namespace of fmi2_bridge.py, owned, never released */
+
+typedef struct {
+    unsigned magic;
+    PyObject *instance; /* fmi2_bridge.Instance, owned */
+    fmi2CallbackLogger logger;
+    fmi2ComponentEnvironment environment;
+    char *name;
+} Component;
+
+/* ------------------------------------------------------------------ logging */
+
+static void vlog(fmi2CallbackLogger logger, fmi2ComponentEnvironment env, const char *name,
+                 fmi2Status status, const char *category, const char *format, va_list args) {
+    char message[4096];
+    if (!logger) return;
+    vsnprintf(message, sizeof message, format, args);
+    /* the FMI message is a printf format: pass the text as an argument, never as the format */
+    logger(env, name ? name : "", status, category, "%s", message);
+}
+
+static void log_to(const fmi2CallbackFunctions *f, const char *name, fmi2Status status,
+                   const char *format, ...) {
+    va_list args;
+    if (!f) return;
+    va_start(args, format);
+    vlog(f->logger, f->componentEnvironment, name, status,
+         status == fmi2OK ? "logAll" : "logStatusError", format, args);
+    va_end(args);
+}
+
+static void log_error(Component *c, const char *format, ...) {
+    va_list args;
+    va_start(args, format);
+    vlog(c->logger, c->environment, c->name, fmi2Error, "logStatusError", format, args);
+    va_end(args);
+}
+
+/* Called by fmi2_bridge.py through ctypes (the GIL is released meanwhile). */
+static void bridge_log(void *component, int status, const char *category, const char *message) {
+    Component *c = component;
+    if (c && c->logger)
+        c->logger(c->environment, c->name, (fmi2Status)status, category, "%s", message);
+}
+
+/* ------------------------------------------------------------------ starting Python */
+
+static int resolve(void *lib, const char *symbol, void **slot, char *err, size_t n) {
+    *slot = dlsym(lib, symbol);
+    if (!*slot) snprintf(err, n, "libpython has no symbol %s", symbol);
+    return *slot ? 0 : -1;
+}
+
+#define RESOLVE(field, symbol) \
+    if (resolve(lib, symbol, (void **)&py.field, err, n)) return -1
+
+static int resolve_python(void *lib, char *err, size_t n) {
+    RESOLVE(IsInitialized, "Py_IsInitialized");
+    RESOLVE(InitializeEx, "Py_InitializeEx");
+    RESOLVE(DecodeLocale, "Py_DecodeLocale");
+    RESOLVE(IgnoreEnvironmentFlag, "Py_IgnoreEnvironmentFlag");
+    RESOLVE(NoUserSiteDirectory, "Py_NoUserSiteDirectory");
+    RESOLVE(EvalSaveThread, "PyEval_SaveThread");
+    RESOLVE(GILStateEnsure, "PyGILState_Ensure");
+    RESOLVE(GILStateRelease, "PyGILState_Release");
+    RESOLVE(DecRef, "Py_DecRef");
+    RESOLVE(DictNew, "PyDict_New");
+    RESOLVE(DictSetItemString, "PyDict_SetItemString");
+    RESOLVE(DictGetItemString, "PyDict_GetItemString");
+    RESOLVE(EvalGetBuiltins, "PyEval_GetBuiltins");
+    RESOLVE(UnicodeFromString, "PyUnicode_FromString");
+    RESOLVE(UnicodeAsUTF8, "PyUnicode_AsUTF8");
+    RESOLVE(RunString, "PyRun_String");
+    RESOLVE(CallFunction, "PyObject_CallFunction");
+    RESOLVE(CallMethod, "PyObject_CallMethod");
+    RESOLVE(LongAsLong, "PyLong_AsLong");
+    RESOLVE(ErrPrint, "PyErr_Print");
+    RESOLVE(None, "_Py_NoneStruct");
+    py.SetProgramName = dlsym(lib, "Py_SetProgramName"); /* needed only to start Python */
+    return 0;
+}
+
+static const char *setting(const char *variable, const char *recorded) {
+    const char *value = getenv(variable);
+    return value && *value ? value : recorded;
+}
+
+/* Find or start an interpreter; called with init_lock held. */
+static int start_python(char *err, size_t n) {
+    void *lib = RTLD_DEFAULT;
+    const char *libpython = setting(ENV_LIBPYTHON, DEFAULT_LIBPYTHON);
+    const char *python = setting(ENV_PYTHON, DEFAULT_PYTHON);
+
+    if (!dlsym(RTLD_DEFAULT, "Py_IsInitialized")) { /* no Python in the process yet */
+        if (!*libpython) {
+            snprintf(err, n, "no libpython recorded at build time: set %s", ENV_LIBPYTHON);
+            return -1;
+        }
+        /* RTLD_GLOBAL: extension modules resolve Py* symbols in the global scope */
+        lib = dlopen(libpython, RTLD_NOW | RTLD_GLOBAL);
+        if (!lib) {
+            snprintf(err, n, "cannot load libpython %s (%s; set %s to another one): %s",
+                     libpython, getenv(ENV_LIBPYTHON) ? ENV_LIBPYTHON : "recorded at build time",
+                     ENV_LIBPYTHON, dlerror());
+            return -1;
+        }
+    }
+    if (resolve_python(lib, err, n)) return -1;
+    if (!py.IsInitialized()) {
+        wchar_t *program;
+        /* Python aborts the process if it finds no stdlib: check what can be checked first */
+        if (access(python, X_OK) != 0) {
+            snprintf(err, n, "Python executable %s (%s) does not exist or is not executable; "
+                     "set %s to the python of an environment with numpy and scipy",
+                     python, getenv(ENV_PYTHON) ? ENV_PYTHON : "recorded at build time", ENV_PYTHON);
+            return -1;
+        }
+        if (!py.SetProgramName) {
+            snprintf(err, n, "this libpython has no Py_SetProgramName: cannot start it");
+            return -1;
+        }
+        /* Python keeps this pointer: it is never freed */
+        program = py.DecodeLocale(python, NULL);
+        if (!program) {
+            snprintf(err, n, "cannot decode the path %s", python);
+            return -1;
+        }
+        py.SetProgramName(program); /* finds the stdlib and a venv's pyvenv.cfg from here */
+        *py.IgnoreEnvironmentFlag = 1; /* the host's PYTHONPATH/PYTHONHOME are not ours */
+        *py.NoUserSiteDirectory = 1;
+        py.InitializeEx(0); /* 0: the host keeps its signal handlers */
+        py.EvalSaveThread(); /* release the GIL: any host thread may take it */
+    }
+    return 0;
+}
+
+/* Run fmi2_bridge.py in a private namespace; called with the GIL held. */
+static int load_bridge(char *err, size_t n) {
+    static const char loader[] =
+        "try:\n"
+        "    exec(compile(_source, '<" MODEL_IDENTIFIER " fmi2_bridge.py>', 'exec'), globals())\n"
+        "    setup(_log_address)\n"
+        "    _error = None\n"
+        "except BaseException:\n"
+        "    import traceback\n"
+        "    _error = traceback.format_exc()\n";
+    PyObject *ns = py.DictNew(), *value, *result, *error;
+
+    py.DictSetItemString(ns, "__builtins__", py.EvalGetBuiltins());
+    value = py.UnicodeFromString("invdyn_fmi2_bridge_" MODEL_IDENTIFIER);
+    py.DictSetItemString(ns, "__name__", value);
+    py.DecRef(value);
+    value = py.UnicodeFromString(BRIDGE_SOURCE);
+    py.DictSetItemString(ns, "_source", value);
+    py.DecRef(value);
+    {   /* the address of bridge_log, for fmi2_bridge.setup() */
+        char line[64];
+        snprintf(line, sizeof line, "_log_address = %llu\n", (unsigned long long)(uintptr_t)&bridge_log);
+        result = py.RunString(line, Py_file_input, ns, ns);
+        if (result) py.DecRef(result);
+    }
+    result = py.RunString(loader, Py_file_input, ns, ns);
+    if (!result) {
+        py.ErrPrint();
+        snprintf(err, n, "cannot run the bridge loader (see stderr)");
+        py.DecRef(ns);
+        return -1;
+    }
+    py.DecRef(result);
+    error = py.DictGetItemString(ns, "_error"); /* borrowed */
+    if (error && error != py.None) {
+        snprintf(err, n, "cannot load fmi2_bridge.py:\n%s", py.UnicodeAsUTF8(error));
+        py.DecRef(ns);
+        return -1;
+    }
+    bridge = ns;
+    return 0;
+}
+
+/* ------------------------------------------------------------------ calls into the bridge */
+
+static Component *live(fmi2Component c) {
+    Component *comp = c;
+    return comp && comp->magic == MAGIC && comp->instance ? comp : NULL;
+}
+
+/* The status a bridge method returned; a NULL result is an internal error. */
+static fmi2Status status_of(Component *c, const char *function, PyObject *result) {
+    long status;
+    if (!result) {
+        log_error(c, "%s: internal error in the export layer (traceback on stderr)", function);
+        py.ErrPrint();
+        return fmi2Error;
+    }
+    status = py.LongAsLong(result);
+    py.DecRef(result);
+    return status >= fmi2OK && status <= fmi2Fatal ? (fmi2Status)status : fmi2Error;
+}
+
+/* Call a method of the component's bridge instance with the GIL held. */
+#define CALL(function, method, ...)                                              \
+    do {                                                                         \
+        Component *comp_ = live(c);                                              \
+        PyGILState_STATE gil_;                                                   \
+        fmi2Status status_;                                                      \
+        if (!comp_) return fmi2Error;                                            \
+        gil_ = py.GILStateEnsure();                                              \
+        status_ = status_of(comp_, function,                                     \
+                            py.CallMethod(comp_->instance, method, __VA_ARGS__)); \
+        py.GILStateRelease(gil_);                                                \
+        return status_;                                                          \
+    } while (0)
+
+#define ADDRESS(p) ((unsigned long long)(uintptr_t)(p))
+
+/* ------------------------------------------------------------------ FMI 2.0: common */
+
+const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+const char *fmi2GetVersion(void) { return fmi2Version; }
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+                              fmi2String fmuResourceLocation,
+                              const fmi2CallbackFunctions *functions, fmi2Boolean visible,
+                              fmi2Boolean loggingOn) {
+    char err[8192] = "";
+    Component *c;
+    PyGILState_STATE gil;
+    PyObject *instance;
+    int failed = 0;
+
+    if (!functions) return NULL; /* FMI: the callbacks are mandatory */
+    if (!instanceName || !*instanceName) {
+        log_to(functions, instanceName, fmi2Error, "fmi2Instantiate: empty instanceName");
+        return NULL;
+    }
+    if (fmuType != fmi2CoSimulation) {
+        log_to(functions, instanceName, fmi2Error,
+               "fmi2Instantiate: %s supports co-simulation only", MODEL_IDENTIFIER);
+        return NULL;
+    }
+    if (!fmuGUID || strcmp(fmuGUID, MODEL_GUID) != 0) {
+        log_to(functions, instanceName, fmi2Error,
+               "fmi2Instantiate: GUID %s does not match %s's GUID %s (modelDescription.xml "
+               "and binary from different builds?)", fmuGUID ? fmuGUID : "(null)",
+               MODEL_IDENTIFIER, MODEL_GUID);
+        return NULL;
+    }
+
+    pthread_mutex_lock(&init_lock);
+    if (!python_ready) {
+        if (start_python(err, sizeof err) == 0) {
+            gil = py.GILStateEnsure();
+            failed = load_bridge(err, sizeof err);
+            py.GILStateRelease(gil);
+            python_ready = !failed;
+        } else {
+            failed = 1;
+        }
+    }
+    pthread_mutex_unlock(&init_lock);
+    if (failed || !python_ready) {
+        log_to(functions, instanceName, fmi2Error, "fmi2Instantiate: %s: %s", MODEL_IDENTIFIER,
+               *err ? err : "Python could not be started earlier in this process");
+        return NULL;
+    }
+
+    c = calloc(1, sizeof *c);
+    if (c) c->name = strdup(instanceName);
+    if (!c || !c->name) {
+        log_to(functions, instanceName, fmi2Error, "fmi2Instantiate: out of memory");
+        free(c);
+        return NULL;
+    }
+    c->magic = MAGIC;
+    c->logger = functions->logger;
+    c->environment = functions->componentEnvironment;
+
+    gil = py.GILStateEnsure();
+    instance = py.CallFunction(py.DictGetItemString(bridge, "instantiate"), "Kssssii",
+                               ADDRESS(c), instanceName, SLAVE_MODULE, SLAVE_CLASS,
+                               fmuResourceLocation, (int)visible, (int)loggingOn);
+    if (!instance) {
+        log_error(c, "fmi2Instantiate: internal error in the export layer (traceback on stderr)");
+        py.ErrPrint();
+    } else if (instance == py.None) { /* the reason is logged already */
+        py.DecRef(instance);
+        instance = NULL;
+    }
+    py.GILStateRelease(gil);
+    if (!instance) {
+        free(c->name);
+        free(c);
+        return NULL;
+    }
+    c->instance = instance;
+    return c;
+}
+
+void fmi2FreeInstance(fmi2Component c) {
+    Component *comp = live(c);
+    PyGILState_STATE gil;
+    PyObject *result;
+    if (!comp) return;
+    gil = py.GILStateEnsure();
+    result = py.CallMethod(comp->instance, "free", NULL);
+    if (result) py.DecRef(result);
+    else py.ErrPrint();
+    py.DecRef(comp->instance);
+    py.GILStateRelease(gil);
+    comp->magic = 0;
+    comp->instance = NULL;
+    free(comp->name);
+    free(comp);
+}
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
+                               const fmi2String categories[]) {
+    if (nCategories && !categories) nCategories = 0;
+    CALL("fmi2SetDebugLogging", "set_debug_logging", "iKn", (int)loggingOn, ADDRESS(categories),
+         (ssize_t)nCategories);
+}
+
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
+                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    CALL("fmi2SetupExperiment", "setup_experiment", "iddid", (int)toleranceDefined, tolerance,
+         startTime, (int)stopTimeDefined, stopTime);
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    CALL("fmi2EnterInitializationMode", "enter_initialization_mode", NULL);
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    CALL("fmi2ExitInitializationMode", "exit_initialization_mode", NULL);
+}
+
+fmi2Status fmi2Terminate(fmi2Component c) { CALL("fmi2Terminate", "terminate", NULL); }
+
+fmi2Status fmi2Reset(fmi2Component c) { CALL("fmi2Reset", "reset", NULL); }
+
+/* Values: the bridge reads and writes the host's arrays with ctypes. */
+#define VALUES(function, method, kind, vr, nvr, value)                                   \
+    do {                                                                                 \
+        if (nvr == 0) return live(c) ? fmi2OK : fmi2Error;                              \
+        if (!vr || !value) {                                                             \
+            if (live(c)) log_error(live(c), "%s: NULL array for %zu values", function, nvr); \
+            return fmi2Error;                                                            \
+        }                                                                                \
+        CALL(function, method, "sKnK", kind, ADDRESS(vr), (ssize_t)nvr, ADDRESS(value)); \
+    } while (0)
+
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    VALUES("fmi2GetReal", "get", "Real", vr, nvr, value);
+}
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    VALUES("fmi2GetInteger", "get", "Integer", vr, nvr, value);
+}
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    VALUES("fmi2GetBoolean", "get", "Boolean", vr, nvr, value);
+}
+fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    VALUES("fmi2GetString", "get", "String", vr, nvr, value);
+}
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    VALUES("fmi2SetReal", "set", "Real", vr, nvr, value);
+}
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    VALUES("fmi2SetInteger", "set", "Integer", vr, nvr, value);
+}
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    VALUES("fmi2SetBoolean", "set", "Boolean", vr, nvr, value);
+}
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    VALUES("fmi2SetString", "set", "String", vr, nvr, value);
+}
+
+/* What modelDescription.xml says the FMU cannot do: an error with a reason, never a crash. */
+static fmi2Status unsupported(fmi2Component c, const char *function, const char *why) {
+    Component *comp = live(c);
+    if (comp) log_error(comp, "%s is not supported by %s: %s", function, MODEL_IDENTIFIER, why);
+    return fmi2Error;
+}
+
+#define NO_STATE "canGetAndSetFMUstate is false"
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    (void)s; return unsupported(c, "fmi2GetFMUstate", NO_STATE);
+}
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
+    (void)s; return unsupported(c, "fmi2SetFMUstate", NO_STATE);
+}
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    (void)s; return unsupported(c, "fmi2FreeFMUstate", NO_STATE);
+}
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n) {
+    (void)s; (void)n; return unsupported(c, "fmi2SerializedFMUstateSize", "canSerializeFMUstate is false");
+}
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n) {
+    (void)s; (void)b; (void)n; return unsupported(c, "fmi2SerializeFMUstate", "canSerializeFMUstate is false");
+}
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n, fmi2FMUstate *s) {
+    (void)b; (void)n; (void)s; return unsupported(c, "fmi2DeSerializeFMUstate", "canSerializeFMUstate is false");
+}
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
+                                        const fmi2ValueReference z[], size_t nz,
+                                        const fmi2Real dv[], fmi2Real dz[]) {
+    (void)u; (void)nu; (void)z; (void)nz; (void)dv; (void)dz;
+    return unsupported(c, "fmi2GetDirectionalDerivative", "providesDirectionalDerivative is false");
+}
+
+/* ------------------------------------------------------------------ FMI 2.0: co-simulation */
+
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], const fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return unsupported(c, "fmi2SetRealInputDerivatives", "canInterpolateInputs is false");
+}
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                        const fmi2Integer order[], fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return unsupported(c, "fmi2GetRealOutputDerivatives", "maxOutputDerivativeOrder is 0");
+}
+
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint,
+                      fmi2Real communicationStepSize, fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    CALL("fmi2DoStep", "do_step", "ddi", currentCommunicationPoint, communicationStepSize,
+         (int)noSetFMUStatePriorToCurrentPoint);
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c) {
+    return unsupported(c, "fmi2CancelStep", "fmi2DoStep never returns fmi2Pending");
+}
+
+/* fmi2DoStep is synchronous: there is no asynchronous status to report. */
+static fmi2Status no_status(fmi2Component c, const char *function) {
+    (void)function;
+    return live(c) ? fmi2Discard : fmi2Error;
+}
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *v) {
+    (void)s; (void)v; return no_status(c, "fmi2GetStatus");
+}
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *v) {
+    (void)s; (void)v; return no_status(c, "fmi2GetRealStatus");
+}
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *v) {
+    (void)s; (void)v; return no_status(c, "fmi2GetIntegerStatus");
+}
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *v) {
+    (void)s; (void)v; return no_status(c, "fmi2GetBooleanStatus");
+}
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *v) {
+    (void)s; (void)v; return no_status(c, "fmi2GetStringStatus");
+}
