@@ -7,7 +7,7 @@ process never share it) and calls :func:`setup`, :func:`instantiate` and the met
 are read and written here with ctypes, so the C side needs no Python headers.
 
 Every entry point returns an FMI status and never raises: a Python exception becomes
-``fmi2Error`` with its traceback in the FMI log. The FMI 2.0 co-simulation state machine is
+``fmi2Error`` with its traceback in the FMI log (on stderr while debug logging is off). The FMI 2.0 co-simulation state machine is
 checked here: a call in the wrong state is an ``fmi2Error`` with a message, not a crash.
 """
 import ctypes
@@ -101,12 +101,17 @@ class Instance:
     # ------------------------------------------------------------------ logging
 
     def log(self, status, message, category=None):
-        """Hand `message` to the host's logger: errors and warnings always, the rest only
-        with debug logging on (and in the categories the host asked for)."""
+        """Hand `message` to the host's logger while debug logging is on (in the categories
+        the host asked for; warnings and errors in any); otherwise write warnings and errors
+        to stderr, as pythonfmu does. (fmpy's logger proxy keeps one global pointer to the
+        last Python logger it wrapped, which may be freed by then: calling the host's logger
+        with logging off crashes fmpy processes that never asked for messages.)"""
         if category is None:
             category = {WARNING: "logStatusWarning", DISCARD: "logStatusDiscard",
                         ERROR: "logStatusError", FATAL: "logStatusFatal"}.get(status, "logAll")
-        if status == OK and not self.logging_on:
+        if not self.logging_on:
+            if status >= WARNING:
+                print(f"[{category}] {self.name}: {message}", file=sys.stderr, flush=True)
             return
         if status == OK and self.categories is not None and category not in self.categories \
                 and "logAll" not in self.categories:

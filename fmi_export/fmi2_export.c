@@ -81,26 +81,30 @@ typedef struct {
     PyObject *instance; /* fmi2_bridge.Instance, owned */
     fmi2CallbackLogger logger;
     fmi2ComponentEnvironment environment;
+    int logging_on; /* mirrors Instance.logging_on, for the messages of this C half */
     char *name;
 } Component;
 
 /* ------------------------------------------------------------------ logging */
 
-static void vlog(fmi2CallbackLogger logger, fmi2ComponentEnvironment env, const char *name,
-                 fmi2Status status, const char *category, const char *format, va_list args) {
+/* The host's logger while debug logging is on, else stderr for warnings and errors (see
+ * Instance.log in fmi2_bridge.py for why nothing goes to the logger with logging off). */
+static void vlog(fmi2CallbackLogger logger, fmi2ComponentEnvironment env, int logging_on,
+                 const char *name, fmi2Status status, const char *category, const char *format,
+                 va_list args) {
     char message[4096];
-    if (!logger) return;
     vsnprintf(message, sizeof message, format, args);
-    /* the FMI message is a printf format: pass the text as an argument, never as the format */
-    logger(env, name ? name : "", status, category, "%s", message);
+    if (logger && logging_on) /* the text is an argument: a % in it is not a directive */
+        logger(env, name ? name : "", status, category, "%s", message);
+    else if (status >= fmi2Warning)
+        fprintf(stderr, "[%s] %s: %s\n", category, name ? name : "", message);
 }
 
-static void log_to(const fmi2CallbackFunctions *f, const char *name, fmi2Status status,
-                   const char *format, ...) {
+static void log_to(const fmi2CallbackFunctions *f, fmi2Boolean logging_on, const char *name,
+                   fmi2Status status, const char *format, ...) {
     va_list args;
-    if (!f) return;
     va_start(args, format);
-    vlog(f->logger, f->componentEnvironment, name, status,
+    vlog(f ? f->logger : NULL, f ? f->componentEnvironment : NULL, logging_on, name, status,
          status == fmi2OK ? "logAll" : "logStatusError", format, args);
     va_end(args);
 }
@@ -108,7 +112,7 @@ static void log_to(const fmi2CallbackFunctions *f, const char *name, fmi2Status 
 static void log_error(Component *c, const char *format, ...) {
     va_list args;
     va_start(args, format);
-    vlog(c->logger, c->environment, c->name, fmi2Error, "logStatusError", format, args);
+    vlog(c->logger, c->environment, c->logging_on, c->name, fmi2Error, "logStatusError", format, args);
     va_end(args);
 }
 
@@ -306,16 +310,16 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
 
     if (!functions) return NULL; /* FMI: the callbacks are mandatory */
     if (!instanceName || !*instanceName) {
-        log_to(functions, instanceName, fmi2Error, "fmi2Instantiate: empty instanceName");
+        log_to(functions, loggingOn, instanceName, fmi2Error, "fmi2Instantiate: empty instanceName");
         return NULL;
     }
     if (fmuType != fmi2CoSimulation) {
-        log_to(functions, instanceName, fmi2Error,
+        log_to(functions, loggingOn, instanceName, fmi2Error,
                "fmi2Instantiate: %s supports co-simulation only", MODEL_IDENTIFIER);
         return NULL;
     }
     if (!fmuGUID || strcmp(fmuGUID, MODEL_GUID) != 0) {
-        log_to(functions, instanceName, fmi2Error,
+        log_to(functions, loggingOn, instanceName, fmi2Error,
                "fmi2Instantiate: GUID %s does not match %s's GUID %s (modelDescription.xml "
                "and binary from different builds?)", fmuGUID ? fmuGUID : "(null)",
                MODEL_IDENTIFIER, MODEL_GUID);
@@ -335,7 +339,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     pthread_mutex_unlock(&init_lock);
     if (failed || !python_ready) {
-        log_to(functions, instanceName, fmi2Error, "fmi2Instantiate: %s: %s", MODEL_IDENTIFIER,
+        log_to(functions, loggingOn, instanceName, fmi2Error, "fmi2Instantiate: %s: %s", MODEL_IDENTIFIER,
                *err ? err : "Python could not be started earlier in this process");
         return NULL;
     }
@@ -343,13 +347,14 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     c = calloc(1, sizeof *c);
     if (c) c->name = strdup(instanceName);
     if (!c || !c->name) {
-        log_to(functions, instanceName, fmi2Error, "fmi2Instantiate: out of memory");
+        log_to(functions, loggingOn, instanceName, fmi2Error, "fmi2Instantiate: out of memory");
         free(c);
         return NULL;
     }
     c->magic = MAGIC;
     c->logger = functions->logger;
     c->environment = functions->componentEnvironment;
+    c->logging_on = loggingOn;
 
     gil = py.GILStateEnsure();
     instance = py.CallFunction(py.DictGetItemString(bridge, "instantiate"), "Kssssii",
@@ -392,6 +397,7 @@ void fmi2FreeInstance(fmi2Component c) {
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
     if (nCategories && !categories) nCategories = 0;
+    if (live(c)) live(c)->logging_on = loggingOn;
     CALL("fmi2SetDebugLogging", "set_debug_logging", "iKn", (int)loggingOn, ADDRESS(categories),
          (ssize_t)nCategories);
 }

@@ -3,18 +3,20 @@
  * dlopen(RTLD_NOW | RTLD_LOCAL) of binaries/linux64/<id>.so in a process with no Python.
  * Compiled and run by tests/test_c_host.py.
  *
- * Usage: fmi2_host JOBFILE [CYCLES]
+ * Usage: fmi2_host JOBFILE [CYCLES [noinit]]
  *
  * JOBFILE: one item per line, several FMUs per file (all loaded into this one process):
  *   fmu <unzipped folder> <modelIdentifier> <guid> <stop time> <step size>
- *   real <vr> <value> | integer <vr> <value> | string <vr> <value>
- *                      set before initialisation, and (real, integer) again before each step
+ *   real <vr> <v0> [<v1> ...] | integer <vr> <v0> [<v1> ...] | string <vr> <text>
+ *                      set before initialisation (v0), and (real, integer) before step k
+ *                      (k = 0, 1, ...) to v_k, the last value held once the list ends
  *   out real <vr> | out integer <vr>   printed after initialisation and after each step
  *
  * Without CYCLES every FMU runs twice (instantiate, setup, init, steps, get, terminate, free)
  * and each output row is printed as "OUT <id> <run> <time> <values...>" with %.17g.
- * With CYCLES every FMU goes through that many instantiate/init/1 step/free cycles without
- * printing rows, and "RSS <id> <cycle> <kB>" is printed after cycle 1, 10% and 100%.
+ * With CYCLES every FMU goes through that many instantiate/init/1 step/terminate/free cycles
+ * (with noinit: instantiate/setup/enter initialisation/set/free) without printing rows, and
+ * "RSS <id> <cycle> <kB>" is printed after cycle 1, 10% and 100%.
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -31,7 +33,7 @@ typedef struct {
     char dir[4096], id[256], guid[256];
     double stop, step;
     int n_set, n_out;
-    struct { char kind; unsigned vr; char value[1024]; } set[MAX_ITEMS];
+    struct { char kind; unsigned vr; char *text; double *values; int n; } set[MAX_ITEMS];
     struct { char kind; unsigned vr; } out[MAX_ITEMS];
 } Job;
 
@@ -100,17 +102,19 @@ static void check(fmi2Status status, const Job *job, const char *what) {
     if (status != fmi2OK) die("%s: %s returned %d", job->id, what, (int)status);
 }
 
-static void set_inputs(const Api *api, fmi2Component c, const Job *job, int with_strings) {
+/* Inputs before step k (k = 0 also before initialisation). */
+static void set_inputs(const Api *api, fmi2Component c, const Job *job, long k, int with_strings) {
     for (int i = 0; i < job->n_set; i++) {
         fmi2ValueReference vr = job->set[i].vr;
-        const char *text = job->set[i].value;
+        double v = job->set[i].n ? job->set[i].values[k < job->set[i].n ? k : job->set[i].n - 1] : 0.0;
         if (job->set[i].kind == 'r') {
-            fmi2Real v = strtod(text, NULL);
-            check(api->set_real(c, &vr, 1, &v), job, "fmi2SetReal");
+            fmi2Real x = v;
+            check(api->set_real(c, &vr, 1, &x), job, "fmi2SetReal");
         } else if (job->set[i].kind == 'i') {
-            fmi2Integer v = (fmi2Integer)strtol(text, NULL, 10);
-            check(api->set_integer(c, &vr, 1, &v), job, "fmi2SetInteger");
+            fmi2Integer x = (fmi2Integer)v;
+            check(api->set_integer(c, &vr, 1, &x), job, "fmi2SetInteger");
         } else if (with_strings) {
+            fmi2String text = job->set[i].text;
             check(api->set_string(c, &vr, 1, &text), job, "fmi2SetString");
         }
     }
@@ -133,21 +137,26 @@ static void print_row(const Api *api, fmi2Component c, const Job *job, int run, 
     putchar('\n');
 }
 
-/* One instantiate ... free cycle; n_steps < 0: up to the stop time. */
-static void run(const Api *api, const Job *job, int run_no, int n_steps, int print) {
+/* One instantiate ... free cycle; n_steps < 0: up to the stop time; init 0: free the
+ * instance in initialisation mode. */
+static void run(const Api *api, const Job *job, int run_no, int n_steps, int print, int init) {
     char resources[8192];
     fmi2Component c;
     long steps = n_steps >= 0 ? n_steps : (long)(job->stop / job->step + 0.5);
     snprintf(resources, sizeof resources, "file://%s/resources", job->dir);
-    c = api->instantiate(job->id, fmi2CoSimulation, job->guid, resources, &callbacks, fmi2False, fmi2False);
+    c = api->instantiate(job->id, fmi2CoSimulation, job->guid, resources, &callbacks, fmi2False, fmi2True);
     if (!c) die("%s: fmi2Instantiate returned NULL", job->id);
     check(api->setup(c, fmi2False, 0.0, 0.0, fmi2True, job->stop), job, "fmi2SetupExperiment");
     check(api->enter_init(c), job, "fmi2EnterInitializationMode");
-    set_inputs(api, c, job, 1);
+    set_inputs(api, c, job, 0, 1);
+    if (!init) {
+        api->free_instance(c);
+        return;
+    }
     check(api->exit_init(c), job, "fmi2ExitInitializationMode");
     if (print) print_row(api, c, job, run_no, 0.0);
     for (long k = 0; k < steps; k++) {
-        set_inputs(api, c, job, 0);
+        set_inputs(api, c, job, k, 0);
         check(api->do_step(c, k * job->step, job->step, fmi2True), job, "fmi2DoStep");
         if (print) print_row(api, c, job, run_no, (k + 1) * job->step);
     }
@@ -163,8 +172,22 @@ static long rss_kb(void) {
     return resident * 4; /* 4 kB pages on x86-64 Linux */
 }
 
+static void parse_values(Job *job, const char *text) {
+    char *end;
+    int cap = 16;
+    job->set[job->n_set].text = strdup(text);
+    job->set[job->n_set].values = malloc(cap * sizeof(double));
+    for (double v = strtod(text, &end); end != text; v = strtod(text, &end)) {
+        if (job->set[job->n_set].n == cap)
+            job->set[job->n_set].values = realloc(job->set[job->n_set].values, (cap *= 2) * sizeof(double));
+        job->set[job->n_set].values[job->set[job->n_set].n++] = v;
+        text = end;
+    }
+}
+
 static int read_jobs(const char *path, Job *jobs, int max) {
-    char line[8192], word[32], kind[32];
+    static char line[1 << 20];
+    char word[32], kind[32];
     int n = 0;
     FILE *f = fopen(path, "r");
     if (!f) die("cannot open %s", path);
@@ -188,8 +211,9 @@ static int read_jobs(const char *path, Job *jobs, int max) {
             int offset = 0;
             if (job->n_set == MAX_ITEMS || sscanf(line, "%31s %u %n", kind, &job->set[job->n_set].vr, &offset) != 2)
                 die("bad line: %s", line);
-            snprintf(job->set[job->n_set].value, sizeof job->set[0].value, "%s", line + offset);
-            job->set[job->n_set++].kind = kind[0];
+            job->set[job->n_set].kind = kind[0];
+            parse_values(job, line + offset);
+            job->n_set++;
         }
     }
     fclose(f);
@@ -199,7 +223,7 @@ static int read_jobs(const char *path, Job *jobs, int max) {
 int main(int argc, char **argv) {
     static Job jobs[16];
     static Api apis[16];
-    int n, cycles = argc > 2 ? atoi(argv[2]) : 0;
+    int n, cycles = argc > 2 ? atoi(argv[2]) : 0, init = !(argc > 3 && !strcmp(argv[3], "noinit"));
     if (argc < 2) die("usage: fmi2_host JOBFILE [CYCLES]");
     setvbuf(stdout, NULL, _IOLBF, 0);
     n = read_jobs(argv[1], jobs, 16);
@@ -207,13 +231,13 @@ int main(int argc, char **argv) {
     if (cycles > 0) {
         for (int j = 0; j < n; j++)
             for (int k = 1; k <= cycles; k++) {
-                run(&apis[j], &jobs[j], k, 1, 0);
+                run(&apis[j], &jobs[j], k, 1, 0, init);
                 if (k == 1 || k == cycles / 10 || k == cycles)
                     printf("RSS %s %d %ld\n", jobs[j].id, k, rss_kb());
             }
     } else {
         for (int r = 1; r <= 2; r++)
-            for (int j = 0; j < n; j++) run(&apis[j], &jobs[j], r, -1, 1);
+            for (int j = 0; j < n; j++) run(&apis[j], &jobs[j], r, -1, 1, 1);
     }
     for (int j = 0; j < n; j++) dlclose(apis[j].lib);
     puts("DONE");
