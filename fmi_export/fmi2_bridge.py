@@ -95,7 +95,7 @@ class Instance:
         self.logging_on = logging_on
         self.categories = None      # None: all categories
         self.strings = []           # keeps the fmi2GetString results alive until the next call
-        self.slave = None
+        self.slave = self.vars = None
         self.state = INSTANTIATED
 
     # ------------------------------------------------------------------ logging
@@ -148,6 +148,7 @@ class Instance:
     # ------------------------------------------------------------------ life cycle
 
     def new_slave(self):
+        self._release_slave()  # fmi2Reset: the old one goes as at fmi2FreeInstance
         self.slave = self.cls(instance_name=self.name, resources=self.resources, visible=self.visible)
         self.vars = self.slave.vars
         self.state = INSTANTIATED
@@ -198,9 +199,16 @@ class Instance:
         """Back to the instantiated state with a new slave object (as pythonfmu does)."""
         return self._run("fmi2Reset", EVERY_STATE, self.new_slave)
 
+    def _release_slave(self):
+        """pythonfmu's getters and setters close over their variable and the slave (reference
+        cycles): break them, so the slave is freed now and not at some later collection."""
+        for var in (self.vars or {}).values():
+            var.getter = var.setter = None
+        self.slave = self.vars = None
+
     def free(self):
         self._flush_slave_log()
-        self.slave = self.vars = None
+        self._release_slave()
 
     # ------------------------------------------------------------------ values
 
