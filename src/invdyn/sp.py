@@ -9,14 +9,20 @@ indicated torque from fuel energy, pumping and friction (Heywood-type FMEP polyn
 The driveline is stiff; clutch slip at launch is a smooth maximum between the wheel-side engine
 speed and idle, so the engine never runs below idle and standstill in gear is an equilibrium.
 
-Every function takes numpy arrays or floats and the frozen parameter set ``SPParams``.
-Forward simulation, inverse simulation and both FMUs use these functions and nothing else.
+Every function takes numpy arrays or floats and the frozen parameter set ``SPParams``; the
+ones that make up the equations also take an ``ops`` backend (:mod:`invdyn.ops`), so that
+the inversion engine can evaluate the very same functions with sympy symbols. :data:`MODEL`
+is the definition the engine inverts (``python -m invdyn.codegen`` writes its inverse);
+forward simulation, inverse simulation and both FMUs use these functions and nothing else.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
+
+from .modeldef import Mode, ModelDefinition, Signal
+from .ops import NUMERIC
 
 
 def _p(default, unit, doc, lo=None, hi=None):
@@ -113,7 +119,7 @@ def scalar_parameters() -> list:
 
 
 # ----------------------------------------------------------------------------- engine
-def psi(pressure_ratio, P: SPParams):
+def psi(pressure_ratio, P: SPParams, ops=NUMERIC):
     """Compressible-flow function Psi(Pi) of the throttle, Pi = p_i / p_a. [1]
 
     Choked (constant) below the critical ratio; above ``psi_linear_ratio`` it is a straight
@@ -122,22 +128,22 @@ def psi(pressure_ratio, P: SPParams):
     """
     g = P.heat_capacity_ratio
     crit = (2.0 / (g + 1.0)) ** (g / (g - 1.0))
-    pr = np.clip(pressure_ratio, crit, P.psi_linear_ratio)
-    subsonic = np.sqrt(2.0 * g / (g - 1.0) * (pr ** (2.0 / g) - pr ** ((g + 1.0) / g)))
+    pr = ops.clip(pressure_ratio, crit, P.psi_linear_ratio)
+    subsonic = ops.sqrt(2.0 * g / (g - 1.0) * (pr ** (2.0 / g) - pr ** ((g + 1.0) / g)))
     lin = P.psi_linear_ratio
-    psi_lin = np.sqrt(2.0 * g / (g - 1.0) * (lin ** (2.0 / g) - lin ** ((g + 1.0) / g)))
+    psi_lin = ops.sqrt(2.0 * g / (g - 1.0) * (lin ** (2.0 / g) - lin ** ((g + 1.0) / g)))
     linear = psi_lin * (1.0 - pressure_ratio) / (1.0 - lin)
-    return np.where(pressure_ratio > lin, linear, subsonic)
+    return ops.where(pressure_ratio > lin, linear, subsonic)
 
 
-def throttle_flow(A_eff, p_i, P: SPParams):
+def throttle_flow(A_eff, p_i, P: SPParams, ops=NUMERIC):
     """Air mass flow through the throttle. [kg/s]"""
-    return A_eff * P.ambient_pressure / np.sqrt(P.gas_constant * P.ambient_temperature) * psi(p_i / P.ambient_pressure, P)
+    return A_eff * P.ambient_pressure / ops.sqrt(P.gas_constant * P.ambient_temperature) * psi(p_i / P.ambient_pressure, P, ops)
 
 
-def cylinder_air_flow(omega_e, p_i, P: SPParams):
+def cylinder_air_flow(omega_e, p_i, P: SPParams, ops=NUMERIC):
     """Air mass flow into the cylinders (four-stroke, speed-density). [kg/s]"""
-    return P.volumetric_efficiency * P.engine_displacement * omega_e * p_i / (4.0 * np.pi * P.gas_constant * P.intake_temperature)
+    return P.volumetric_efficiency * P.engine_displacement * omega_e * p_i / (4.0 * ops.pi * P.gas_constant * P.intake_temperature)
 
 
 def fuel_flow(omega_e, p_i, P: SPParams):
@@ -150,15 +156,15 @@ def fuel_rate(omega_e, p_i, P: SPParams):
     return np.maximum(fuel_flow(omega_e, p_i, P), P.idle_fuel_rate)
 
 
-def manifold_pressure_rate(omega_e, p_i, A_eff, P: SPParams):
+def manifold_pressure_rate(omega_e, p_i, A_eff, P: SPParams, ops=NUMERIC):
     """dp_i/dt of the isothermal intake manifold. [Pa/s]"""
     gain = P.gas_constant * P.intake_temperature / P.intake_manifold_volume
-    return gain * (throttle_flow(A_eff, p_i, P) - cylinder_air_flow(omega_e, p_i, P))
+    return gain * (throttle_flow(A_eff, p_i, P, ops) - cylinder_air_flow(omega_e, p_i, P, ops))
 
 
-def _torque_coefficients(omega_e, P: SPParams):
+def _torque_coefficients(omega_e, P: SPParams, ops=NUMERIC):
     """Engine torque is affine in p_i: T_e = c1 p_i + c0(omega_e). Returns (c1, c0, dc0/domega)."""
-    per_cycle = P.engine_displacement / (4.0 * np.pi)
+    per_cycle = P.engine_displacement / (4.0 * ops.pi)
     indicated = (P.indicated_efficiency * P.fuel_heating_value * P.volumetric_efficiency
                  / (P.gas_constant * P.intake_temperature * P.air_fuel_ratio))
     c1 = per_cycle * (indicated + 1.0)          # indicated work plus the intake side of pumping
@@ -168,9 +174,9 @@ def _torque_coefficients(omega_e, P: SPParams):
     return c1, c0, dc0
 
 
-def engine_torque(omega_e, p_i, P: SPParams):
+def engine_torque(omega_e, p_i, P: SPParams, ops=NUMERIC):
     """Net engine torque: indicated minus pumping minus friction. [N m]"""
-    c1, c0, _ = _torque_coefficients(omega_e, P)
+    c1, c0, _ = _torque_coefficients(omega_e, P, ops)
     return c1 * p_i + c0
 
 
@@ -181,59 +187,76 @@ def total_ratio(gear, P: SPParams):
     return ratios[np.asarray(gear, dtype=int)]
 
 
-def _smooth_max(x, floor, width):
+def _smooth_max(x, floor, width, ops=NUMERIC):
     """0.5 (x + m + sqrt((x - m)^2 + w^2)) and its first two derivatives in x."""
     d = x - floor
-    root = np.sqrt(d * d + width * width)
+    root = ops.sqrt(d * d + width * width)
     return 0.5 * (x + floor + root), 0.5 * (1.0 + d / root), 0.5 * width * width / root**3
 
 
 def engine_speed(v, gear, P: SPParams):
+    """Engine speed and its first two derivatives with respect to v in ``gear`` (0 = neutral)."""
+    return engine_speed_at(v, total_ratio(gear, P), P)
+
+
+def engine_speed_at(v, drive_ratio, P: SPParams, ops=NUMERIC):
     """Engine speed and its first two derivatives with respect to v.
 
     In gear the engine turns with the wheels above idle and slips the clutch to stay at idle
     below it (a smooth maximum of width ``launch_slip_width``); in neutral it idles at the
     same smooth maximum taken at standstill, so engaging first gear at rest changes nothing.
 
+    ``drive_ratio`` is gearbox times final drive (0 in neutral).
+
     Returns
     -------
     omega_e : engine speed [rad/s]; domega_dv [rad/m]; d2omega_dv2 [rad s/m2]
     """
-    ratio = total_ratio(gear, P) / P.wheel_radius
-    omega, d1, d2 = _smooth_max(ratio * v, P.idle_speed, P.launch_slip_width)
+    ratio = drive_ratio / P.wheel_radius
+    omega, d1, d2 = _smooth_max(ratio * v, P.idle_speed, P.launch_slip_width, ops)
     return omega, d1 * ratio, d2 * ratio * ratio
 
 
 def effective_mass(v, gear, P: SPParams):
+    """Effective mass and its derivative in v in ``gear``, see :func:`effective_mass_at`."""
+    return effective_mass_at(v, total_ratio(gear, P), P)
+
+
+def effective_mass_at(v, drive_ratio, P: SPParams, ops=NUMERIC):
     """Vehicle mass plus the rotating inertias seen at the wheels, and its derivative in v.
 
     The engine inertia enters through d(omega_e)/dv, so it vanishes while the clutch slips.
     Returns (m_eff [kg], dm_eff/dv [kg s/m]).
     """
-    ratio = total_ratio(gear, P) / P.wheel_radius
-    _, d1, d2 = engine_speed(v, gear, P)
+    ratio = drive_ratio / P.wheel_radius
+    _, d1, d2 = engine_speed_at(v, drive_ratio, P, ops)
     base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
     coupling = P.engine_inertia * P.driveline_efficiency * ratio
     return base + coupling * d1, coupling * d2
 
 
-def road_load(v, P: SPParams):
+def road_load(v, P: SPParams, ops=NUMERIC):
     """Air drag, rolling resistance (smooth sign) and grade force against motion, and its derivative in v.
 
     Returns (F_road [N], dF_road/dv [N s/m]).
     """
     drag = 0.5 * P.air_density * P.drag_coefficient * P.frontal_area
     weight = P.vehicle_mass * P.gravity
-    th = np.tanh(v / P.rolling_speed_scale)
-    force = drag * v * np.abs(v) + P.rolling_coefficient * weight * np.cos(P.road_grade) * th + weight * np.sin(P.road_grade)
-    dforce = 2.0 * drag * np.abs(v) + P.rolling_coefficient * weight * np.cos(P.road_grade) * (1.0 - th * th) / P.rolling_speed_scale
+    th = ops.tanh(v / P.rolling_speed_scale)
+    force = drag * v * ops.abs(v) + P.rolling_coefficient * weight * ops.cos(P.road_grade) * th + weight * ops.sin(P.road_grade)
+    dforce = 2.0 * drag * ops.abs(v) + P.rolling_coefficient * weight * ops.cos(P.road_grade) * (1.0 - th * th) / P.rolling_speed_scale
     return force, dforce
 
 
 def traction_force(v, p_i, gear, P: SPParams):
-    """Engine torque brought to the wheels (before the engine-inertia term). [N]"""
-    omega, _, _ = engine_speed(v, gear, P)
-    return engine_torque(omega, p_i, P) * total_ratio(gear, P) * P.driveline_efficiency / P.wheel_radius
+    """Engine torque brought to the wheels (before the engine-inertia term) in ``gear``. [N]"""
+    return traction_force_at(v, p_i, total_ratio(gear, P), P)
+
+
+def traction_force_at(v, p_i, drive_ratio, P: SPParams, ops=NUMERIC):
+    """Engine torque brought to the wheels at total ratio ``drive_ratio``. [N]"""
+    omega, _, _ = engine_speed_at(v, drive_ratio, P, ops)
+    return engine_torque(omega, p_i, P, ops) * drive_ratio * P.driveline_efficiency / P.wheel_radius
 
 
 def acceleration(v, p_i, gear, brake_force, P: SPParams):
@@ -325,3 +348,50 @@ def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPPara
     if gear > 1 and kmh < P.downshift_speeds[gear - 2]:
         return gear - 1
     return gear
+
+
+# ----------------------------------------------------------------------------- model definition
+def rhs(x, u, P: SPParams, ops=NUMERIC):
+    """dx/dt of SP while moving, affine in A_eff and brake_force. [m/s2, Pa/s]
+
+    The forward simulation adds the standstill hold of the dry-friction brake
+    (:func:`acceleration`); ``drive_ratio`` is gearbox times final drive, 0 in neutral.
+    """
+    v, p, ratio = x["v"], x["p_i"], u["drive_ratio"]
+    omega, _, _ = engine_speed_at(v, ratio, P, ops)
+    m_eff, _ = effective_mass_at(v, ratio, P, ops)
+    road, _ = road_load(v, P, ops)
+    dv = (traction_force_at(v, p, ratio, P, ops) - road - u["brake_force"]) / m_eff
+    return {"v": dv, "p_i": manifold_pressure_rate(omega, p, u["A_eff"], P, ops)}
+
+
+def output(x, P: SPParams, ops=NUMERIC):
+    """y = v. [m/s]"""
+    return {"v": x["v"]}
+
+
+def nominal(P: SPParams):
+    """Steady 50 km/h in third gear: the operating point for beta and the linearisation."""
+    v, ratio = 50.0 / 3.6, float(total_ratio(3, P))
+    omega = engine_speed_at(v, ratio, P)[0]
+    c1, c0, _ = _torque_coefficients(omega, P)
+    p = (road_load(v, P)[0] * P.wheel_radius / (ratio * P.driveline_efficiency) - c0) / c1
+    area = cylinder_air_flow(omega, p, P) / throttle_flow(1.0, p, P)
+    return {"v": v, "p_i": float(p)}, {"A_eff": float(area), "brake_force": 0.0, "drive_ratio": ratio}
+
+
+MODEL = ModelDefinition(
+    name="SP",
+    description="Stiff power train: vehicle speed and intake manifold pressure, eqs. (41)-(43).",
+    params=SPParams,
+    states=(Signal("v", "m/s", "Vehicle speed"), Signal("p_i", "Pa", "Intake manifold pressure")),
+    inputs=(Signal("A_eff", "m2", "Effective throttle area"),
+            Signal("brake_force", "N", "Brake force at the wheels (opposes motion)"),
+            Signal("drive_ratio", "1", "Gearbox times final drive ratio, 0 in neutral")),
+    outputs=(Signal("v", "m/s", "Vehicle speed"),),
+    rhs=rhs, output=output, nominal=nominal,
+    modes=(Mode("traction", free=("A_eff",), description="throttle tracks the speed, brake released"),
+           Mode("braking", free=("brake_force",),
+                description="brake tracks the speed, throttle held (closed in gear, idle area in neutral)")),
+    generated="invdyn.generated.sp_inverse",
+)

@@ -1,0 +1,1 @@
+"""Numpy modules written by ``python -m invdyn.codegen``; do not edit by hand."""

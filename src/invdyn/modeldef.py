@@ -1,0 +1,172 @@
+"""How a user writes a model once: an input-affine system with modes, parameters with units.
+
+A :class:`ModelDefinition` is plain data plus two functions written against an ``ops``
+backend (:mod:`invdyn.ops`)::
+
+    rhs(x, u, P, ops)  -> {state name: rate}      dx/dt = f(x) + g(x) u, affine in the inputs
+    output(x, P, ops)  -> {output name: value}     y = h(x)
+
+``x`` and ``u`` map names to values (floats, arrays or sympy symbols), ``P`` is the
+parameter object (a frozen dataclass instance, or :class:`SymbolicParams` when the engine
+differentiates). The forward simulation evaluates these functions with numpy; the inversion
+engine (:mod:`invdyn.inversion`) evaluates them with sympy, once, and writes numpy code for
+the inverse of every :class:`Mode` (``python -m invdyn.codegen``), so nothing needs sympy at
+run time.
+
+A mode is one input/output pairing: which inputs are solved for (``free``, as many as there
+are outputs), which states it freezes, and optionally its own right-hand side (a clutch that
+slips changes the equations, not only the input). All other inputs are held: they enter the
+inverse as constants that the caller passes (a gear ratio, a closed-throttle area).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Callable, Mapping
+
+
+@dataclass(frozen=True)
+class Signal:
+    """A named state, input or output with its SI unit and a description."""
+
+    name: str
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One input/output pairing of a model (traction, braking, clutch open, ...).
+
+    Parameters
+    ----------
+    name
+        Identifier, also used in the generated code.
+    free
+        Inputs that the inversion solves for, one per output.
+    eta
+        States to use as the internal coordinates eta of the normal form; ``None`` lets the
+        engine choose a set for which the coordinate change has an explicit inverse.
+    held_states
+        States frozen in this mode (their rate is zero and they enter as constants), e.g. the
+        engine speed held at idle while the clutch is open.
+    rhs
+        The mode's own right-hand side ``(x, u, P, ops) -> rates``; ``None`` uses the model's.
+    description
+        One line for reports and docs.
+    """
+
+    name: str
+    free: tuple[str, ...]
+    eta: tuple[str, ...] | None = None
+    held_states: tuple[str, ...] = ()
+    rhs: Callable | None = None
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class ModelDefinition:
+    """A model written once: states, inputs, outputs, equations, parameters and modes.
+
+    Parameters
+    ----------
+    name
+        Identifier of the model (``"SP"``, ``"FP"``, ...).
+    params
+        The frozen dataclass of parameters; each field carries ``unit`` and ``description``
+        in its metadata.
+    states, inputs, outputs
+        :class:`Signal` tuples, in the order used by vectors.
+    rhs, output
+        The equations, see the module docstring.
+    modes
+        The input/output pairings the inverse uses.
+    nominal
+        ``nominal(P) -> (x, u)``: a stationary operating point (state and inputs as dicts) at
+        which the engine checks beta and linearises the zero dynamics.
+    generated
+        Importable name of the module that ``python -m invdyn.codegen`` writes for it.
+    """
+
+    name: str
+    params: type
+    states: tuple[Signal, ...]
+    inputs: tuple[Signal, ...]
+    outputs: tuple[Signal, ...]
+    rhs: Callable
+    output: Callable
+    modes: tuple[Mode, ...]
+    nominal: Callable
+    generated: str
+    description: str = ""
+
+    def __post_init__(self):
+        names = [s.name for s in (*self.states, *self.inputs)]
+        if len(set(names)) != len(names):
+            raise ValueError(f"{self.name}: state and input names must be distinct: {names}")
+        params = {f.name for f in fields(self.params)}
+        clash = params & set(names)
+        if clash:
+            raise ValueError(f"{self.name}: parameter names clash with signals: {sorted(clash)}")
+        inputs = {s.name for s in self.inputs}
+        states = {s.name for s in self.states}
+        for m in self.modes:
+            if len(m.free) != len(self.outputs):
+                raise ValueError(f"{self.name}/{m.name}: needs {len(self.outputs)} free inputs, got {m.free}")
+            if not set(m.free) <= inputs:
+                raise ValueError(f"{self.name}/{m.name}: free inputs {m.free} are not inputs of the model")
+            if not set(m.held_states) <= states or not set(m.eta or ()) <= states:
+                raise ValueError(f"{self.name}/{m.name}: unknown state in eta or held_states")
+
+    def mode(self, name: str) -> Mode:
+        for m in self.modes:
+            if m.name == name:
+                return m
+        raise KeyError(f"{self.name} has no mode {name!r}; modes: {[m.name for m in self.modes]}")
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.states)
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.inputs)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.outputs)
+
+    def rhs_of(self, mode: Mode) -> Callable:
+        return mode.rhs or self.rhs
+
+
+class SymbolicParams:
+    """Stands in for a parameter dataclass: each scalar field becomes a real sympy symbol.
+
+    Tuple fields (gear ratios, shift speeds) are not part of the equations: a mode receives
+    the value it needs (the current total ratio) as a held input instead.
+    """
+
+    def __init__(self, params_type: type):
+        import sympy as sp
+
+        self._type = params_type
+        self._symbols: Mapping[str, object] = {
+            f.name: sp.Symbol(f.name, real=True) for f in fields(params_type)
+            if not isinstance(f.default, tuple)
+        }
+
+    def __getattr__(self, name):
+        try:
+            return self._symbols[name]
+        except KeyError:
+            raise AttributeError(f"{self._type.__name__}.{name} is not a scalar parameter "
+                                 f"and cannot enter the equations") from None
+
+    @property
+    def symbols(self) -> Mapping[str, object]:
+        return self._symbols
+
+
+def param_field(default, unit, doc, lo=None, hi=None):
+    """A parameter dataclass field with its unit, one-line justification and valid range."""
+    return field(default=default, metadata={"unit": unit, "description": doc, "min": lo, "max": hi})
