@@ -11,6 +11,7 @@ Every entry point returns an FMI status and never raises: a Python exception bec
 checked here: a call in the wrong state is an ``fmi2Error`` with a message, not a crash.
 """
 import ctypes
+import gc
 import os
 import sys
 import traceback
@@ -209,6 +210,10 @@ class Instance:
     def free(self):
         self._flush_slave_log()
         self._release_slave()
+        # A model's results may sit in reference cycles (big numpy arrays that the collector's
+        # object counts do not see): collect now, so that memory does not grow with each
+        # instantiate/free cycle until some later collection.
+        gc.collect()
 
     # ------------------------------------------------------------------ values
 

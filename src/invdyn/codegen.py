@@ -64,10 +64,12 @@ def _function(name: str, doc: str, exprs: list, analysis: ModeAnalysis) -> str:
         else:
             raise ValueError(f"{model.name}: unknown symbol {s} in {name}")
     printer = _Printer({"fully_qualified_modules": True, "allow_unknown_functions": False})
+    # numpy.select evaluates every branch of a Piecewise: silence the branches not taken
+    lines.append("    with numpy.errstate(all='ignore'):")
     for sym, e in replacements:
-        lines.append(f"    {sym} = {printer.doprint(e)}")
+        lines.append(f"        {sym} = {printer.doprint(e)}")
     body = ", ".join(printer.doprint(e) for e in reduced)
-    lines.append(f"    return ({body}{',' if len(reduced) == 1 else ''})")
+    lines.append(f"        return ({body}{',' if len(reduced) == 1 else ''})")
     return "\n".join(lines) + "\n"
 
 

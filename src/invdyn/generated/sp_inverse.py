@@ -37,15 +37,16 @@ def traction_state(x, Y, held, P):
     wheel_radius = P.wheel_radius
     y0_0 = Y[0][0]
     y0_1 = Y[0][1]
-    _c0 = wheel_radius**(-2.0)
-    _c1 = drive_ratio/wheel_radius
-    _c2 = _c1*y0_0
-    _c3 = _c2 - idle_speed
-    _c4 = numpy.sqrt(_c3**2 + launch_slip_width**2)
-    _c5 = 0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass
-    _c6 = gravity*vehicle_mass
-    _c7 = _c2 + _c4 + idle_speed
-    return (y0_0, 4.0*numpy.pi*_c5*wheel_radius*(y0_1 + (0.25*_c1*driveline_efficiency*engine_displacement*(0.25*_c7**2*friction_mep_2 + 0.5*_c7*friction_mep_1 + exhaust_pressure + friction_mep_0)/numpy.pi + _c6*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(y0_0/rolling_speed_scale) + _c6*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*y0_0*abs(y0_0) + brake_force)/_c5)/(drive_ratio*driveline_efficiency*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
+    with numpy.errstate(all='ignore'):
+        _c0 = wheel_radius**(-2.0)
+        _c1 = drive_ratio/wheel_radius
+        _c2 = _c1*y0_0
+        _c3 = _c2 - idle_speed
+        _c4 = numpy.sqrt(_c3**2 + launch_slip_width**2)
+        _c5 = 0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass
+        _c6 = gravity*vehicle_mass
+        _c7 = _c2 + _c4 + idle_speed
+        return (y0_0, 4.0*numpy.pi*_c5*wheel_radius*(y0_1 + (0.25*_c1*driveline_efficiency*engine_displacement*(0.25*_c7**2*friction_mep_2 + 0.5*_c7*friction_mep_1 + exhaust_pressure + friction_mep_0)/numpy.pi + _c6*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(y0_0/rolling_speed_scale) + _c6*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*y0_0*abs(y0_0) + brake_force)/_c5)/(drive_ratio*driveline_efficiency*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
 
 def traction_inputs(x, Y, held, P):
     """Required inputs ('A_eff',) of mode traction (eq. 14)."""
@@ -84,43 +85,44 @@ def traction_inputs(x, Y, held, P):
     wheel_inertia = P.wheel_inertia
     wheel_radius = P.wheel_radius
     y0_2 = Y[0][2]
-    _c0 = ambient_pressure**(-1.0)
-    _c1 = 1/(gas_constant*intake_temperature)
-    _c2 = _c1*fuel_heating_value*indicated_efficiency*volumetric_efficiency/air_fuel_ratio + 1.0
-    _c3 = wheel_radius**(-2.0)
-    _c4 = 0.5*driveline_efficiency*engine_inertia
-    _c5 = drive_ratio/wheel_radius
-    _c6 = _c5*v
-    _c7 = _c6 - idle_speed
-    _c8 = _c7**2
-    _c9 = _c8 + launch_slip_width**2
-    _c10 = numpy.sqrt(_c9)
-    _c11 = _c10**(-1.0)
-    _c12 = _c3*drive_ratio**2*(_c11*_c7 + 1)
-    _c13 = _c12*_c4 + _c3*wheel_inertia + vehicle_mass
-    _c14 = _c10 + _c6 + idle_speed
-    _c15 = _c13**(-1.0)
-    _c16 = _c5*driveline_efficiency
-    _c17 = gravity*vehicle_mass
-    _c18 = 0.5*air_density*drag_coefficient*frontal_area
-    _c19 = _c18*abs(v)
-    _c20 = rolling_speed_scale**(-1.0)
-    _c21 = numpy.tanh(_c20*v)
-    _c22 = _c17*rolling_coefficient*numpy.cos(road_grade)
-    _c23 = engine_displacement/numpy.pi
-    _c24 = -0.25*_c16*_c23*(-0.25*_c14**2*friction_mep_2 - 0.5*_c14*friction_mep_1 + _c2*p_i - exhaust_pressure - friction_mep_0) + _c17*numpy.sin(road_grade) + _c19*v + _c21*_c22 + brake_force
-    _c25 = _c0*p_i
-    _c26 = heat_capacity_ratio**(-1.0)
-    _c27 = 2.0*_c26
-    _c28 = psi_linear_ratio**_c27
-    _c29 = heat_capacity_ratio + 1.0
-    _c30 = _c26*_c29
-    _c31 = psi_linear_ratio**_c30
-    _c32 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c33 = numpy.less(psi_linear_ratio, _c25)
-    _c34 = (2.0/_c29)**_c32
-    _c35 = numpy.less(_c25, _c34)
-    return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c15*_c16*_c2*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) + y0_2 - _c24*(-_c11*_c15*_c24*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c23*driveline_efficiency*(_c14*friction_mep_2 + friction_mep_1) + _c18*v*numpy.sign(v) + _c19 + _c20*_c22*(1 - _c21**2))/_c13**2)*numpy.select([_c33,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c32*(_c28 - _c31))*(1.0 - _c25)),0.707106781186547/numpy.sqrt(_c32*(numpy.select([_c35,_c33,True], [_c34**_c27,_c28,_c25**_c27], default=numpy.nan) - numpy.select([_c35,_c33,True], [_c34**_c30,_c31,_c25**_c30], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
+    with numpy.errstate(all='ignore'):
+        _c0 = ambient_pressure**(-1.0)
+        _c1 = 1/(gas_constant*intake_temperature)
+        _c2 = _c1*fuel_heating_value*indicated_efficiency*volumetric_efficiency/air_fuel_ratio + 1.0
+        _c3 = wheel_radius**(-2.0)
+        _c4 = 0.5*driveline_efficiency*engine_inertia
+        _c5 = drive_ratio/wheel_radius
+        _c6 = _c5*v
+        _c7 = _c6 - idle_speed
+        _c8 = _c7**2
+        _c9 = _c8 + launch_slip_width**2
+        _c10 = numpy.sqrt(_c9)
+        _c11 = _c10**(-1.0)
+        _c12 = _c3*drive_ratio**2*(_c11*_c7 + 1)
+        _c13 = _c12*_c4 + _c3*wheel_inertia + vehicle_mass
+        _c14 = _c10 + _c6 + idle_speed
+        _c15 = _c13**(-1.0)
+        _c16 = _c5*driveline_efficiency
+        _c17 = gravity*vehicle_mass
+        _c18 = 0.5*air_density*drag_coefficient*frontal_area
+        _c19 = _c18*abs(v)
+        _c20 = rolling_speed_scale**(-1.0)
+        _c21 = numpy.tanh(_c20*v)
+        _c22 = _c17*rolling_coefficient*numpy.cos(road_grade)
+        _c23 = engine_displacement/numpy.pi
+        _c24 = -0.25*_c16*_c23*(-0.25*_c14**2*friction_mep_2 - 0.5*_c14*friction_mep_1 + _c2*p_i - exhaust_pressure - friction_mep_0) + _c17*numpy.sin(road_grade) + _c19*v + _c21*_c22 + brake_force
+        _c25 = _c0*p_i
+        _c26 = heat_capacity_ratio**(-1.0)
+        _c27 = 2.0*_c26
+        _c28 = psi_linear_ratio**_c27
+        _c29 = heat_capacity_ratio + 1.0
+        _c30 = _c26*_c29
+        _c31 = psi_linear_ratio**_c30
+        _c32 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c33 = numpy.less(psi_linear_ratio, _c25)
+        _c34 = (2.0/_c29)**_c32
+        _c35 = numpy.less(_c25, _c34)
+        return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c15*_c16*_c2*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) + y0_2 - _c24*(-_c11*_c15*_c24*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c23*driveline_efficiency*(_c14*friction_mep_2 + friction_mep_1) + _c18*v*numpy.sign(v) + _c19 + _c20*_c22*(1 - _c21**2))/_c13**2)*numpy.select([_c33,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c32*(_c28 - _c31))*(1.0 - _c25)),0.707106781186547/numpy.sqrt(_c32*(numpy.select([_c35,_c33,True], [_c34**_c27,_c28,_c25**_c27], default=numpy.nan) - numpy.select([_c35,_c33,True], [_c34**_c30,_c31,_c25**_c30], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
 
 def traction_xi(x, Y, held, P):
     """Output derivatives xi that a state implies in mode traction."""
@@ -153,14 +155,15 @@ def traction_xi(x, Y, held, P):
     volumetric_efficiency = P.volumetric_efficiency
     wheel_inertia = P.wheel_inertia
     wheel_radius = P.wheel_radius
-    _c0 = wheel_radius**(-2.0)
-    _c1 = drive_ratio/wheel_radius
-    _c2 = _c1*v
-    _c3 = _c2 - idle_speed
-    _c4 = numpy.sqrt(_c3**2 + launch_slip_width**2)
-    _c5 = gravity*vehicle_mass
-    _c6 = _c2 + _c4 + idle_speed
-    return (v, -(-0.25*_c1*driveline_efficiency*engine_displacement*(-0.25*_c6**2*friction_mep_2 - 0.5*_c6*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi + _c5*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c5*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass))
+    with numpy.errstate(all='ignore'):
+        _c0 = wheel_radius**(-2.0)
+        _c1 = drive_ratio/wheel_radius
+        _c2 = _c1*v
+        _c3 = _c2 - idle_speed
+        _c4 = numpy.sqrt(_c3**2 + launch_slip_width**2)
+        _c5 = gravity*vehicle_mass
+        _c6 = _c2 + _c4 + idle_speed
+        return (v, -(-0.25*_c1*driveline_efficiency*engine_displacement*(-0.25*_c6**2*friction_mep_2 - 0.5*_c6*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi + _c5*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c5*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass))
 
 def traction_beta_det(x, Y, held, P):
     """det beta of mode traction."""
@@ -186,28 +189,30 @@ def traction_beta_det(x, Y, held, P):
     volumetric_efficiency = P.volumetric_efficiency
     wheel_inertia = P.wheel_inertia
     wheel_radius = P.wheel_radius
-    _c0 = wheel_radius**(-2.0)
-    _c1 = drive_ratio/wheel_radius
-    _c2 = _c1*v - idle_speed
-    _c3 = p_i/ambient_pressure
-    _c4 = heat_capacity_ratio**(-1.0)
-    _c5 = 2.0*_c4
-    _c6 = psi_linear_ratio**_c5
-    _c7 = heat_capacity_ratio + 1.0
-    _c8 = _c4*_c7
-    _c9 = psi_linear_ratio**_c8
-    _c10 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c11 = numpy.less(psi_linear_ratio, _c3)
-    _c12 = (2.0/_c7)**_c10
-    _c13 = numpy.less(_c3, _c12)
-    return (0.25*_c1*ambient_pressure*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c11,True], [-1.4142135623731*numpy.sqrt(_c10*(_c6 - _c9))*(1.0 - _c3)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c10*(numpy.select([_c13,_c11,True], [_c12**_c5,_c6,_c3**_c5], default=numpy.nan) - numpy.select([_c13,_c11,True], [_c12**_c8,_c9,_c3**_c8], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*intake_manifold_volume*numpy.sqrt(ambient_temperature*gas_constant)*(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c2/numpy.sqrt(_c2**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass)),)
+    with numpy.errstate(all='ignore'):
+        _c0 = wheel_radius**(-2.0)
+        _c1 = drive_ratio/wheel_radius
+        _c2 = _c1*v - idle_speed
+        _c3 = p_i/ambient_pressure
+        _c4 = heat_capacity_ratio**(-1.0)
+        _c5 = 2.0*_c4
+        _c6 = psi_linear_ratio**_c5
+        _c7 = heat_capacity_ratio + 1.0
+        _c8 = _c4*_c7
+        _c9 = psi_linear_ratio**_c8
+        _c10 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c11 = numpy.less(psi_linear_ratio, _c3)
+        _c12 = (2.0/_c7)**_c10
+        _c13 = numpy.less(_c3, _c12)
+        return (0.25*_c1*ambient_pressure*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c11,True], [-1.4142135623731*numpy.sqrt(_c10*(_c6 - _c9))*(1.0 - _c3)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c10*(numpy.select([_c13,_c11,True], [_c12**_c5,_c6,_c3**_c5], default=numpy.nan) - numpy.select([_c13,_c11,True], [_c12**_c8,_c9,_c3**_c8], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*intake_manifold_volume*numpy.sqrt(ambient_temperature*gas_constant)*(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c2/numpy.sqrt(_c2**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass)),)
 
 MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
 
 def braking_state(x, Y, held, P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
     y0_0 = Y[0][0]
-    return (y0_0,)
+    with numpy.errstate(all='ignore'):
+        return (y0_0,)
 
 def braking_inputs(x, Y, held, P):
     """Required inputs ('brake_force',) of mode braking (eq. 14)."""
@@ -240,15 +245,16 @@ def braking_inputs(x, Y, held, P):
     wheel_inertia = P.wheel_inertia
     wheel_radius = P.wheel_radius
     y0_1 = Y[0][1]
-    _c0 = wheel_radius**(-2.0)
-    _c1 = drive_ratio/wheel_radius
-    _c2 = _c1*v
-    _c3 = _c2 - idle_speed
-    _c4 = numpy.sqrt(_c3**2 + launch_slip_width**2)
-    _c5 = 0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass
-    _c6 = gravity*vehicle_mass
-    _c7 = _c2 + _c4 + idle_speed
-    return (-_c5*(y0_1 + (-0.25*_c1*driveline_efficiency*engine_displacement*(-0.25*_c7**2*friction_mep_2 - 0.5*_c7*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi + _c6*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c6*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v))/_c5),)
+    with numpy.errstate(all='ignore'):
+        _c0 = wheel_radius**(-2.0)
+        _c1 = drive_ratio/wheel_radius
+        _c2 = _c1*v
+        _c3 = _c2 - idle_speed
+        _c4 = numpy.sqrt(_c3**2 + launch_slip_width**2)
+        _c5 = 0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass
+        _c6 = gravity*vehicle_mass
+        _c7 = _c2 + _c4 + idle_speed
+        return (-_c5*(y0_1 + (-0.25*_c1*driveline_efficiency*engine_displacement*(-0.25*_c7**2*friction_mep_2 - 0.5*_c7*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi + _c6*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c6*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v))/_c5),)
 
 def braking_eta_rate(x, Y, held, P):
     """Rates of eta = ('p_i',) in mode braking (eq. 16)."""
@@ -268,24 +274,26 @@ def braking_eta_rate(x, Y, held, P):
     v = x['v']
     volumetric_efficiency = P.volumetric_efficiency
     wheel_radius = P.wheel_radius
-    _c0 = drive_ratio*v/wheel_radius
-    _c1 = p_i/ambient_pressure
-    _c2 = heat_capacity_ratio**(-1.0)
-    _c3 = 2.0*_c2
-    _c4 = psi_linear_ratio**_c3
-    _c5 = heat_capacity_ratio + 1.0
-    _c6 = _c2*_c5
-    _c7 = psi_linear_ratio**_c6
-    _c8 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c9 = numpy.less(psi_linear_ratio, _c1)
-    _c10 = (2.0/_c5)**_c8
-    _c11 = numpy.less(_c1, _c10)
-    return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c9,True], [-1.4142135623731*numpy.sqrt(_c8*(_c4 - _c7))*(1.0 - _c1)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c8*(numpy.select([_c11,_c9,True], [_c10**_c3,_c4,_c1**_c3], default=numpy.nan) - numpy.select([_c11,_c9,True], [_c10**_c6,_c7,_c1**_c6], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*p_i*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
+    with numpy.errstate(all='ignore'):
+        _c0 = drive_ratio*v/wheel_radius
+        _c1 = p_i/ambient_pressure
+        _c2 = heat_capacity_ratio**(-1.0)
+        _c3 = 2.0*_c2
+        _c4 = psi_linear_ratio**_c3
+        _c5 = heat_capacity_ratio + 1.0
+        _c6 = _c2*_c5
+        _c7 = psi_linear_ratio**_c6
+        _c8 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c9 = numpy.less(psi_linear_ratio, _c1)
+        _c10 = (2.0/_c5)**_c8
+        _c11 = numpy.less(_c1, _c10)
+        return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c9,True], [-1.4142135623731*numpy.sqrt(_c8*(_c4 - _c7))*(1.0 - _c1)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c8*(numpy.select([_c11,_c9,True], [_c10**_c3,_c4,_c1**_c3], default=numpy.nan) - numpy.select([_c11,_c9,True], [_c10**_c6,_c7,_c1**_c6], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*p_i*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
 
 def braking_xi(x, Y, held, P):
     """Output derivatives xi that a state implies in mode braking."""
     v = x['v']
-    return (v,)
+    with numpy.errstate(all='ignore'):
+        return (v,)
 
 def braking_beta_det(x, Y, held, P):
     """det beta of mode braking."""
@@ -298,9 +306,10 @@ def braking_beta_det(x, Y, held, P):
     vehicle_mass = P.vehicle_mass
     wheel_inertia = P.wheel_inertia
     wheel_radius = P.wheel_radius
-    _c0 = wheel_radius**(-2.0)
-    _c1 = drive_ratio*v/wheel_radius - idle_speed
-    return (-1/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c1/numpy.sqrt(_c1**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass),)
+    with numpy.errstate(all='ignore'):
+        _c0 = wheel_radius**(-2.0)
+        _c1 = drive_ratio*v/wheel_radius - idle_speed
+        return (-1/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c1/numpy.sqrt(_c1**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass),)
 
 def braking_zd_jacobian(x, Y, held, P):
     """ds/deta of mode braking, row by row."""
@@ -320,24 +329,25 @@ def braking_zd_jacobian(x, Y, held, P):
     volumetric_efficiency = P.volumetric_efficiency
     wheel_radius = P.wheel_radius
     y0_0 = Y[0][0]
-    _c0 = drive_ratio*y0_0/wheel_radius
-    _c1 = ambient_pressure**(-1.0)
-    _c2 = heat_capacity_ratio**(-1.0)
-    _c3 = 2.0*_c2
-    _c4 = psi_linear_ratio**_c3
-    _c5 = heat_capacity_ratio + 1.0
-    _c6 = _c2*_c5
-    _c7 = psi_linear_ratio**_c6
-    _c8 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c9 = _c1*p_i
-    _c10 = numpy.less(psi_linear_ratio, _c9)
-    _c11 = (2.0/_c5)**_c8
-    _c12 = numpy.less(_c9, _c11)
-    _c13 = numpy.logical_or.reduce((_c10,_c12))
-    _c14 = p_i**(-1.0)
-    _c15 = _c9**_c3
-    _c16 = _c9**_c6
-    _c17 = numpy.select([_c12,_c10,True], [_c11**_c3,_c4,_c15], default=numpy.nan) - numpy.select([_c12,_c10,True], [_c11**_c6,_c7,_c16], default=numpy.nan)
-    return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c10,True], [1.4142135623731*_c1*numpy.sqrt(_c8*(_c4 - _c7))/(psi_linear_ratio - 1.0),0.707106781186548*numpy.sqrt(_c17*_c8)*(numpy.select([_c13,True], [0,_c14*_c15*_c3], default=numpy.nan) - numpy.select([_c13,True], [0,_c14*_c16*_c6], default=numpy.nan))/_c17], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
+    with numpy.errstate(all='ignore'):
+        _c0 = drive_ratio*y0_0/wheel_radius
+        _c1 = ambient_pressure**(-1.0)
+        _c2 = heat_capacity_ratio**(-1.0)
+        _c3 = 2.0*_c2
+        _c4 = psi_linear_ratio**_c3
+        _c5 = heat_capacity_ratio + 1.0
+        _c6 = _c2*_c5
+        _c7 = psi_linear_ratio**_c6
+        _c8 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c9 = _c1*p_i
+        _c10 = numpy.less(psi_linear_ratio, _c9)
+        _c11 = (2.0/_c5)**_c8
+        _c12 = numpy.less(_c9, _c11)
+        _c13 = numpy.logical_or.reduce((_c10,_c12))
+        _c14 = p_i**(-1.0)
+        _c15 = _c9**_c3
+        _c16 = _c9**_c6
+        _c17 = numpy.select([_c12,_c10,True], [_c11**_c3,_c4,_c15], default=numpy.nan) - numpy.select([_c12,_c10,True], [_c11**_c6,_c7,_c16], default=numpy.nan)
+        return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c10,True], [1.4142135623731*_c1*numpy.sqrt(_c8*(_c4 - _c7))/(psi_linear_ratio - 1.0),0.707106781186548*numpy.sqrt(_c17*_c8)*(numpy.select([_c13,True], [0,_c14*_c15*_c3], default=numpy.nan) - numpy.select([_c13,True], [0,_c14*_c16*_c6], default=numpy.nan))/_c17], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
