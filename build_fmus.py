@@ -394,6 +394,211 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict) -> 
     tmp.replace(fmu)
 
 
+# --------------------------------------------------------------------------- pairs and SSP
+
+SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
+SSC_NS = "http://ssp-standard.org/SSP1/SystemStructureCommon"
+
+
+def fmu_pairs(models) -> list[tuple[str, str]]:
+    """(inverse, forward) model identifiers: ``<Prefix>Inverse`` with ``<Prefix>Forward``."""
+    models = set(models)
+    return sorted((m, m[: -len("Inverse")] + "Forward") for m in models
+                  if m.endswith("Inverse") and m[: -len("Inverse")] + "Forward" in models)
+
+
+def connections(inverse: str, forward: str) -> list[str]:
+    """The variables that connect a pair: outputs of `inverse` named like inputs of `forward`
+    (with the same type), in the forward FMU's input order."""
+    outputs = {v.name: v.type for v in SPECS[inverse].outputs}
+    names = [v.name for v in SPECS[forward].inputs if outputs.get(v.name) == v.type]
+    if not names:
+        raise ValueError(f"{inverse} has no output named like an input of {forward}")
+    return names
+
+
+def system_description(inverse: str, forward: str) -> ET.Element:
+    """SSP 1.0 ``SystemStructure.ssd`` wiring `inverse`'s outputs to `forward`'s inputs."""
+    ssd, ssc = f"{{{SSD_NS}}}", f"{{{SSC_NS}}}"
+    ET.register_namespace("ssd", SSD_NS)
+    ET.register_namespace("ssc", SSC_NS)
+    prefix = inverse[: -len("Inverse")]
+    root = ET.Element(f"{ssd}SystemStructureDescription", version="1.0", name=prefix,
+                      generationTool="invdyn build_fmus.py")
+    system = ET.SubElement(root, f"{ssd}System", name=prefix, description=(
+        f"{inverse} drives {forward}: the inputs that the inverse simulation computes are "
+        "replayed open loop into the forward simulation of the same model"))
+    elements = ET.SubElement(system, f"{ssd}Elements")
+    for model in (inverse, forward):
+        component = ET.SubElement(elements, f"{ssd}Component", name=model,
+                                  type="application/x-fmu-sharedlibrary", source=f"resources/{model}.fmu")
+        connectors = ET.SubElement(component, f"{ssd}Connectors")
+        for var in (*SPECS[model].inputs, *SPECS[model].outputs):
+            connector = ET.SubElement(connectors, f"{ssd}Connector", name=var.name, kind=var.causality,
+                                      description=var.description)
+            ET.SubElement(connector, f"{ssc}{var.type}")
+    wires = ET.SubElement(system, f"{ssd}Connections")
+    for name in connections(inverse, forward):
+        ET.SubElement(wires, f"{ssd}Connection", startElement=inverse, startConnector=name,
+                      endElement=forward, endConnector=name)
+    start, stop, _ = SPECS[inverse].default_experiment
+    ET.SubElement(root, f"{ssd}DefaultExperiment", startTime=_number(start), stopTime=_number(stop))
+    ET.indent(root)
+    return root
+
+
+def build_ssp(fmus: dict[str, Path], out_dir: Path) -> dict[str, Path]:
+    """One SSP archive per inverse/forward pair in `fmus` (model identifier -> ``.fmu``):
+    ``out_dir/<Prefix>.ssp`` with ``SystemStructure.ssd`` and both FMUs in ``resources/``.
+
+    Returns
+    -------
+    dict
+        Prefix -> path of the ``.ssp``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    built = {}
+    for inverse, forward in fmu_pairs(fmus):
+        prefix = inverse[: -len("Inverse")]
+        ssd = ET.tostring(system_description(inverse, forward), encoding="UTF-8", xml_declaration=True)
+        path = out_dir / f"{prefix}.ssp"
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("SystemStructure.ssd", ssd)
+            for model in (inverse, forward):
+                zf.write(fmus[model], f"resources/{model}.fmu")
+        built[prefix] = path
+    return built
+
+
+# --------------------------------------------------------------------------- FMI Cross-Check
+
+CROSS_CHECK_LIMIT = 1_000_000
+"""Largest non-FMU file the FMI Cross-Check rules accept. [bytes]"""
+
+
+def tool_version() -> str:
+    """The invdyn version (``pyproject.toml``): the exporting tool's version."""
+    import re
+
+    text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
+    return re.search(r'^version\s*=\s*"([^"]+)"', text, re.M).group(1)
+
+
+def _csv_bytes(result) -> int:
+    from fmpy.util import write_csv
+
+    with tempfile.TemporaryDirectory() as stage:
+        write_csv(Path(stage) / "x.csv", result)
+        return (Path(stage) / "x.csv").stat().st_size
+
+
+def _reference(fmu: Path, spec: FmuSpec, interval: float, inputs=None):
+    """fmpy's result of the default experiment at communication step `interval`."""
+    from fmpy import simulate_fmu
+
+    start, stop, _ = spec.default_experiment
+    return simulate_fmu(str(fmu), start_time=start, stop_time=stop, step_size=interval,
+                        output_interval=interval, input=inputs,
+                        output=[v.name for v in spec.outputs])
+
+
+def export_cross_check(fmus: dict[str, Path], repo_dir: Path, *, tool: str = "invdyn",
+                       version: str | None = None, limit: int = CROSS_CHECK_LIMIT) -> dict[str, Path]:
+    """Lay `fmus` out as an exporting tool's FMI Cross-Check submission.
+
+    ``repo_dir/fmus/2.0/cs/linux64/<tool>/<version>/<Model>/`` receives ``<Model>.fmu``,
+    ``<Model>_ref.csv`` (fmpy's result of the default experiment), ``<Model>_in.csv`` for an
+    FMU with inputs (the outputs of its inverse partner's reference, else the start values),
+    ``<Model>_ref.opt`` and ``ReadMe.txt``. The communication step is the default step times
+    the smallest power of 2 that keeps every CSV within `limit` bytes.
+
+    Returns
+    -------
+    dict
+        Model identifier -> its folder.
+    """
+    import numpy as np
+    from fmpy.util import write_csv
+
+    version = version or tool_version()
+    base = Path(repo_dir) / "fmus" / "2.0" / "cs" / "linux64" / tool / version
+    partner = {forward: inverse for inverse, forward in fmu_pairs(fmus)}
+    order = sorted(fmus, key=lambda m: m in partner)  # the inverse references are inputs
+    refs, folders = {}, {}
+    for model in order:
+        spec = SPECS[model]
+        start, stop, step = spec.default_experiment
+        factor = 1
+        while True:
+            interval = step * factor
+            inputs = None
+            if spec.inputs:
+                inputs = _input_table(spec, refs.get(partner.get(model)), start, stop, interval)
+            result = _reference(fmus[model], spec, interval, inputs)
+            sizes = [_csv_bytes(result)] + ([_csv_bytes(inputs)] if inputs is not None else [])
+            if max(sizes) <= limit:
+                break
+            factor *= 2
+        refs[model] = result
+        folder = base / model
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        shutil.copy2(fmus[model], folder / f"{model}.fmu")
+        write_csv(folder / f"{model}_ref.csv", result)
+        if inputs is not None:
+            write_csv(folder / f"{model}_in.csv", inputs)
+        (folder / f"{model}_ref.opt").write_text(
+            f"StartTime, {_number(start)}\nStopTime, {_number(stop)}\nStepSize, {_number(interval)}\n"
+            "RelTol, 1e-06\n")
+        (folder / "ReadMe.txt").write_text(_cross_check_readme(model, spec, interval, partner.get(model)))
+        folders[model] = folder
+    assert all(np.all(np.isfinite(r[n])) for r in refs.values() for n in r.dtype.names[1:])
+    return folders
+
+
+def _input_table(spec: FmuSpec, partner_result, start: float, stop: float, interval: float):
+    """Inputs of `spec` as a structured array: the partner's outputs of the same name
+    (resampled at `interval`), or the start values held."""
+    import numpy as np
+
+    time = np.arange(round((stop - start) / interval) + 1) * interval + start
+    dtype = [("time", np.float64)] + [(v.name, np.float64 if v.type == "Real" else np.int32)
+                                      for v in spec.inputs]
+    table = np.zeros(len(time), dtype=dtype)
+    table["time"] = time
+    for var in spec.inputs:
+        if partner_result is not None and var.name in partner_result.dtype.names:
+            values = np.interp(time, partner_result["time"], partner_result[var.name])
+            if var.type != "Real":  # discrete: the value held since the last sample
+                index = np.searchsorted(partner_result["time"], time, side="right") - 1
+                values = partner_result[var.name][np.clip(index, 0, None)]
+            table[var.name] = values
+        else:
+            table[var.name] = var.start
+    return table
+
+
+def _cross_check_readme(model: str, spec: FmuSpec, interval: float, partner: str | None) -> str:
+    from importlib.metadata import version as installed
+
+    inputs = ""
+    if spec.inputs:
+        inputs = (f"\n{model}_in.csv holds the inputs: "
+                  + (f"the outputs of {partner}'s reference (Integer inputs held between samples)."
+                     if partner else "their start values."))
+    return (
+        f"{model} (invdyn {tool_version()}): {spec.description}\n\n"
+        f"Exported by invdyn's build_fmus.py (pythonfmu slaves, invdyn's own FMI 2.0 export layer).\n"
+        f"{model}_ref.csv: fmpy {installed('fmpy')} over the default experiment with communication "
+        f"step {_number(interval)} s (chosen to keep each CSV within 1 MB).{inputs}\n\n"
+        "The target machine needs Python 3 with numpy and scipy: the FMU starts the Python "
+        "recorded when it was built (resources/python_runtime.txt); set INVDYN_FMU_PYTHON (and, "
+        "for another Python installation, INVDYN_FMU_LIBPYTHON) to use another one.\n"
+    )
+
+
 # --------------------------------------------------------------------------- command line
 
 def main(argv: list[str] | None = None) -> int:
@@ -402,16 +607,33 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"destination folder (default: {DEFAULT_OUT.relative_to(ROOT)})")
     parser.add_argument("--python", default=None,
                         help="Python the FMUs start in hosts without Python (default: this one)")
+    parser.add_argument("--ssp", type=Path, default=None, metavar="DIR",
+                        help="also write one SSP file per inverse/forward pair into DIR")
+    parser.add_argument("--cross-check", type=Path, default=None, metavar="DIR",
+                        help="also lay the FMUs out in DIR as an FMI Cross-Check export")
     args = parser.parse_args(argv)
 
     from fmpy.validation import validate_fmu
 
     failed = False
-    for model, fmu in build_all(args.out, python=args.python).items():
+    built = build_all(args.out, python=args.python)
+    for model, fmu in built.items():
         problems = validate_fmu(str(fmu))
         spec = SPECS[model]
         print(f"built {fmu} ({len(spec.parameters)} parameters, {len(spec.inputs)} inputs, "
               f"{len(spec.outputs)} outputs): " + ("valid" if not problems else "INVALID"))
+        for problem in problems:
+            print(f"  {problem}")
+        failed = failed or bool(problems)
+    if args.ssp:
+        for prefix, path in build_ssp(built, args.ssp).items():
+            print(f"built {path}")
+    if args.cross_check:
+        from fmpy.cross_check.validate_vendor_repo import validate_repo
+
+        export_cross_check(built, args.cross_check)
+        count, _, problems = validate_repo(str(args.cross_check))
+        print(f"cross-check export in {args.cross_check}: {count} FMUs, {len(problems)} problems")
         for problem in problems:
             print(f"  {problem}")
         failed = failed or bool(problems)
