@@ -362,7 +362,10 @@ def complete_model_description(root: ET.Element, spec: FmuSpec) -> None:
     index = {var.name: str(i + 1) for i, var in enumerate(spec.variables)}
     outputs = ET.SubElement(structure, "Outputs")
     for var in spec.outputs:
-        ET.SubElement(outputs, "Unknown", index=index[var.name])
+        # No output depends directly on an input: a SpecSlave sets its outputs only at
+        # initialisation and in fmi2DoStep, so setting an input changes no output before
+        # the next step (dependencies="" says so; omitting it would mean "on every input").
+        ET.SubElement(outputs, "Unknown", index=index[var.name], dependencies="")
     initial = ET.SubElement(structure, "InitialUnknowns")
     for var in spec.outputs:
         if var.initial in ("approx", "calculated"):

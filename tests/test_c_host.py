@@ -1,0 +1,333 @@
+"""Every FMU in a C host: ``tests/c_host/fmi2_host.c`` loads the binaries as third-party C
+tools do (dlopen RTLD_NOW | RTLD_LOCAL, no Python in the process, an empty environment), and
+its numbers are compared with fmpy's on the same FMU; then exit status, memory over repeated
+instantiate/free, the FMI state machine and the Python-location settings of the export
+layer (``fmi_export/``)."""
+from __future__ import annotations
+
+import os
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import FMU2Slave, fmi2Error
+from fmpy.validation import validate_fmu
+
+from _hosts import compile_host, fmpy_rows, job_for, output_names, parse_rows, run_c_host
+
+COMPARE_TIME = 120.0
+"""Simulated time of the host comparison [s]: two minutes of the default experiment cover
+launch, gear changes and braking on NEDC, at a few seconds of test time."""
+
+
+@pytest.fixture(scope="module")
+def host(build_fmus, tmp_path_factory) -> Path:
+    return compile_host(tmp_path_factory.mktemp("c_host"), build_fmus.c_compiler())
+
+
+@pytest.fixture(scope="module")
+def comparison_jobs(fmu_paths, build_fmus):
+    """A job per FMU over COMPARE_TIME at its default step; a forward FMU gets, step by step,
+    the outputs of its inverse partner (fmpy run) that feed its inputs."""
+    jobs, reference = {}, {}
+    partner = {fwd: inv for inv, fwd in build_fmus.fmu_pairs(fmu_paths)}
+    for model in sorted(fmu_paths, key=lambda m: m in partner):  # inverse ones first
+        step = build_fmus.SPECS[model].default_experiment[2]
+        inputs = None
+        if model in partner:
+            inv = jobs[partner[model]]
+            names = output_names(inv)
+            rows = reference[partner[model]]
+            inputs = {name: rows[:-1, 1 + names.index(name)]
+                      for name in build_fmus.connections(partner[model], model)}
+        jobs[model] = job_for(fmu_paths[model], COMPARE_TIME, step, inputs)
+        reference[model] = fmpy_rows(jobs[model])
+    return jobs, reference
+
+
+def test_c_host_matches_fmpy(host, comparison_jobs, tmp_path):
+    """Both runs in the C host equal fmpy's to 1e-9 relative: the same Python code and the
+    same libraries compute them, only the host differs (measured here: identical)."""
+    jobs, reference = comparison_jobs
+    proc = run_c_host(host, list(jobs.values()), tmp_path)
+    assert proc.returncode == 0, (proc.returncode, proc.stdout[-1000:], proc.stderr[-3000:])
+    rows = parse_rows(proc.stdout)
+    worst = 0.0
+    for model, ref in reference.items():
+        # an FMU whose outputs do not move would make this comparison vacuous
+        assert np.ptp(ref[:, 1:], axis=0).max() > 0, f"{model}: no output changes"
+        for run in (1, 2):
+            got = rows[(model, run)]
+            assert got.shape == ref.shape, (model, run)
+            np.testing.assert_allclose(got, ref, rtol=1e-9, atol=0, err_msg=f"{model} run {run}")
+            scale = np.maximum(np.abs(ref), np.finfo(float).tiny)
+            worst = max(worst, float(np.max(np.abs(got - ref) / scale)))
+    print(f"C host vs fmpy: max relative difference {worst:g} over {len(reference)} FMUs")
+
+
+def _short_jobs(fmu_paths, build_fmus):
+    """Every FMU, two default steps: enough to import numpy and scipy and step each FMU."""
+    return [job_for(path, 2 * build_fmus.SPECS[m].default_experiment[2],
+                    build_fmus.SPECS[m].default_experiment[2]) for m, path in fmu_paths.items()]
+
+
+def test_c_host_exits_cleanly_every_time(host, fmu_paths, build_fmus, tmp_path):
+    """50 processes, each loading every FMU and running each twice, all exit 0. pythonfmu's own
+    library aborted at exit in 20 of 20 runs once scipy was imported (DESIGN.md), so 50 runs
+    make a 1-in-10 failure show up with probability 99.5%; they run on all cores."""
+    jobs = _short_jobs(fmu_paths, build_fmus)
+
+    def one(k):
+        workdir = tmp_path / f"run{k}"
+        workdir.mkdir()
+        return run_c_host(host, jobs, workdir)
+
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
+        procs = list(pool.map(one, range(50)))
+    codes = [p.returncode for p in procs]
+    assert codes.count(0) == 50, (codes, next(p.stderr[-3000:] for p in procs if p.returncode))
+    assert all(p.stdout.rstrip().endswith("DONE") for p in procs)
+    print(f"C host: {codes.count(0)} of {len(codes)} runs exited 0")
+
+
+def _rss(stdout: str) -> dict[tuple[str, int], int]:
+    out = {}
+    for line in stdout.splitlines():
+        if line.startswith("RSS "):
+            _, model, cycle, kb = line.split()
+            out[(model, int(cycle))] = int(kb)
+    return out
+
+
+CYCLES = 200
+GROWTH_LIMIT_KB = 1024
+"""Allowed resident-memory growth from cycle 20 to cycle 200 [kB]. A slave that is never
+freed keeps its ~60 variables with their closures, ~30 kB (more with results): 180 leaked
+slaves would add several MB. Measured here without a leak: below 50 kB."""
+
+
+def test_no_memory_growth_over_instantiate_free_cycles(host, fmu_paths, build_fmus, tmp_path):
+    """200 instantiate/setup/enter-initialisation/free cycles of every FMU, and 200 complete
+    cycles (initialise, step, terminate) of the FMUs with inputs, whose initialisation is
+    cheap (an inverse FMU solves its whole cycle at initialisation)."""
+    jobs = _short_jobs(fmu_paths, build_fmus)
+    proc = run_c_host(host, jobs, tmp_path, str(CYCLES), "noinit")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with_inputs = [job for job in jobs if any(v.causality == "input" for v in job.md.modelVariables)]
+    assert with_inputs, "no FMU with inputs"
+    proc_full = run_c_host(host, with_inputs, tmp_path, str(CYCLES))
+    assert proc_full.returncode == 0, proc_full.stderr[-3000:]
+    report = []
+    for what, stdout, checked in (("instantiate/free", proc.stdout, jobs),
+                                  ("full", proc_full.stdout, with_inputs)):
+        rss = _rss(stdout)
+        for job in checked:
+            growth = rss[(job.model, CYCLES)] - rss[(job.model, CYCLES // 10)]
+            report.append(f"{job.model} {what}: {growth:+d} kB")
+            assert growth < GROWTH_LIMIT_KB, report
+    print("RSS growth, cycle 20 -> 200: " + "; ".join(report))
+
+
+def test_stock_pythonfmu_binary_fails_in_the_c_host(host, fmu_paths, tmp_path):
+    """The C host does detect a loader that cannot work there: with pythonfmu's own binary in
+    place of ours it fails (undefined Py* symbols), so the checks above can fail."""
+    import pythonfmu
+
+    model = sorted(fmu_paths)[0]
+    job = job_for(fmu_paths[model], 0.2, 0.1)
+    broken = tmp_path / "broken"
+    shutil.copytree(job.unzipdir, broken)
+    stock = Path(pythonfmu.__file__).parent / "resources" / "binaries" / "linux64" / "libpythonfmu-export.so"
+    shutil.copy2(stock, broken / "binaries" / "linux64" / f"{model}.so")
+    job.unzipdir = broken
+    proc = run_c_host(host, [job], tmp_path)
+    assert proc.returncode != 0
+    assert "undefined symbol" in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("variable, value, fragment", [
+    ("INVDYN_FMU_PYTHON", "/nonexistent/bin/python", "INVDYN_FMU_PYTHON"),
+    ("INVDYN_FMU_LIBPYTHON", "/nonexistent/libpython3.so", "cannot load libpython"),
+])
+def test_python_location_override(host, fmu_paths, tmp_path, variable, value, fragment):
+    """The environment variables are read: a wrong one is a clear FMI error, not a crash."""
+    model = sorted(fmu_paths)[0]
+    job = job_for(fmu_paths[model], 0.2, 0.1)
+    jobfile = tmp_path / "job.txt"
+    jobfile.write_text("\n".join(job.lines()) + "\n")
+    import subprocess
+
+    proc = subprocess.run([str(host), str(jobfile)], env={variable: value}, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)  # the host's own error exit
+    assert "fmi2Instantiate returned NULL" in proc.stderr and fragment in proc.stderr, proc.stderr
+
+
+def test_override_points_at_another_environment(host, fmu_paths, tmp_path):
+    """INVDYN_FMU_PYTHON selects the Python the FMU starts: here the base interpreter of this
+    environment (no numpy), so the slave's import fails with its traceback in the FMI log."""
+    import sys
+
+    base = Path(sys.base_prefix) / "bin" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+    try:
+        import subprocess
+
+        has_numpy = subprocess.run([str(base), "-c", "import numpy"], capture_output=True).returncode == 0
+    except OSError:
+        pytest.fail(f"no base interpreter at {base}")
+    model = sorted(fmu_paths)[0]
+    job = job_for(fmu_paths[model], 0.2, 0.1)
+    jobfile = tmp_path / "job.txt"
+    jobfile.write_text("\n".join(job.lines()) + "\n")
+    proc = subprocess.run([str(host), str(jobfile)], env={"INVDYN_FMU_PYTHON": str(base)},
+                          capture_output=True, text=True, timeout=120)
+    if has_numpy:  # a base Python with numpy and scipy runs the FMU as well as the venv
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    else:
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        assert "Traceback" in proc.stderr and "numpy" in proc.stderr, proc.stderr[-2000:]
+
+
+# --------------------------------------------------------------------------- FMI compliance
+
+def test_every_fmu_validates_and_declares_no_direct_feedthrough(fmu_paths):
+    for model, path in fmu_paths.items():
+        assert not validate_fmu(str(path)), model
+        md = read_model_description(str(path))
+        assert md.coSimulation.canHandleVariableCommunicationStepSize
+        start, stop, step = (float(x) for x in (md.defaultExperiment.startTime,
+                                                md.defaultExperiment.stopTime,
+                                                md.defaultExperiment.stepSize))
+        assert 0 < step <= stop - start, model
+        assert all(u.dependencies == [] for u in md.outputs), model
+        for v in md.modelVariables:  # the combinations FMI 2.0 allows (table in 2.2.7)
+            assert (v.causality, v.variability, v.initial) in {
+                ("parameter", "fixed", "exact"), ("parameter", "tunable", "exact"),
+                ("input", "continuous", "exact"), ("input", "discrete", "exact"),
+                ("output", "continuous", "calculated"), ("output", "discrete", "calculated"),
+            }, (model, v.name, v.causality, v.variability, v.initial)
+
+
+_LOGGERS = []
+"""Every logger handed to fmpy's logger proxy, kept alive: the proxy keeps a global pointer to
+the last one it wrapped, which a later fmpy instance with default callbacks would call."""
+
+
+class _Logged:
+    """An fmpy instance with debug logging on, collecting the FMI log."""
+
+    def __init__(self, path, guid=None):
+        from fmpy import extract
+
+        self.md = read_model_description(str(path))
+        self.messages = []
+        self.fmu = FMU2Slave(guid=guid or self.md.guid, unzipDirectory=extract(str(path)),
+                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName="x")
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+
+    def instantiate(self):
+        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+        from ctypes import byref
+
+        from fmpy.logging import addLoggerProxy
+
+        self.callbacks = fmi2CallbackFunctions()
+        self.callbacks.logger = fmi2CallbackLoggerTYPE(
+            lambda env, name, status, cat, msg: self.messages.append((status, msg.decode())))
+        addLoggerProxy(byref(self.callbacks))
+        _LOGGERS.append(self.callbacks)
+        self.fmu.instantiate(callbacks=self.callbacks, loggingOn=True)
+        return self
+
+    def errors(self):
+        return "\n".join(m for s, m in self.messages if s == fmi2Error)
+
+
+def test_wrong_guid_is_refused(fmu_paths):
+    model = sorted(fmu_paths)[0]
+    inst = _Logged(fmu_paths[model], guid="{00000000-0000-0000-0000-000000000000}")
+    with pytest.raises(Exception, match="Failed to instantiate"):
+        inst.instantiate()
+    assert "does not match" in inst.errors()
+
+
+def _expect_error(call, inst, fragment):
+    with pytest.raises(FMICallException) as info:
+        call()
+    assert info.value.status == fmi2Error
+    assert fragment in inst.errors(), inst.messages
+
+
+def test_calls_in_the_wrong_state_are_errors(fmu_paths):
+    """Every FMU: each misuse is fmi2Error with a reason, and the instance survives."""
+    for model, path in fmu_paths.items():
+        inst = _Logged(path).instantiate()
+        fmu = inst.fmu
+        _expect_error(lambda: fmu.doStep(0.0, 0.1), inst, "not allowed in state 'instantiated'")
+        _expect_error(lambda: fmu.exitInitializationMode(), inst, "not allowed")
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        _expect_error(lambda: fmu.enterInitializationMode(), inst, "not allowed in state 'initialization mode'")
+        fmu.exitInitializationMode()
+        output = next(v for v in inst.md.modelVariables if v.causality == "output" and v.type == "Real")
+        _expect_error(lambda: fmu.setReal([output.valueReference], [1.0]), inst, "cannot be set")
+        _expect_error(lambda: fmu.getReal([10 ** 6]), inst, "no variable has value reference")
+        _expect_error(lambda: fmu.getFMUState(), inst, "canGetAndSetFMUstate is false")
+        fmu.reset()  # back to a working instance
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        fixed = next(v for v in inst.md.modelVariables if v.causality == "parameter"
+                     and v.variability == "fixed" and v.type == "Real")
+        _expect_error(lambda: fmu.setReal([fixed.valueReference], [1.0]), inst, "fixed")
+        fmu.reset()
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        fmu.doStep(0.0, 0.1)
+        fmu.terminate()
+        _expect_error(lambda: fmu.doStep(0.1, 0.1), inst, "not allowed in state 'terminated'")
+        fmu.fmi2FreeInstance(fmu.component)
+
+
+def test_reset_reproduces_the_first_run(fmu_paths, build_fmus):
+    for model, path in fmu_paths.items():
+        inst = _Logged(path).instantiate()
+        fmu, outputs = inst.fmu, [v.valueReference for v in inst.md.modelVariables
+                                  if v.causality == "output" and v.type == "Real"]
+        runs = []
+        for _ in range(2):
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+            fmu.exitInitializationMode()
+            for k in range(5):
+                fmu.doStep(k * 0.1, 0.1)
+            runs.append(fmu.getReal(outputs))
+            fmu.reset()
+        assert runs[0] == runs[1], model
+        fmu.fmi2FreeInstance(fmu.component)
+
+
+def test_python_exception_is_fmi2error_with_traceback(fmu_paths):
+    """A failing slave: fmi2Error (not fmi2Fatal), the traceback in the FMI log, and the
+    instance can be reset and run."""
+    for model, path in fmu_paths.items():
+        inst = _Logged(path).instantiate()
+        fmu = inst.fmu
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        param = next(v for v in inst.md.modelVariables if v.causality == "parameter"
+                     and v.type == "Real" and v.max is not None)
+        fmu.setReal([param.valueReference], [float(param.max) * 10 + 1])
+        _expect_error(fmu.exitInitializationMode, inst, "Traceback (most recent call last)")
+        assert param.name in inst.errors()
+        fmu.reset()
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        fmu.doStep(0.0, 0.1)
+        fmu.fmi2FreeInstance(fmu.component)
