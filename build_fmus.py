@@ -532,7 +532,10 @@ def export_cross_check(fmus: dict[str, Path], repo_dir: Path, *, tool: str = "in
     for model in order:
         spec = SPECS[model]
         start, stop, step = spec.default_experiment
+        # start from an estimate (about 22 characters a value) so that usually one run does
         factor = 1
+        while (stop - start) / (step * factor) * 22 * (1 + len(spec.outputs)) > 0.9 * limit:
+            factor *= 2
         while True:
             interval = step * factor
             inputs = None
@@ -549,7 +552,7 @@ def export_cross_check(fmus: dict[str, Path], repo_dir: Path, *, tool: str = "in
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
         shutil.copy2(fmus[model], folder / f"{model}.fmu")
-        write_csv(folder / f"{model}_ref.csv", result)
+        write_csv(folder / f"{model}_ref.csv", result, columns=[v.name for v in spec.outputs])
         if inputs is not None:
             write_csv(folder / f"{model}_in.csv", inputs)
         (folder / f"{model}_ref.opt").write_text(

@@ -168,28 +168,22 @@ def test_python_location_override(host, fmu_paths, tmp_path, variable, value, fr
 
 
 def test_override_points_at_another_environment(host, fmu_paths, tmp_path):
-    """INVDYN_FMU_PYTHON selects the Python the FMU starts: here the base interpreter of this
-    environment (no numpy), so the slave's import fails with its traceback in the FMI log."""
+    """INVDYN_FMU_PYTHON selects the environment: an empty virtual environment of the same
+    Python (no numpy) makes the slave's import fail, with the traceback in the FMI log."""
+    import subprocess
     import sys
+    import venv
 
-    base = Path(sys.base_prefix) / "bin" / f"python{sys.version_info.major}.{sys.version_info.minor}"
-    try:
-        import subprocess
-
-        has_numpy = subprocess.run([str(base), "-c", "import numpy"], capture_output=True).returncode == 0
-    except OSError:
-        pytest.fail(f"no base interpreter at {base}")
+    venv.EnvBuilder(with_pip=False, symlinks=True).create(tmp_path / "empty")
     model = sorted(fmu_paths)[0]
     job = job_for(fmu_paths[model], 0.2, 0.1)
     jobfile = tmp_path / "job.txt"
     jobfile.write_text("\n".join(job.lines()) + "\n")
-    proc = subprocess.run([str(host), str(jobfile)], env={"INVDYN_FMU_PYTHON": str(base)},
+    python = tmp_path / "empty" / "bin" / Path(sys.executable).name
+    proc = subprocess.run([str(host), str(jobfile)], env={"INVDYN_FMU_PYTHON": str(python)},
                           capture_output=True, text=True, timeout=120)
-    if has_numpy:  # a base Python with numpy and scipy runs the FMU as well as the venv
-        assert proc.returncode == 0, proc.stderr[-2000:]
-    else:
-        assert proc.returncode == 2, proc.stderr[-2000:]
-        assert "Traceback" in proc.stderr and "numpy" in proc.stderr, proc.stderr[-2000:]
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" in proc.stderr and "No module named 'numpy'" in proc.stderr, proc.stderr[-2000:]
 
 
 # --------------------------------------------------------------------------- FMI compliance

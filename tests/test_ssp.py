@@ -1,0 +1,123 @@
+"""The FMUs in libcosim (OSP, through libcosimpy), a C++ host independent of fmpy: each FMU
+on its own, and each inverse/forward pair as the SSP 1.0 system that build_fmus.py writes
+(the inverse FMU's outputs wired to the forward FMU's inputs of the same name)."""
+from __future__ import annotations
+
+import zipfile
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.ssp.ssd import read_ssd
+
+from _hosts import fmpy_rows, job_for, output_names
+
+from libcosimpy.CosimExecution import CosimExecution
+from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+from libcosimpy.CosimObserver import CosimObserver
+from libcosimpy.CosimSlave import CosimLocalSlave
+
+SIM_TIME = 60.0
+"""Simulated time in libcosim [s]: the first minute of the default experiment (launch,
+gear changes, a stop on NEDC) in a few seconds."""
+
+NS = 1_000_000_000  # libcosim counts time in integer nanoseconds
+
+
+def _close(got: np.ndarray, ref: np.ndarray, what: str) -> float:
+    """libcosim passes time as integer nanoseconds, so its communication points differ from
+    fmpy's k*h in the last bits and the results by round-off, amplified by the integration:
+    1e-9 relative, with a floor of 1e-9 of each output's largest magnitude for values that
+    cross zero (measured here: below 1e-12 of the largest magnitude)."""
+    scale = np.max(np.abs(ref), axis=0)
+    error = np.abs(got - ref)
+    bad = error > 1e-9 * np.abs(ref) + 1e-9 * scale
+    assert not bad.any(), f"{what}: {bad.sum()} values differ, worst {error.max():g}"
+    return float(np.max(error / np.maximum(scale, 1e-300)))
+
+
+class _Recorder:
+    """Steps a libcosim execution and records every output of the given slaves."""
+
+    def __init__(self, execution: CosimExecution):
+        self.execution = execution
+        self.observer = CosimObserver.create_last_value()
+        execution.add_observer(observer=self.observer)
+
+    def run(self, slaves: dict[str, tuple[int, object]], n_steps: int) -> dict[str, np.ndarray]:
+        """slaves: model -> (slave index, model description); rows after each step."""
+        outputs = {m: [(v.type, v.valueReference) for v in md.modelVariables
+                       if v.causality == "output" and v.type in ("Real", "Integer")]
+                   for m, (_, md) in slaves.items()}
+        rows = {m: [] for m in slaves}
+        for _ in range(n_steps):
+            assert self.execution.step(), "libcosim step failed"
+            for model, (index, _) in slaves.items():
+                real = [vr for t, vr in outputs[model] if t == "Real"]
+                integer = [vr for t, vr in outputs[model] if t == "Integer"]
+                r = dict(zip(real, self.observer.last_real_values(index, real))) if real else {}
+                i = dict(zip(integer, self.observer.last_integer_values(index, integer))) if integer else {}
+                rows[model].append([r[vr] if t == "Real" else i[vr] for t, vr in outputs[model]])
+        return {m: np.array(v, dtype=float) for m, v in rows.items()}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def quiet_libcosim():
+    log_output_level(CosimLogLevel.ERROR)
+
+
+@pytest.fixture(scope="module")
+def ssp_paths(fmu_paths, build_fmus, tmp_path_factory):
+    return build_fmus.build_ssp(fmu_paths, tmp_path_factory.mktemp("ssp"))
+
+
+def test_each_fmu_runs_in_libcosim(fmu_paths, build_fmus):
+    """Every FMU alone in libcosim (inputs at their start values) equals fmpy's run."""
+    worst = 0.0
+    for model, path in fmu_paths.items():
+        step = build_fmus.SPECS[model].default_experiment[2]
+        n = int(round(SIM_TIME / step))
+        execution = CosimExecution.from_step_size(step_size=round(step * NS))
+        index = execution.add_local_slave(CosimLocalSlave(fmu_path=str(path), instance_name=model))
+        got = _Recorder(execution).run({model: (index, read_model_description(str(path)))}, n)[model]
+        ref = fmpy_rows(job_for(path, n * step, step))[1:, 1:]
+        assert np.ptp(ref, axis=0).max() > 0, f"{model}: no output changes"
+        worst = max(worst, _close(got, ref, model))
+    print(f"libcosim vs fmpy, each FMU: max difference {worst:g} of the largest magnitude")
+
+
+def test_every_pair_has_a_valid_system_description(fmu_paths, build_fmus, ssp_paths):
+    pairs = build_fmus.fmu_pairs(fmu_paths)
+    assert pairs and len(ssp_paths) == len(pairs)
+    for inverse, forward in pairs:
+        path = ssp_paths[inverse[: -len("Inverse")]]
+        ssd = read_ssd(str(path), validate=True)  # against the SSP 1.0 schema
+        wires = {(c.startElement, c.startConnector, c.endElement, c.endConnector)
+                 for c in ssd.system.connections}
+        assert wires == {(inverse, n, forward, n) for n in build_fmus.connections(inverse, forward)}
+        with zipfile.ZipFile(path) as zf:
+            assert {f"resources/{inverse}.fmu", f"resources/{forward}.fmu"} <= set(zf.namelist())
+
+
+def test_ssp_runs_in_libcosim(fmu_paths, build_fmus, ssp_paths):
+    """Each pair's SSP in libcosim: the forward FMU, fed by the inverse FMU's outputs from the
+    previous communication point, equals the same wiring done by hand in fmpy."""
+    worst = 0.0
+    for inverse, forward in build_fmus.fmu_pairs(fmu_paths):
+        step = build_fmus.SPECS[inverse].default_experiment[2]
+        n = int(round(SIM_TIME / step))
+        execution = CosimExecution.from_ssp_file(str(ssp_paths[inverse[: -len("Inverse")]]),
+                                                 step_size=round(step * NS))
+        slaves = {m: (execution.slave_index_from_instance_name(m), read_model_description(str(fmu_paths[m])))
+                  for m in (inverse, forward)}
+        got = _Recorder(execution).run(slaves, n)
+
+        inv_job = job_for(fmu_paths[inverse], n * step, step)
+        inv_rows = fmpy_rows(inv_job)
+        names = output_names(inv_job)
+        inputs = {name: inv_rows[:-1, 1 + names.index(name)] for name in build_fmus.connections(inverse, forward)}
+        fwd_rows = fmpy_rows(job_for(fmu_paths[forward], n * step, step, inputs))
+        assert np.ptp(fwd_rows[:, 1:], axis=0).max() > 0, f"{forward}: no output changes"
+        worst = max(worst, _close(got[inverse], inv_rows[1:, 1:], inverse),
+                    _close(got[forward], fwd_rows[1:, 1:], f"{forward} in {inverse[:-7]}.ssp"))
+    print(f"libcosim SSP vs fmpy wiring: max difference {worst:g} of the largest magnitude")
