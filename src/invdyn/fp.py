@@ -1,0 +1,338 @@
+"""Flexible power train (FP), Froberg & Nielsen 2008 Sec. IV-A, eqs. (31)-(36), as one definition.
+
+States x = (v, omega_e, theta_d, p_i): vehicle speed, engine speed, driveshaft twist (wheel
+side) and intake manifold pressure. Inputs u = (A_eff, brake_force, drive_ratio), the last one
+gearbox times final drive, 0 in neutral. Output y = v.
+
+Vehicle, engine, gearbox and road load are those of SP (:mod:`invdyn.sp`, called, not
+copied); FP adds a torsionally flexible driveshaft, stiffness k and damping c, between the
+gearbox output and the wheels. With i = drive_ratio, r = wheel radius, eta = driveline
+efficiency, m_w = vehicle mass + wheel inertia / r^2:
+
+clutch locked (in gear), :func:`rhs_locked`::
+
+    theta_d' = omega_e / i - v / r
+    T_s      = k theta_d + c theta_d'                     shaft torque at the wheels
+    v'       = (T_s / r - F_road(v) - F_b) / m_w
+    omega_e' = (T_e(omega_e, p_i) - T_s / (i eta)) / J_e
+    p_i'     = manifold pressure rate(omega_e, p_i, A_eff)
+
+clutch slipping or open, :func:`rhs_slipping` (the engine held at idle speed omega_idle by
+the idle controller and the driver's clutch, omega_e' = 0; the gearbox side is massless so
+the clutch passes the engine torque)::
+
+    T_s      = i eta T_e(omega_idle, p_i)                 0 in neutral: the twist relaxes
+    theta_d' = (T_s - k theta_d) / c
+    v'       = (T_s / r - F_road(v) - F_b) / m_w
+    p_i'     = manifold pressure rate(omega_idle, p_i, A_eff)
+
+Both are affine in A_eff and brake_force and use only ``ops`` and arithmetic, so the inversion
+engine evaluates them with sympy. The clutch rules shared by the forward stepper
+(:mod:`invdyn.fp_forward`) and the inverse are :func:`change_gear` (gear changes),
+:func:`clutch_output_speed` (the lock-up event while slipping) and :func:`lock_up`.
+The dry-friction brake at standstill is :func:`acceleration`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import sp
+from .modeldef import Mode, ModelDefinition, Signal, param_field
+from .ops import NUMERIC
+from .sp import SPParams
+
+#: Clutch states of the forward stepper and the inverse walker.
+CLUTCH_STATES = ("open", "slipping", "locked")
+
+
+@dataclass(frozen=True)
+class FPParams(SPParams):
+    """Parameters of the flexible power train: :class:`~invdyn.sp.SPParams` plus the driveshaft.
+
+    A subclass: every SP field keeps its default, unit and range, and SP's ``__post_init__``
+    validates the two new fields from their metadata as well. The driveshaft values are a
+    lumped wheel-side torsional compliance (both half shafts, the clutch damper springs and
+    the tyre carcass reflected to the wheels). Linearised about steady speed with the clutch
+    locked, the first driveline ("shuffle") mode is at 2.0 Hz in 1st gear (damping ratio
+    0.17), 4.9 Hz in 3rd (0.37) and 8.1 Hz in 5th (0.59; the engine inertia seen through a
+    small ratio is light): a typical passenger car has 2-8 Hz and a lightly damped 1st gear.
+    The zero dynamics of the traction inverse have the eigenvalue -k/c = -42 1/s, faster than
+    the intake manifold (about -13.5 1/s at 50 km/h in 3rd): the paper's remark that they are
+    slower would need c > 270 N m s/rad, which overdamps the shuffle from 3rd gear up.
+    """
+
+    driveshaft_stiffness: float = param_field(
+        3600.0, "N.m/rad",
+        "Torsional stiffness k of both driveshafts together, wheel side, lumping clutch damper and "
+        "tyre compliance: shuffle mode 2.0 Hz (1st gear) to 8.1 Hz (5th gear).", 100.0, 1e7)
+    driveshaft_damping: float = param_field(
+        85.0, "N.m.s/rad",
+        "Torsional damping c of the driveshafts, wheel side: shuffle damping ratio 0.17 in 1st gear "
+        "(modest, so shuffle shows); zero dynamics eigenvalue -k/c = -42 1/s.", 1.0, 1e5)
+
+    def __post_init__(self):
+        super().__post_init__()
+
+
+# ----------------------------------------------------------------------------- building blocks
+def wheel_mass(P: SPParams):
+    """Vehicle mass plus the wheel inertia seen at the contact patch, m_w. [kg]"""
+    return P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+
+
+def twist_rate_locked(x, drive_ratio, P: FPParams):
+    """Driveshaft twist rate with the clutch locked, omega_e / i - v / r (i > 0). [rad/s]"""
+    return x["omega_e"] / drive_ratio - x["v"] / P.wheel_radius
+
+
+def shaft_torque_locked(x, drive_ratio, P: FPParams):
+    """Shaft torque at the wheels with the clutch locked, k theta_d + c theta_d'. [N m]"""
+    return P.driveshaft_stiffness * x["theta_d"] + P.driveshaft_damping * twist_rate_locked(x, drive_ratio, P)
+
+
+def shaft_torque_slipping(x, drive_ratio, P: FPParams, ops=NUMERIC):
+    """Shaft torque at the wheels with the clutch slipping or open, i eta T_e(omega_idle, p_i). [N m]"""
+    return drive_ratio * P.driveline_efficiency * sp.engine_torque(P.idle_speed, x["p_i"], P, ops)
+
+
+def twist_rate_slipping(x, drive_ratio, P: FPParams, ops=NUMERIC):
+    """Driveshaft twist rate with the clutch slipping or open, (T_s - k theta_d) / c. [rad/s]"""
+    T_s = shaft_torque_slipping(x, drive_ratio, P, ops)
+    return (T_s - P.driveshaft_stiffness * x["theta_d"]) / P.driveshaft_damping
+
+
+def shaft_torque(x, drive_ratio, clutch: str, P: FPParams):
+    """Shaft torque at the wheels in clutch state ``clutch`` (see :data:`CLUTCH_STATES`). [N m]"""
+    _check_clutch(clutch)
+    return shaft_torque_locked(x, drive_ratio, P) if clutch == "locked" else shaft_torque_slipping(x, drive_ratio, P)
+
+
+def clutch_output_speed(x, drive_ratio, P: FPParams, ops=NUMERIC):
+    """Speed of the clutch's gearbox side while slipping, omega_c = i (theta_d' + v / r). [rad/s]
+
+    The clutch locks when it reaches idle speed (then omega_e = idle = omega_c, continuous).
+    """
+    return drive_ratio * (twist_rate_slipping(x, drive_ratio, P, ops) + x["v"] / P.wheel_radius)
+
+
+class _KinkedAbsOps:
+    """An ``ops`` backend whose ``abs`` has DiracDelta-free derivatives (sympy backend only).
+
+    The drag term v |v| of :func:`invdyn.sp.road_load` is differentiated three times in
+    FP's traction mode (relative degree 3); sympy's d sign(v)/dv = 2 DiracDelta(v) cannot be
+    printed as numpy code. Away from v = 0 the derivative of sign is 0, and at v = 0 it only
+    ever multiplies v. This backend gives abs -> sign -> 0; every other name is ``base``'s.
+    """
+
+    _abs = None
+
+    def __init__(self, base):
+        self._base = base
+
+    def __getattr__(self, name):
+        return getattr(self._base, name)
+
+    @property
+    def abs(self):
+        if _KinkedAbsOps._abs is None:
+            import sympy
+
+            # named like sympy's classes so that the code printers print them as abs and sign
+            class sign(sympy.sign):
+                def fdiff(self, argindex=1):
+                    return sympy.S.Zero
+
+                def _eval_derivative(self, x):
+                    return sympy.S.Zero
+
+            class Abs(sympy.Abs):
+                def fdiff(self, argindex=1):
+                    return sign(self.args[0])
+
+                def _eval_derivative(self, x):
+                    return sympy.Derivative(self.args[0], x, evaluate=True) * sign(self.args[0])
+
+            _KinkedAbsOps._abs = Abs
+        return _KinkedAbsOps._abs
+
+
+def _road_ops(ops):
+    return _KinkedAbsOps(ops) if getattr(ops, "name", "") == "symbolic" else ops
+
+
+def _vehicle_rate(v, T_s, brake_force, P, ops):
+    road, _ = sp.road_load(v, P, _road_ops(ops))
+    return (T_s / P.wheel_radius - road - brake_force) / wheel_mass(P)
+
+
+# ----------------------------------------------------------------------------- model equations
+def rhs_locked(x, u, P: FPParams, ops=NUMERIC):
+    """dx/dt with the clutch locked (in gear), affine in A_eff and brake_force.
+
+    Returns rates of v [m/s2], omega_e [rad/s2], theta_d [rad/s], p_i [Pa/s]. Valid while
+    moving and for drive_ratio > 0; :func:`acceleration` adds the standstill hold.
+    """
+    v, omega, p, i = x["v"], x["omega_e"], x["p_i"], u["drive_ratio"]
+    dtheta = omega / i - v / P.wheel_radius
+    T_s = P.driveshaft_stiffness * x["theta_d"] + P.driveshaft_damping * dtheta
+    domega = (sp.engine_torque(omega, p, P, ops) - T_s / (i * P.driveline_efficiency)) / P.engine_inertia
+    return {"v": _vehicle_rate(v, T_s, u["brake_force"], P, ops), "omega_e": domega, "theta_d": dtheta,
+            "p_i": sp.manifold_pressure_rate(omega, p, u["A_eff"], P, ops)}
+
+
+def rhs_slipping(x, u, P: FPParams, ops=NUMERIC):
+    """dx/dt with the clutch slipping (i > 0) or open (i = 0), engine held at P.idle_speed.
+
+    omega_e is a held state: its rate is 0 and its value is not used (the equations use
+    ``P.idle_speed``). Affine in A_eff and brake_force.
+    """
+    v, p, i = x["v"], x["p_i"], u["drive_ratio"]
+    T_s = i * P.driveline_efficiency * sp.engine_torque(P.idle_speed, p, P, ops)
+    dtheta = (T_s - P.driveshaft_stiffness * x["theta_d"]) / P.driveshaft_damping
+    return {"v": _vehicle_rate(v, T_s, u["brake_force"], P, ops), "omega_e": 0.0 * v, "theta_d": dtheta,
+            "p_i": sp.manifold_pressure_rate(P.idle_speed, p, u["A_eff"], P, ops)}
+
+
+#: The model's default right-hand side (traction and braking in gear).
+rhs = rhs_locked
+
+_RHS = {"open": rhs_slipping, "slipping": rhs_slipping, "locked": rhs_locked}
+
+
+def rhs_for(clutch: str):
+    """The right-hand side of clutch state ``clutch``: rhs_locked or rhs_slipping."""
+    _check_clutch(clutch)
+    return _RHS[clutch]
+
+
+def output(x, P: FPParams, ops=NUMERIC):
+    """y = v. [m/s]"""
+    return {"v": x["v"]}
+
+
+def acceleration(x, u, clutch: str, P: FPParams):
+    """dv/dt of the forward model with the dry-friction brake, as :func:`invdyn.sp.acceleration`. [m/s2]
+
+    The brake opposes motion; at standstill (v <= 0) the vehicle is held unless the drive
+    force T_s / r - F_road(0) exceeds the brake force, and it never rolls backwards.
+    """
+    T_s = shaft_torque(x, u["drive_ratio"], clutch, P)
+    road, _ = sp.road_load(x["v"], P)
+    net = T_s / P.wheel_radius - road
+    moving = (np.asarray(x["v"]) > 0.0) | (net > u["brake_force"])
+    return np.where(moving, (net - u["brake_force"]) / wheel_mass(P), 0.0)
+
+
+def idle_state(P: FPParams):
+    """Idle in neutral at exactly P.idle_speed: (omega_idle [rad/s], p_i [Pa], A_eff [m2]).
+
+    FP's engine is held at ``P.idle_speed`` while the clutch is open or slips, whereas
+    :func:`invdyn.sp.idle_state` idles at SP's smooth-maximum engine speed at standstill
+    (1.4 % higher); this is the same construction at P.idle_speed, so the idle state is an
+    equilibrium of :func:`rhs_slipping` in neutral (zero net torque, stationary p_i).
+    """
+    omega = float(P.idle_speed)
+    p = -sp.engine_torque(omega, 0.0, P) / (sp.engine_torque(omega, 1.0, P) - sp.engine_torque(omega, 0.0, P))
+    area = sp.cylinder_air_flow(omega, p, P) / sp.throttle_flow(1.0, p, P)
+    if area <= P.throttle_area_min:
+        raise ValueError(f"throttle_area_min = {P.throttle_area_min:g} m2 lets more air through than the engine "
+                         f"needs at idle ({area:g} m2 holds idle): choose a smaller closed-throttle area")
+    return omega, float(p), float(area)
+
+
+def nominal(P: FPParams):
+    """Steady 50 km/h in third gear, clutch locked: the operating point for beta and the linearisation.
+
+    theta_d' = 0, so omega_e = i v / r; the shaft carries the road load, T_s = r F_road =
+    k theta_d, and the engine delivers T_s / (i eta).
+    """
+    v, ratio = 50.0 / 3.6, float(sp.total_ratio(3, P))
+    omega = ratio * v / P.wheel_radius
+    T_s = P.wheel_radius * float(sp.road_load(v, P)[0])
+    T_e = T_s / (ratio * P.driveline_efficiency)
+    c0 = float(sp.engine_torque(omega, 0.0, P))
+    c1 = float(sp.engine_torque(omega, 1.0, P)) - c0
+    p = (T_e - c0) / c1
+    area = sp.cylinder_air_flow(omega, p, P) / sp.throttle_flow(1.0, p, P)
+    x = {"v": v, "omega_e": float(omega), "theta_d": T_s / P.driveshaft_stiffness, "p_i": float(p)}
+    return x, {"A_eff": float(area), "brake_force": 0.0, "drive_ratio": ratio}
+
+
+# ----------------------------------------------------------------------------- clutch rules
+def _check_clutch(clutch):
+    if clutch not in _RHS:
+        raise ValueError(f"clutch state {clutch!r} is not one of {CLUTCH_STATES}")
+
+
+def lock_up(x, P: FPParams) -> dict:
+    """The state at the lock-up event while slipping: omega_e = idle (= omega_c there)."""
+    return {**x, "omega_e": float(P.idle_speed)}
+
+
+def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams):
+    """Apply a gear change (total ratios, 0 = neutral) to the state and the clutch state.
+
+    The rules, shared by the forward stepper and the inverse:
+
+    * to neutral (``ratio_new == 0``): clutch open, omega_e := idle (a documented reset: the
+      idle controller is ideal);
+    * locked, g -> g' > 0: stay locked, omega_e := omega_e i'/i (theta_d' and T_s continuous);
+    * open (neutral) -> g > 0: if i v / r >= idle, lock at once with
+      omega_e := i (theta_d'_now + v / r), theta_d'_now the twist rate just before (open mode:
+      (T_s - k theta_d) / c with T_s = 0), so T_s is continuous; else slip;
+    * slipping, g -> g' > 0: stay slipping with the new ratio;
+    * slipping with i > 0 and the clutch output speed omega_c (:func:`clutch_output_speed`,
+      new ratio) already at or above idle: lock at once with omega_e := omega_c, which keeps
+      theta_d' and T_s of the slipping mode (omega_c is continuous in time while the ratio is
+      fixed, so this happens only at a gear change; the lock-up event handles the rest).
+
+    Returns (x, clutch) as a new dict and one of :data:`CLUTCH_STATES`.
+    """
+    _check_clutch(clutch)
+    if not (np.isfinite(ratio_new) and ratio_new >= 0.0 and np.isfinite(ratio_old) and ratio_old >= 0.0):
+        raise ValueError(f"drive ratios must be finite and >= 0, got {ratio_old} -> {ratio_new}")
+    x = {k: float(val) for k, val in x.items()}
+    idle = float(P.idle_speed)
+    if ratio_new == 0.0:
+        return {**x, "omega_e": idle}, "open"
+    if clutch == "locked":
+        if ratio_old == 0.0:
+            raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
+        return {**x, "omega_e": x["omega_e"] * ratio_new / ratio_old}, "locked"
+    if clutch == "open" or ratio_old == 0.0:
+        if ratio_new * x["v"] / P.wheel_radius >= idle:
+            rate_now = float(twist_rate_slipping(x, ratio_old, P))
+            return {**x, "omega_e": ratio_new * (rate_now + x["v"] / P.wheel_radius)}, "locked"
+    x = {**x, "omega_e": idle}
+    omega_c = float(clutch_output_speed(x, ratio_new, P))
+    if omega_c >= idle:
+        return {**x, "omega_e": omega_c}, "locked"
+    return x, "slipping"
+
+
+MODEL = ModelDefinition(
+    name="FP",
+    description="Flexible power train: vehicle speed, engine speed, driveshaft twist and intake manifold "
+                "pressure, eqs. (31)-(36).",
+    params=FPParams,
+    states=(Signal("v", "m/s", "Vehicle speed"),
+            Signal("omega_e", "rad/s", "Engine speed"),
+            Signal("theta_d", "rad", "Driveshaft twist at the wheels (both shafts together)"),
+            Signal("p_i", "Pa", "Intake manifold pressure")),
+    inputs=(Signal("A_eff", "m2", "Effective throttle area"),
+            Signal("brake_force", "N", "Brake force at the wheels (opposes motion)"),
+            Signal("drive_ratio", "1", "Gearbox times final drive ratio, 0 in neutral")),
+    outputs=(Signal("v", "m/s", "Vehicle speed"),),
+    rhs=rhs_locked, output=output, nominal=nominal,
+    modes=(Mode("traction", free=("A_eff",), rhs=rhs_locked,
+                description="clutch locked, throttle tracks the speed, brake released"),
+           Mode("braking", free=("brake_force",), rhs=rhs_locked,
+                description="clutch locked, brake tracks the speed, throttle held"),
+           Mode("launch", free=("A_eff",), held_states=("omega_e",), rhs=rhs_slipping,
+                description="clutch slipping, engine held at idle, throttle tracks the speed"),
+           Mode("coast", free=("brake_force",), held_states=("omega_e",), rhs=rhs_slipping,
+                description="clutch slipping or open (drive_ratio 0: neutral), engine at idle, brake tracks the speed")),
+    generated="invdyn.generated.fp_inverse",
+)
