@@ -1,0 +1,320 @@
+"""Forward dynamic simulation of the flexible power train (FP).
+
+The same two users as :mod:`invdyn.forward` has for SP, on FP's equations (:mod:`invdyn.fp`):
+
+* :class:`FPForwardStepper` advances the model over one communication step with the inputs
+  held (the forward FMU, the open-loop round trip), same interface as
+  :class:`invdyn.forward.SPForwardStepper` plus the gear and clutch state in its outputs.
+* :func:`simulate_forward_pid_fp` closes the loop with the paper's PID driver
+  (:class:`invdyn.forward.PIDDriver`) tracking the raw cycle, for the Fig. 7/8 comparison.
+
+Both integrate with :func:`integrate_fp`: LSODA between events, with three terminal events
+that switch the hybrid state exactly where it changes instead of chattering on a kink:
+
+* stop: the speed reaches 0 while moving; the dry-friction brake then holds the vehicle
+  (speed rate 0) while the drive force does not exceed the brake force;
+* release: at rest, the drive force T_s / r - F_road(0) rises past the brake force;
+* lock-up: while the clutch slips in gear, its output speed omega_c reaches idle
+  (:func:`invdyn.fp.clutch_output_speed`); the clutch locks with omega_e = idle = omega_c.
+
+Gear changes happen at the start of a step with the rules of :func:`invdyn.fp.change_gear`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time as _time
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from . import fp, sp
+from .cycles import Cycle, with_rest_lead_in
+from .forward import PIDDriver, check_inputs
+from .results import SimulationResult
+from .tracking import check_tracking
+
+#: Absolute tolerances: v [m/s], omega_e [rad/s], theta_d [rad], p_i [Pa], fuel [kg], distance [m].
+ATOL = (1e-7, 1e-5, 1e-9, 1e-2, 1e-10, 1e-6)
+_STATES = ("v", "omega_e", "theta_d", "p_i")
+_MAX_EVENTS = 1000
+
+
+def _x(z, at_rest=False) -> dict:
+    return {"v": 0.0 if at_rest else float(z[0]), "omega_e": float(z[1]), "theta_d": float(z[2]),
+            "p_i": float(z[3])}
+
+
+def _u(A_eff, brake_force, ratio) -> dict:
+    return {"A_eff": A_eff, "brake_force": brake_force, "drive_ratio": ratio}
+
+
+def model_rates(z, A_eff, brake_force, ratio, clutch, at_rest, P: fp.FPParams) -> list:
+    """Rates of (v, omega_e, theta_d, p_i, fuel mass, distance) in clutch state ``clutch``.
+
+    ``at_rest``: the brake holds the vehicle, v = 0 and v' = 0.
+    """
+    x = _x(z, at_rest)
+    r = fp.rhs_for(clutch)(x, _u(A_eff, brake_force, ratio), P)
+    omega = x["omega_e"] if clutch == "locked" else P.idle_speed
+    return [0.0 if at_rest else float(r["v"]), float(r["omega_e"]), float(r["theta_d"]), float(r["p_i"]),
+            float(sp.fuel_rate(omega, x["p_i"], P)), x["v"]]
+
+
+def drive_force(z, ratio, clutch, P: fp.FPParams) -> float:
+    """Force that would move the vehicle from rest: T_s / r - F_road(0). [N]"""
+    x = _x(z, at_rest=True)
+    return float(fp.shaft_torque(x, ratio, clutch, P)) / P.wheel_radius - float(sp.road_load(0.0, P)[0])
+
+
+def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P: fp.FPParams,
+                 rtol: float, atol) -> tuple:
+    """Integrate FP from t0 to t1 in gear ``ratio`` with the stop, release and lock-up events.
+
+    Parameters
+    ----------
+    z : (v, omega_e, theta_d, p_i, fuel mass, distance, *extra) at t0
+    clutch : clutch state at t0, one of :data:`invdyn.fp.CLUTCH_STATES`
+    controls : ``controls(t, z, clutch, at_rest) -> (A_eff, brake_force, extra_rates)``: the
+        inputs (held, or a driver's feedback) and the rates of the extra states
+    rtol, atol : solver tolerances (atol per entry of z)
+
+    Returns
+    -------
+    (z at t1, clutch at t1, dict of counters: nfev, steps, stops, releases, lockups, lockup_times)
+    """
+    z = np.array(z, dtype=float)
+    stats = {"nfev": 0, "steps": 0, "stops": 0, "releases": 0, "lockups": 0, "lockup_times": []}
+
+    def rhs(t, y, clutch, at_rest):
+        A_eff, brake, extra = controls(t, y, clutch, at_rest)
+        return model_rates(y, A_eff, brake, ratio, clutch, at_rest, P) + list(extra)
+
+    def held(t, y, clutch):
+        _, brake, _ = controls(t, y, clutch, True)
+        return drive_force(y, ratio, clutch, P) <= brake
+
+    def stop(t, y, clutch, at_rest):
+        return y[0]
+
+    def release(t, y, clutch, at_rest):
+        _, brake, _ = controls(t, y, clutch, True)
+        return drive_force(y, ratio, clutch, P) - brake
+
+    def lockup(t, y, clutch, at_rest):
+        return float(fp.clutch_output_speed(_x(y, at_rest), ratio, P)) - P.idle_speed
+
+    stop.terminal, stop.direction = True, -1.0
+    release.terminal, release.direction = True, 1.0
+    lockup.terminal, lockup.direction = True, 1.0
+
+    at_rest = z[0] <= 0.0 and held(t0, z, clutch)
+    if at_rest:
+        z[0] = 0.0
+    for _ in range(_MAX_EVENTS):
+        if t0 >= t1:
+            break
+        events = [release if at_rest else stop]
+        if clutch == "slipping" and ratio > 0.0:
+            events.append(lockup)
+        sol = solve_ivp(rhs, (t0, t1), z, method="LSODA", rtol=rtol, atol=atol, args=(clutch, at_rest),
+                        events=events)
+        if not sol.success:
+            raise RuntimeError(f"FP forward model: solver failed at t = {t0:.3f} s: {sol.message}")
+        stats["nfev"] += sol.nfev
+        stats["steps"] += max(len(sol.t) - 1, 0)
+        z, t0 = sol.y[:, -1].copy(), float(sol.t[-1])
+        if sol.status == 0:
+            break
+        fired = [e for e, te in zip(events, sol.t_events) if te.size]
+        if stop in fired:
+            stats["stops"] += 1
+            z[0] = 0.0
+            at_rest = held(t0, z, clutch)
+        if release in fired:
+            stats["releases"] += 1
+            at_rest = False
+        if lockup in fired:
+            stats["lockups"] += 1
+            stats["lockup_times"].append(t0)
+            x = fp.lock_up(_x(z, at_rest), P)
+            z[1] = x["omega_e"]
+            clutch = "locked"
+    else:
+        raise RuntimeError(f"FP forward model: more than {_MAX_EVENTS} events in one step ending at t = {t1:.3f} s")
+    z[0] = max(z[0], 0.0)
+    return z, clutch, stats
+
+
+class FPForwardStepper:
+    """The forward FP model advanced step by step with the inputs held over each step.
+
+    State: v [m/s], omega_e [rad/s], theta_d [rad], p_i [Pa], fuel mass [kg], distance [m],
+    the engaged gear and the clutch state. Starts at rest in neutral with the engine idling
+    (:func:`invdyn.fp.idle_state`) and the driveshaft relaxed.
+    """
+
+    def __init__(self, params: fp.FPParams | None = None, rtol: float = 1e-8):
+        self.P = params or fp.FPParams()
+        self.rtol = rtol
+        self.rhs_evaluations = 0
+        self.solver_steps = 0
+        self.lockup_times: list[float] = []
+        self.reset()
+
+    def reset(self, v0: float = 0.0, p0: float | None = None):
+        """At rest (or rolling at v0 [m/s]) in neutral, engine idling, theta_d = 0; p_i = p0 [Pa] or idle."""
+        if not (np.isfinite(v0) and v0 >= 0.0):
+            raise ValueError(f"v0 = {v0} m/s must be finite and >= 0")
+        omega, p_idle, area = fp.idle_state(self.P)
+        self.t = 0.0
+        self.x = np.array([v0, omega, 0.0, p_idle if p0 is None else p0, 0.0, 0.0])
+        self.gear = 0
+        self.clutch = "open"
+        self.inputs = (area, 0.0, 0)
+        self.lockup_times = []
+
+    def step(self, t: float, h: float, A_eff: float, brake_force: float, gear: int):
+        """Advance from t to t + h [s] with the inputs held; a gear change applies at t."""
+        P = self.P
+        check_inputs(A_eff, brake_force, gear, P)
+        if not (np.isfinite(h) and h >= 0.0):
+            raise ValueError(f"step size h = {h} s must be finite and >= 0")
+        gear = int(gear)
+        if gear != self.gear or self.clutch == "slipping":
+            old, new = float(sp.total_ratio(self.gear, P)), float(sp.total_ratio(gear, P))
+            x, self.clutch = fp.change_gear(_x(self.x), self.clutch, old, new, P)
+            self.x[:4] = [x[n] for n in _STATES]
+        self.gear = gear
+        self.inputs = (float(A_eff), float(brake_force), gear)
+        if h > 0.0:
+            ratio = float(sp.total_ratio(gear, P))
+            held_inputs = (float(A_eff), float(brake_force), ())
+
+            def controls(_t, _z, _clutch, _at_rest):
+                return held_inputs
+
+            self.x, self.clutch, stats = integrate_fp(t, t + h, self.x, self.clutch, ratio, controls, P,
+                                                      self.rtol, ATOL)
+            self.rhs_evaluations += stats["nfev"]
+            self.solver_steps += stats["steps"]
+            self.lockup_times.extend(stats["lockup_times"])
+        self.t = t + h
+
+    def outputs(self) -> dict:
+        """v, omega_e, theta_d, p_i, accel, gear, clutch, fuel_rate, shaft_torque, F_wheel, fuel_mass, distance."""
+        P = self.P
+        A_eff, brake_force, gear = self.inputs
+        x = _x(self.x)
+        ratio = float(sp.total_ratio(gear, P))
+        u = _u(A_eff, brake_force, ratio)
+        T_s = float(fp.shaft_torque(x, ratio, self.clutch, P))
+        omega = x["omega_e"] if self.clutch == "locked" else float(P.idle_speed)
+        return {"v": x["v"], "omega_e": omega, "theta_d": x["theta_d"], "p_i": x["p_i"],
+                "accel": float(fp.acceleration(x, u, self.clutch, P)), "gear": int(gear), "clutch": self.clutch,
+                "fuel_rate": float(sp.fuel_rate(omega, x["p_i"], P)), "shaft_torque": T_s,
+                "F_wheel": T_s / P.wheel_radius, "fuel_mass": float(self.x[4]), "distance": float(self.x[5])}
+
+
+def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, driver: PIDDriver | None = None, *,
+                            dt: float = 0.1, lead_in: float = 5.0, rtol: float = 1e-6) -> SimulationResult:
+    """Forward dynamic simulation of FP with the PID driver tracking the raw cycle.
+
+    As :func:`invdyn.forward.simulate_forward_pid`: PID on the speed error to A_eff (clamped to
+    the throttle range, anti-windup at full throttle and in neutral), brake for demand below
+    the closed throttle, the brake hold at standstill, and ``sp.select_gear`` sampled every
+    ``dt`` [s]; gear changes follow :func:`invdyn.fp.change_gear` and the clutch locks inside
+    a step by the lock-up event. ``lead_in`` [s] of rest are ensured at the start.
+
+    The driveshaft twist is ``result.theta_d`` when :class:`~invdyn.results.SimulationResult`
+    has that field, else ``result.stats["theta_d"]``; ``result.stats`` also holds the clutch
+    state (``"clutch"``, strings), the shaft torque (``"shaft_torque"`` [N m]) and the
+    lock-up times (``"lockup_times"`` [s]).
+    """
+    P = params or fp.FPParams()
+    drv = driver or PIDDriver()
+    started = _time.perf_counter()
+    cyc = with_rest_lead_in(cycle, lead_in)
+    n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
+    t = np.arange(n) * dt
+    omega_idle, p_idle, A_idle = fp.idle_state(P)
+    cyc_t, cyc_v = cyc.time, cyc.speed
+
+    def cycle_speed(tt):
+        return float(np.interp(tt, cyc_t, cyc_v))
+
+    def cycle_slope(tt):
+        j = min(max(int(np.searchsorted(cyc_t, tt, side="right")) - 1, 0), len(cyc_t) - 2)
+        return (cyc_v[j + 1] - cyc_v[j]) / (cyc_t[j + 1] - cyc_t[j]) if cyc_t[0] <= tt < cyc_t[-1] else 0.0
+
+    def driver_outputs(tt, z, gear, clutch, at_rest=False):
+        """(A_eff, brake_force, demand, error) at one instant."""
+        v = 0.0 if at_rest else max(float(z[0]), 0.0)
+        err = cycle_speed(tt) - v
+        demand = drv.kp * err + drv.ki * z[6]
+        if drv.kd != 0.0:
+            ratio = float(sp.total_ratio(gear, P))
+            zz = np.array(z, dtype=float)
+            zz[0] = v
+            accel_free = float(fp.acceleration(_x(zz), _u(A_idle, 0.0, ratio), clutch, P))
+            demand += drv.kd * (cycle_slope(tt) - accel_free)
+        area = A_idle if gear == 0 else min(max(demand, P.throttle_area_min), P.throttle_area_max)
+        brake = drv.brake_gain * max(P.throttle_area_min - demand, 0.0)
+        if cycle_speed(tt) <= 0.0 and v < 0.1:
+            brake = max(brake, P.brake_hold_force)
+        return area, brake, demand, err
+
+    z = np.array([0.0, omega_idle, 0.0, p_idle, 0.0, 0.0, 0.0])
+    gear, clutch = 0, "open"
+    out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "p_i", "omega_e", "theta_d", "F_wheel",
+                                          "shaft_torque", "fuel_mass", "distance")}
+    gears = np.zeros(n, dtype=int)
+    clutches = np.empty(n, dtype=object)
+    totals = {"nfev": 0, "steps": 0, "stops": 0, "releases": 0, "lockups": 0, "lockup_times": []}
+    atol = list(ATOL) + [1e-6]
+    for k in range(n):
+        v = max(float(z[0]), 0.0)
+        _, _, demand, _ = driver_outputs(t[k], z, gear, clutch)
+        new_gear = sp.select_gear(gear, v, braking=demand < P.throttle_area_min,
+                                  wants_drive=demand > P.throttle_area_min, P=P)
+        if new_gear != gear or clutch == "slipping":
+            x, clutch = fp.change_gear(_x(z), clutch, float(sp.total_ratio(gear, P)),
+                                       float(sp.total_ratio(new_gear, P)), P)
+            z[:4] = [x[s] for s in _STATES]
+        gear = new_gear
+        ratio = float(sp.total_ratio(gear, P))
+        area, brake, _, _ = driver_outputs(t[k], z, gear, clutch)
+        x = _x(z)
+        T_s = float(fp.shaft_torque(x, ratio, clutch, P))
+        out["v"][k], out["A_eff"][k], out["brake_force"][k], out["p_i"][k] = v, area, brake, x["p_i"]
+        out["omega_e"][k] = x["omega_e"] if clutch == "locked" else omega_idle
+        out["theta_d"][k], out["shaft_torque"][k], out["F_wheel"][k] = x["theta_d"], T_s, T_s / P.wheel_radius
+        out["fuel_mass"][k], out["distance"][k] = z[4], z[5]
+        gears[k], clutches[k] = gear, clutch
+        if k == n - 1:
+            break
+
+        def controls(tt, y, clutch_now, at_rest, gear=gear):
+            area, brake, demand, err = driver_outputs(tt, y, gear, clutch_now, at_rest)
+            winding = (demand >= P.throttle_area_max and err > 0.0) or gear == 0
+            return area, brake, (0.0 if winding else err,)
+
+        z, clutch, stats = integrate_fp(t[k], t[k + 1], z, clutch, ratio, controls, P, rtol, atol)
+        for key in ("nfev", "steps", "stops", "releases", "lockups"):
+            totals[key] += stats[key]
+        totals["lockup_times"].extend(stats["lockup_times"])
+    fuel = sp.fuel_rate(out["omega_e"], out["p_i"], P)
+    tracking = check_tracking(cyc, t, out["v"])
+    stats = {"wall_time": _time.perf_counter() - started, "ode_rhs_evaluations": totals["nfev"],
+             "ode_steps": totals["steps"], "grid_points": n, "solver": "LSODA", "tracking": tracking,
+             "clutch": clutches, "shaft_torque": out["shaft_torque"], "lockups": totals["lockups"],
+             "lockup_times": totals["lockup_times"], "stops": totals["stops"], "model": "FP"}
+    notes = ["tracking: " + tracking.summary()]
+    extra = {}
+    if "theta_d" in {f.name for f in dataclasses.fields(SimulationResult)}:
+        extra["theta_d"] = out["theta_d"]
+    else:
+        stats["theta_d"] = out["theta_d"]
+    return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],
+                            gear=gears, omega_e=out["omega_e"], p_i=out["p_i"], F_wheel=out["F_wheel"],
+                            fuel_rate=fuel, fuel_mass=out["fuel_mass"], distance=out["distance"],
+                            notes=notes, stats=stats, **extra)
