@@ -99,7 +99,10 @@ def generate_source(model: ModelDefinition) -> str:
         if a.zero_dynamics_jacobian is not None and a.eta:
             parts.append(_function(f"{m}_zd_jacobian", f"ds/deta of mode {m}, row by row.",
                                    list(a.zero_dynamics_jacobian), a) + "\n")
-        meta = {"relative_degree": a.relative_degree, "eta": a.eta, "free": tuple(mode.free),
+        eta_syms = [sp.Symbol(n, real=True) for n in a.eta]
+        affine = a.zero_dynamics_jacobian is not None and not any(
+            e.has(*eta_syms) for e in a.zero_dynamics_jacobian) if a.eta else False
+        meta = {"relative_degree": a.relative_degree, "eta": a.eta, "eta_affine": affine, "free": tuple(mode.free),
                 "held_inputs": a.held_inputs, "held_states": tuple(mode.held_states), "states": a.states,
                 "solved": tuple(a.solved) if a.solved is not None else None}
         parts.append(f"MODES[{m!r}] = {meta!r}\n")

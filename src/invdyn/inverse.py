@@ -1,32 +1,34 @@
-"""Inverse dynamic simulation of the stiff power train (SP) over a drive cycle.
+"""Inverse dynamic simulation of a power train over a drive cycle, through the inversion engine.
 
-The implicit driver turns the cycle into a smooth desired speed v_d. In traction SP has
-relative degree 2 and no zero dynamics, so the state (v, p_i) and the input A_eff follow from
-v_d, v_d', v_d'' by static equations (``sp.traction_inverse``), vectorised over the grid.
+The implicit driver turns the cycle into a smooth desired speed v_d. The power train is
+hybrid; in each phase one mode of the model definition is inverted, with the code that
+``python -m invdyn.codegen`` generated from it (:mod:`invdyn.inversion`), and the whole
+state is carried across every switch:
 
-The cycle is hybrid; each mode keeps the forward model's state continuity:
-
-* TRACTION: static inversion along the reference y (= v_d, or v_d plus a rejoin blend).
-* BRAKING: required throttle below the closed throttle. The throttle stays closed, p_i becomes
-  an internal state (its ODE is integrated), the brake force is the input that keeps v = y.
-  It ends when that brake force reaches zero, which is exactly where the static p_i equals the
-  integrated one, so p_i is continuous at both switches.
-* NEUTRAL: clutch open at low speed while braking and at standstill; the engine idles, the
-  idle controller holds the idle throttle, the brake tracks y (and holds the car at rest).
-* SATURATED: required throttle above wide open. The throttle is clamped, (v, p_i) are
+* THROTTLE: the throttle is the input that keeps v = y (SP ``traction``: relative degree 2,
+  no zero dynamics, static and vectorised; FP ``traction``: relative degree 3, the zero
+  dynamics of the driveshaft are integrated along the grid; FP ``launch``: clutch slipping
+  with the engine at idle).
+* BRAKE: required throttle below the closed throttle. The throttle is held closed (the idle
+  area in neutral), the brake force is the input, the other states are the zero dynamics and
+  are integrated. It ends when the brake force reaches zero, where the states are those the
+  throttle mode needs, so nothing jumps.
+* SATURATED: required throttle above wide open. The throttle is clamped, the model is
   integrated forward with the achieved speed, and the run is reported.
 
 Gear changes happen on the grid (a sampled gear selector, shared with the forward driver).
-Where a gear change or a saturation leaves the vehicle off the reference (v != v_d or
-v' != v_d'), the reference becomes v_d plus a blend e(t) = (e0 + e0' s) S(s / T) that starts
-at the achieved speed and acceleration and returns onto v_d after the rejoin time T with all
-derivatives continuous (S is the smooth step of the driver's kernel); the inversion then
-follows that blend with static equations again.
+Where a gear change, a clutch lock-up or a saturation leaves the vehicle off the reference
+(its output derivatives xi differ from those of y), the reference becomes v_d plus a blend
+e(t) = p(t - t0) S((t - t0) / T), p the Taylor polynomial of the mismatch, S the driver's
+smooth step: it starts at the achieved state and returns onto v_d after the rejoin time T
+with all derivatives continuous; the inversion then follows that blend.
 """
 from __future__ import annotations
 
+import importlib
+import math
 import time as _time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -35,44 +37,42 @@ from scipy.optimize import brentq
 from . import sp
 from .cycles import Cycle, with_rest_lead_in
 from .driver import ImplicitDriver, smooth_step_down
+from .modeldef import ModelDefinition
+from .ops import NUMERIC
 from .results import SimulationResult, Interval
 from .tracking import check_tracking
 
-TRACTION, BRAKING, NEUTRAL, SATURATED = "traction", "braking", "neutral", "saturated"
+THROTTLE, BRAKE, SATURATED = "throttle", "brake", "saturated"
 _CHUNK = 512            # grid points inverted per vectorised block
-_TINY_SPEED = 1e-9      # [m/s] below this a mismatch needs no blend
-_TINY_ACCEL = 1e-7      # [m/s2]
+_TINY = 1e-9            # relative size below which an output mismatch needs no blend
 
 
+# ----------------------------------------------------------------------------- reference
 @dataclass(frozen=True)
 class Blend:
-    """Rejoin term e(t) = (e0 + de0 (t - t0)) S((t - t0) / duration), zero outside [t0, t0 + duration]."""
+    """e(t) = p(s) S(s / T), s = t - t0, p(s) = sum_j coeffs[j] s^j / j!; zero outside [t0, t0 + T]."""
 
     t0: float
-    e0: float
-    de0: float
+    coeffs: tuple
     duration: float
 
-    def terms(self, t):
+    def terms(self, t, max_order: int) -> list:
         t = np.asarray(t, dtype=float)
-        x = (t - self.t0) / self.duration
+        s = t - self.t0
+        x = s / self.duration
         on = (x >= 0.0) & (x <= 1.0)
         xc = np.clip(x, 0.0, 1.0)
-        lin = self.e0 + self.de0 * (t - self.t0)
-        s0, s1, s2 = (smooth_step_down(xc, r) for r in range(3))
-        e = lin * s0
-        de = self.de0 * s0 + lin * s1 / self.duration
-        dde = 2.0 * self.de0 * s1 / self.duration + lin * s2 / self.duration**2
-        return np.where(on, e, 0.0), np.where(on, de, 0.0), np.where(on, dde, 0.0)
+        S = [smooth_step_down(xc, k) / self.duration**k for k in range(max_order + 1)]
+        n = len(self.coeffs)
 
+        def poly(m):   # p^(m)(s)
+            return sum((self.coeffs[j] * s ** (j - m) / math.factorial(j - m) for j in range(m, n)), np.zeros_like(s))
 
-def _above_wide_open(inv, P):
-    """Where the static solution asks for more than the wide-open throttle can give.
-
-    That is a throttle area above the maximum, or a manifold pressure at or above ambient
-    (no throttle area reaches it: the static formula then returns a negative area).
-    """
-    return (inv["A_eff"] > P.throttle_area_max) | (inv["p_i"] >= P.ambient_pressure)
+        out = []
+        for order in range(max_order + 1):
+            e = sum(math.comb(order, k) * poly(order - k) * S[k] for k in range(order + 1))
+            out.append(np.where(on, e, 0.0))
+        return out
 
 
 class _GridHermite:
@@ -96,63 +96,221 @@ class _GridHermite:
         return float(value), float(rate)
 
 
-class _Walker:
-    """Walks the grid mode by mode; fills the output arrays of one inverse simulation."""
+def _phi(z):
+    """phi_1, phi_2, phi_3 of the exponential integrator, stable for small |z|."""
+    z = np.asarray(z, dtype=float)
+    small = np.abs(z) < 0.05
+    zs = np.where(small, 1.0, z)
+    ez = np.exp(zs)
+    p1 = np.where(small, 1 + z / 2 + z**2 / 6 + z**3 / 24, (ez - 1) / zs)
+    p2 = np.where(small, 0.5 + z / 6 + z**2 / 24 + z**3 / 120, (ez - 1 - zs) / zs**2)
+    p3 = np.where(small, 1 / 6 + z / 24 + z**2 / 120 + z**3 / 720, (ez - 1 - zs - zs**2 / 2) / zs**3)
+    return p1, p2, p3
 
-    def __init__(self, driver: ImplicitDriver, t: np.ndarray, P: sp.SPParams, rejoin_time: float, rtol: float):
-        self.drv, self.t, self.P = driver, t, P
+
+# ----------------------------------------------------------------------------- generated modes
+class _Mode:
+    """The generated inverse of one mode, bound to a parameter set."""
+
+    def __init__(self, gen, name: str, P):
+        meta = gen.MODES[name]
+        self.name, self.P = name, P
+        self.r = meta["relative_degree"][0]
+        self.eta = meta["eta"]
+        self.eta_affine = meta["eta_affine"]
+        self.solved = meta["solved"]
+        self.held_states = meta["held_states"]
+        self._state = getattr(gen, f"{name}_state")
+        self._inputs = getattr(gen, f"{name}_inputs")
+        self._eta_rate = getattr(gen, f"{name}_eta_rate", None)
+        self._xi = getattr(gen, f"{name}_xi")
+        self._jac = getattr(gen, f"{name}_zd_jacobian", None)
+
+    def state(self, eta: dict, Y, held) -> dict:
+        """The whole state from eta and Y (psi^-1), held states included."""
+        x = dict(zip(self.solved, self._state(eta, Y, held, self.P)))
+        x.update(eta)
+        for name in self.held_states:
+            x[name] = held[name]
+        return x
+
+    def input(self, x, Y, held):
+        return self._inputs(x, Y, held, self.P)[0]
+
+    def eta_rate(self, x, Y, held):
+        return self._eta_rate(x, Y, held, self.P)
+
+    def xi(self, x, held) -> list:
+        return [float(v) for v in self._xi(x, [[0.0] * (self.r + 1)], held, self.P)]
+
+    def jacobian(self, x, Y, held):
+        return self._jac(x, Y, held, self.P)
+
+
+# ----------------------------------------------------------------------------- power trains
+class _PowertrainRules:
+    """How a model's modes map onto the driver's actions and the clutch (SP: no clutch state)."""
+
+    throttle_modes = {"locked": "traction"}
+    brake_modes = {"locked": "braking", "open": "braking"}
+    outputs = ("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel")
+
+    def __init__(self, model: ModelDefinition, P):
+        self.model, self.P = model, P
+        gen = importlib.import_module(model.generated)
+        self.modes = {name: _Mode(gen, name, P) for name in gen.MODES}
+        self.omega_idle, self.p_idle, self.A_idle = sp.idle_state(P)
+
+    def initial_state(self) -> dict:
+        return {"v": 0.0, "p_i": self.p_idle}
+
+    def engine_speed(self, x, ratio):
+        return sp.engine_speed_at(x["v"], ratio, self.P)[0]
+
+    def held_states(self, clutch) -> dict:
+        return {}
+
+    def engage(self, x, ratio):
+        return dict(x), "locked"
+
+    def shift(self, x, clutch, old_ratio, new_ratio):
+        return dict(x), clutch
+
+    def declutch(self, x):
+        return dict(x), "open"
+
+    def lock_margin(self, x, held):
+        return None
+
+
+class _FPRules(_PowertrainRules):
+    """FP: the clutch slips at launch (engine at idle) and locks when the speeds meet."""
+
+    throttle_modes = {"locked": "traction", "slipping": "launch"}
+    brake_modes = {"locked": "braking", "slipping": "coast", "open": "coast"}
+    outputs = _PowertrainRules.outputs + ("theta_d",)
+
+    def initial_state(self):
+        return {"v": 0.0, "omega_e": self.omega_idle, "theta_d": 0.0, "p_i": self.p_idle}
+
+    def engine_speed(self, x, ratio):
+        return x["omega_e"]
+
+    def held_states(self, clutch):
+        return {} if clutch == "locked" else {"omega_e": self.omega_idle}
+
+    def _twist_rate_slipping(self, x, ratio):
+        rates = self.model.mode("coast").rhs(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio}, self.P, NUMERIC)
+        return float(rates["theta_d"])
+
+    def engage(self, x, ratio):
+        x = dict(x)
+        if ratio * x["v"] / self.P.wheel_radius >= self.omega_idle:
+            x["omega_e"] = ratio * (self._twist_rate_slipping(x, 0.0) + x["v"] / self.P.wheel_radius)
+            return x, "locked"
+        x["omega_e"] = self.omega_idle
+        return x, "slipping"
+
+    def shift(self, x, clutch, old_ratio, new_ratio):
+        x = dict(x)
+        if clutch == "locked":
+            x["omega_e"] = x["omega_e"] * new_ratio / old_ratio
+        return x, clutch
+
+    def declutch(self, x):
+        x = dict(x)
+        x["omega_e"] = self.omega_idle
+        return x, "open"
+
+    def lock_margin(self, x, held):
+        """Clutch output speed minus idle: lock-up where it reaches zero. [rad/s]"""
+        ratio = held["drive_ratio"]
+        rates = self.model.mode("launch").rhs(x, {"A_eff": held.get("A_eff", 0.0), "brake_force": 0.0,
+                                                  "drive_ratio": ratio}, self.P, NUMERIC)
+        return ratio * (rates["theta_d"] + x["v"] / self.P.wheel_radius) - self.omega_idle
+
+
+def _rules_for(params):
+    """The model whose parameter type ``params`` is, with its hybrid rules."""
+    from .models import MODELS
+    for model in MODELS.values():
+        if type(params) is model.params:
+            return _RULES.get(model.name, _PowertrainRules)(model, params)
+    raise TypeError(f"no power-train model takes parameters of type {type(params).__name__}")
+
+
+_RULES = {"SP": _PowertrainRules, "FP": _FPRules}
+
+
+# ----------------------------------------------------------------------------- the walker
+class _Walker:
+    """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
+
+    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _PowertrainRules, rejoin_time: float, rtol: float):
+        self.drv, self.t, self.rules, self.P = driver, t, rules, rules.P
         self.rejoin_time, self.rtol = rejoin_time, rtol
         self.dt = t[1] - t[0]
+        self.R = max(m.r for m in rules.modes.values())     # highest derivative any mode needs
         n = len(t)
-        self.vd, self.vd1, self.vd2 = driver.derivatives(t, 2)
-        self.out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel")}
+        self.vd_all = driver.derivatives(t, self.R)
+        self.vd = self.vd_all[0]
+        self.out = {name: np.zeros(n) for name in rules.outputs}
         self.out["gear"] = np.zeros(n, dtype=int)
-        self.mode_of = np.empty(n, dtype=object)
+        self.phase_of = np.empty(n, dtype=object)
         self.blend: Blend | None = None
         self.saturations: list[Interval] = []
-        self.stats = {"ode_rhs_evaluations": 0, "ode_steps": 0, "ode_solves": 0, "blends": 0, "max_pressure_jump": 0.0}
-        self.omega_idle, self.p_idle, self.A_idle = sp.idle_state(P)
-        self.m0 = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+        self.stats = {"ode_rhs_evaluations": 0, "ode_steps": 0, "ode_solves": 0, "blends": 0,
+                      "exponential_steps": 0, "max_state_jump": 0.0}
+        self.m0 = self.P.vehicle_mass + self.P.wheel_inertia / self.P.wheel_radius**2
 
     # -- reference y = v_d + blend
-    def ref(self, t):
-        """(y, y', y'') at arbitrary times t (arrays), from the driver plus the active blend."""
-        y, y1, y2 = self.drv.derivatives(t, 2)
+    def ref(self, t, order=None):
+        order = self.R if order is None else order
+        Y = self.drv.derivatives(t, order)
         if self.blend is not None:
-            e, de, dde = self.blend.terms(t)
-            y, y1, y2 = y + e, y1 + de, y2 + dde
-        return y, y1, y2
+            Y = [a + b for a, b in zip(Y, self.blend.terms(t, order))]
+        return Y
 
-    def ref_grid(self, lo, hi):
-        y, y1, y2 = self.vd[lo:hi], self.vd1[lo:hi], self.vd2[lo:hi]
+    def ref_grid(self, lo, hi, order=None):
+        order = self.R if order is None else order
+        Y = [a[lo:hi] for a in self.vd_all[: order + 1]]
         if self.blend is not None and self.blend.t0 + self.blend.duration >= self.t[lo]:
-            e, de, dde = self.blend.terms(self.t[lo:hi])
-            y, y1, y2 = y + e, y1 + de, y2 + dde
-        return y, y1, y2
+            Y = [a + b for a, b in zip(Y, self.blend.terms(self.t[lo:hi], order))]
+        return Y
 
-    def start_blend(self, t0, v, accel):
-        """Make the reference pass through (v, accel) at t0 and return onto v_d."""
-        vd, vd1 = (x[0] for x in self.drv.derivatives([t0], 1))
-        e0, de0 = v - vd, accel - vd1
-        if abs(e0) < _TINY_SPEED and abs(de0) < _TINY_ACCEL:
+    def start_blend(self, t0, xi):
+        """Make the reference pass through the output derivatives xi at t0, then return onto v_d."""
+        vd = [float(a[0]) for a in self.drv.derivatives([t0], len(xi) - 1)]
+        e = tuple(a - b for a, b in zip(xi, vd))
+        if all(abs(c) < _TINY * (1.0 + abs(b)) for c, b in zip(e, vd)):
             self.blend = None
             return
-        self.blend = Blend(t0, e0, de0, self.rejoin_time)
+        self.blend = Blend(t0, e, self.rejoin_time)
         self.stats["blends"] += 1
 
-    # -- output filling
-    def fill(self, idx, mode, gear, v, A, Fb, p, accel):
-        P = self.P
-        omega, _, _ = sp.engine_speed(v, gear, P)
-        road, _ = sp.road_load(v, P)
-        o = self.out
-        o["v"][idx], o["A_eff"][idx], o["brake_force"][idx], o["p_i"][idx] = v, A, Fb, p
-        o["gear"][idx], o["omega_e"][idx], o["accel"][idx] = gear, omega, accel
+    # -- helpers
+    def ratio(self, gear):
+        return float(sp.total_ratio(gear, self.P))
+
+    def throttle_held(self, gear, clutch):
+        return {"brake_force": 0.0, "drive_ratio": self.ratio(gear), **self.rules.held_states(clutch)}
+
+    def brake_held(self, gear, clutch):
+        area = self.rules.A_idle if gear == 0 else self.P.throttle_area_min
+        return {"A_eff": area, "drive_ratio": self.ratio(gear), **self.rules.held_states(clutch)}
+
+    def fill(self, idx, phase, gear, x, A, Fb, accel):
+        o, P = self.out, self.P
+        o["v"][idx], o["A_eff"][idx], o["brake_force"][idx] = x["v"], A, Fb
+        o["p_i"][idx], o["gear"][idx], o["accel"][idx] = x["p_i"], gear, accel
+        o["omega_e"][idx] = self.rules.engine_speed(x, self.ratio(gear))
+        if "theta_d" in o:
+            o["theta_d"][idx] = x["theta_d"]
+        road, _ = sp.road_load(x["v"], P)
         o["F_wheel"][idx] = np.where(gear > 0, self.m0 * accel + road + Fb, 0.0)
-        self.mode_of[idx] = mode
+        self.phase_of[idx] = phase
 
     def grid_after(self, t):
-        """Index of the first grid point strictly after t (allowing for round-off on the grid)."""
         return int(np.searchsorted(self.t, t + 1e-9 * self.dt, side="right"))
 
     def first_grid_at_or_after(self, t):
@@ -166,9 +324,9 @@ class _Walker:
                 return j
         return k_to
 
-    def ode(self, rhs, t0, t1, y0, t_eval, events=None):
+    def ode(self, rhs, t0, t1, y0, t_eval, events=None, atol=None):
         sol = solve_ivp(rhs, (t0, t1), y0, method="LSODA", t_eval=t_eval, events=events,
-                        rtol=self.rtol, atol=[1e-6] * len(y0) if len(y0) > 1 else 1e-3, dense_output=True)
+                        rtol=self.rtol, atol=atol if atol is not None else 1e-6, dense_output=True)
         if sol.status < 0:
             raise RuntimeError(f"inverse simulation: ODE solver failed at t = {t0:.2f} s: {sol.message}")
         self.stats["ode_rhs_evaluations"] += sol.nfev
@@ -176,60 +334,137 @@ class _Walker:
         self.stats["ode_steps"] += len(sol.sol.ts) - 1 if sol.sol is not None else 0
         return sol
 
-    # -- segments: each starts at t_cur with next grid index k, returns (t, k, mode, gear, v, p)
-    def traction(self, t_cur, k, gear, decided):
-        P, n = self.P, len(self.t)
+    def _atol(self, names):
+        scale = {"v": 1e-7, "p_i": 1e-3, "omega_e": 1e-6, "theta_d": 1e-9}
+        return [scale[n] for n in names]
+
+    def _above_wide_open(self, x, A):
+        """More than the wide-open throttle can give: A above the maximum, or a manifold
+        pressure at or above ambient (no throttle reaches it; the formula's A turns negative)."""
+        return (A > self.P.throttle_area_max) | (x["p_i"] >= self.P.ambient_pressure)
+
+    # -- throttle phase: solution on a set of times from a start state
+    def _throttle_path(self, mode, held, t0, eta0, times, Y):
+        """States and throttle at ``times`` (>= t0, increasing) with eta starting at eta0 at t0.
+
+        Without zero dynamics the state is static. With affine scalar zero dynamics
+        eta' = J eta + b(t), each interval is stepped exactly for b quadratic in time
+        (from b at both ends and the midpoint): an exponential integrator, stable for any
+        stiffness and accurate to O(dt^4) in b.
+        """
+        if not mode.eta:
+            x = mode.state({}, [Y], held)
+            return x, mode.input(x, [Y], held)
+        if len(mode.eta) != 1 or not mode.eta_affine:
+            raise NotImplementedError(f"mode {mode.name}: only none or scalar affine zero dynamics in throttle phases")
+        name = mode.eta[0]
+        starts = np.concatenate([[t0], times[:-1]])
+        h = times - starts
+        Ym = self.ref(0.5 * (starts + times), mode.r)
+        Y0 = self.ref(starts, mode.r)
+        ref = {name: np.full(len(times), float(eta0))}
+        b = []
+        for YY in (Y0, Ym, Y):
+            xx = mode.state(ref, [YY], held)
+            s = np.asarray(mode.eta_rate(xx, [YY], held)[0], dtype=float)
+            jac = np.broadcast_to(np.asarray(mode.jacobian(ref, [YY], held)[0], dtype=float), s.shape)
+            b.append(s - jac * eta0)
+        Jm = np.broadcast_to(np.asarray(mode.jacobian(ref, [Ym], held)[0], dtype=float), h.shape)
+        b0, bm, b1 = b
+        hs = np.where(h > 0, h, 1.0)
+        c1 = (-3 * b0 + 4 * bm - b1) / hs
+        c2 = 2 * (b0 - 2 * bm + b1) / hs**2
+        z = Jm * h
+        p1, p2, p3 = _phi(z)
+        E = np.exp(z)
+        forcing = h * p1 * b0 + h**2 * p2 * c1 + 2 * h**3 * p3 * c2
+        eta = np.empty(len(times))
+        e = float(eta0)
+        for j in range(len(times)):
+            e = E[j] * e + forcing[j]
+            eta[j] = e
+        self.stats["exponential_steps"] += len(times)
+        x = mode.state({name: eta}, [Y], held)
+        return x, mode.input(x, [Y], held)
+
+    def throttle(self, t_cur, k, gear, clutch, x0, decided):
+        P, n, rules = self.P, len(self.t), self.rules
+        mode = rules.modes[rules.throttle_modes[clutch]]
+        held = self.throttle_held(gear, clutch)
+        x_start = dict(x0)
         while k < n:
             hi = min(n, k + _CHUNK)
-            y, y1, y2 = self.ref_grid(k, hi)
-            inv = sp.traction_inverse(y, y1, y2, gear, P)
-            A = inv["A_eff"]
-            above = _above_wide_open(inv, P)
-            bad = np.flatnonzero((A < P.throttle_area_min) | above)
-            j_bad = k + bad[0] if len(bad) else hi
-            j_gear = self.scan_gear(k + 1 if decided else k, j_bad, gear, y[(1 if decided else 0):], braking=False)
-            j_end = min(j_bad, j_gear)
-            idx = slice(k, j_end)
-            self.fill(idx, TRACTION, gear, y[: j_end - k], A[: j_end - k], 0.0, inv["p_i"][: j_end - k], y1[: j_end - k])
-            if j_gear < j_bad:     # a gear change comes first: decide it on arrival
-                jj = j_gear - k
-                return self.t[j_gear], j_gear, TRACTION, gear, y[jj], inv["p_i"][jj]
+            Y = self.ref_grid(k, hi, mode.r)
+            eta0 = x_start[mode.eta[0]] if mode.eta else None
+            x, A = self._throttle_path(mode, held, t_cur, eta0, self.t[k:hi], Y)
+            A = np.broadcast_to(A, Y[0].shape)
+            above = self._above_wide_open(x, A)
+            bad = (A < P.throttle_area_min) | above
+            margin = rules.lock_margin(x, held) if clutch == "slipping" else None
+            lock = np.asarray(margin) >= 0.0 if margin is not None else np.zeros(len(A), bool)
+            lock_idx = np.flatnonzero(lock)
+            j_lock = k + lock_idx[0] if len(lock_idx) else hi
+            bad_idx = np.flatnonzero(bad)
+            j_bad = k + bad_idx[0] if len(bad_idx) else hi
+            off = 1 if decided else 0
+            j_gear = self.scan_gear(k + off, min(j_bad, j_lock), gear, Y[0][off:], braking=False)
+            j_end = min(j_bad, j_gear, j_lock)
+            m = j_end - k
+            self.fill(slice(k, j_end), THROTTLE, gear, {key: np.broadcast_to(val, Y[0].shape)[:m] for key, val in x.items()},
+                      A[:m], 0.0, Y[1][:m])
+
+            def at(jj):
+                return {key: float(np.broadcast_to(val, Y[0].shape)[jj]) for key, val in x.items()}
+
+            if j_end == j_gear and j_gear < min(j_bad, j_lock):     # a gear change: decide it on arrival
+                return self.t[j_gear], j_gear, THROTTLE, gear, clutch, at(j_gear - k)
+            if j_lock <= j_bad and j_lock < hi:                     # clutch lock-up on this grid point
+                xs = at(j_lock - k)
+                xs["omega_e"] = float(margin[j_lock - k]) + rules.omega_idle
+                self.stats["max_state_jump"] = max(self.stats["max_state_jump"], float(margin[j_lock - k]))
+                self.start_blend(self.t[j_lock], rules.modes[rules.throttle_modes["locked"]].xi(xs, self.throttle_held(gear, "locked")))
+                return self.t[j_lock], j_lock, THROTTLE, gear, "locked", xs
             if j_bad < hi:
                 jj = j_bad - k
                 too_low = not above[jj]
-                new_mode = BRAKING if too_low else SATURATED
+                new_phase = BRAKE if too_low else SATURATED
                 if j_bad == k and (decided or t_cur >= self.t[k] - 1e-9 * self.dt):
-                    t_sw = t_cur           # infeasible right at the start: switch now
+                    t_sw, xs = t_cur, x_start
                 else:
                     t_lo = max(t_cur, self.t[j_bad - 1]) if j_bad > 0 else t_cur
-                    f = (lambda tt: self._static_at(tt, gear)["A_eff"] - P.throttle_area_min) if too_low \
-                        else (lambda tt: self._margin_to_wide_open(tt, gear))
+                    x_lo = x_start if j_bad == k else at(jj - 1)
+
+                    def point(tt):
+                        Yt = self.ref([tt], mode.r)
+                        e0 = x_lo[mode.eta[0]] if mode.eta else None
+                        xt, At = self._throttle_path(mode, held, t_lo, e0, np.array([tt]), Yt)
+                        return {key: float(np.ravel(val)[0]) for key, val in xt.items()}, float(np.ravel(At)[0])
+
+                    def f(tt):
+                        xt, At = point(tt)
+                        if too_low:
+                            return At - P.throttle_area_min
+                        return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
+
                     t_sw = brentq(f, t_lo, self.t[j_bad], xtol=1e-10) if f(t_lo) * f(self.t[j_bad]) < 0 else t_lo
-                st = self._static_at(t_sw, gear)
-                ys = self.ref([t_sw])[0][0]
-                return t_sw, j_bad, new_mode, gear, ys, st["p_i"]
-            k, decided = hi, True   # the scan covered the decision at every filled point
+                    xs = point(t_sw)[0]
+                return t_sw, j_bad, new_phase, gear, clutch, xs
             if hi == n:
-                return self.t[-1], n, TRACTION, gear, y[-1], inv["p_i"][-1]
-        raise AssertionError("traction segment entered past the end of the grid")
+                return self.t[-1], n, THROTTLE, gear, clutch, at(hi - 1 - k)
+            # the next chunk starts from the last grid point of this one (the scan covered the
+            # decision at every filled point)
+            k, decided, t_cur, x_start = hi, True, self.t[hi - 1], at(hi - 1 - k)
+        raise AssertionError("throttle phase entered past the end of the grid")
 
-    def _margin_to_wide_open(self, tt, gear):
-        """A_eff - A_max where the static solution exists, +1 where it needs p_i >= p_a."""
-        st = self._static_at(tt, gear)
-        if st["p_i"] >= self.P.ambient_pressure:
-            return 1.0
-        return st["A_eff"] - self.P.throttle_area_max
-
-    def _static_at(self, tt, gear):
-        y, y1, y2 = self.ref([tt])
-        inv = sp.traction_inverse(y, y1, y2, gear, self.P)
-        return {key: float(val[0]) for key, val in inv.items()}
-
-    def braking(self, t_cur, k, gear, p0, decided, neutral=False):
-        """BRAKING (in gear, closed throttle) or NEUTRAL (clutch open, idle throttle)."""
-        P, n = self.P, len(self.t)
+    # -- brake phase
+    def brake(self, t_cur, k, gear, clutch, x0, decided):
+        P, n, rules = self.P, len(self.t), self.rules
+        neutral = gear == 0
+        mode = rules.modes[rules.brake_modes[clutch]]
+        held = self.brake_held(gear, clutch)
         hi = min(n, k + _CHUNK)
-        y, y1, _ = self.ref_grid(k, hi)
+        Yg = self.ref_grid(k, hi, 2)
+        y, y1 = Yg[0], Yg[1]
         start = k + 1 if decided else k
         off = start - k
         if neutral:
@@ -239,96 +474,99 @@ class _Walker:
         else:
             j_gear = self.scan_gear(start, hi, gear, y[off:], braking=True)
         t_stop = self.t[j_gear] if j_gear < n else self.t[-1]
-        area = self.A_idle if neutral else P.throttle_area_min
 
-        # The reference between grid points: cubic Hermite in (y, y') and (y', y''); its error,
+        # the reference between grid points: cubic Hermite in (y, y') and (y', y''); its error,
         # about dt^4 max|y^(4)| / 384, is far below the solver tolerance, at 1/50 of the cost
-        # of evaluating the driver.
+        # of evaluating the driver
         lo_i, hi_i = max(k - 1, 0), min(n, j_gear + 1)
-        ref_at = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i))
+        ref_at = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
+        names = mode.eta
 
-        def pressure_rate(tt, x):
-            omega = self.omega_idle if neutral else sp.engine_speed(ref_at(tt)[0], gear, P)[0]
-            return [float(sp.manifold_pressure_rate(omega, x[0], area, P))]
-
-        def brake(tt, x):
+        def full(tt, z):
             yy, yy1 = ref_at(tt)
-            return float(self._brake_force(yy, yy1, x[0], gear, neutral))
+            Y = [[yy, yy1]]
+            return mode.state(dict(zip(names, z)), Y, held), Y
 
-        brake.terminal, brake.direction = True, -1.0
+        def rates(tt, z):
+            xx, Y = full(tt, z)
+            return [float(r) for r in mode.eta_rate(xx, Y, held)]
+
+        def released(tt, z):
+            xx, Y = full(tt, z)
+            return float(mode.input(xx, Y, held))
+
+        released.terminal, released.direction = True, -1.0
+        z0 = [x0[name] for name in names]
         grid_eval = self.t[k:j_gear]
         grid_eval = grid_eval[grid_eval >= t_cur]
+        ended = False
+        t_end, z_end = t_cur, z0
+        z_grid = np.zeros((len(names), 0))
         if t_stop > t_cur:
-            sol = self.ode(pressure_rate, t_cur, t_stop, [p0], grid_eval, events=None if neutral else [brake])
-            p_grid = np.asarray(sol.y[0]) if np.size(sol.y) else np.array([])
-            t_end_seg = sol.t[-1] if len(sol.t) else t_cur
-            ended_by_event = (not neutral) and len(sol.t_events[0]) > 0
-            if ended_by_event:
-                t_end_seg = float(sol.t_events[0][0])
-                p_end = float(sol.y_events[0][0][0])
+            sol = self.ode(rates, t_cur, t_stop, z0, grid_eval, events=None if neutral else [released],
+                           atol=self._atol(names))
+            z_grid = np.atleast_2d(sol.y) if np.size(sol.y) else np.zeros((len(names), 0))
+            ended = (not neutral) and len(sol.t_events[0]) > 0
+            if ended:
+                t_end, z_end = float(sol.t_events[0][0]), list(sol.y_events[0][0])
             else:
-                p_end = self._pressure_at(sol, p_grid, t_stop, t_cur, p0, pressure_rate)
-        else:
-            p_grid, ended_by_event, t_end_seg, p_end = np.array([]), False, t_cur, p0
-        m = len(p_grid)
+                t_end, z_end = t_stop, list(sol.sol(t_stop)) if sol.sol is not None else z0
+        m = z_grid.shape[1]
         k_first = self.first_grid_at_or_after(t_cur)
         if m:
             idx = slice(k_first, k_first + m)
             yy, yy1 = y[k_first - k: k_first - k + m], y1[k_first - k: k_first - k + m]
-            Fb = self._brake_force(yy, yy1, p_grid, gear, neutral)
+            Y = [[yy, yy1]]
+            xx = mode.state(dict(zip(names, z_grid)), Y, held)
+            Fb = np.asarray(mode.input(xx, Y, held), dtype=float)
             if neutral:
                 Fb = np.where(yy <= 0.0, np.maximum(Fb, P.brake_hold_force), Fb)
-            self.fill(idx, NEUTRAL if neutral else BRAKING, gear, yy, area, np.maximum(Fb, 0.0), p_grid, yy1)
-        if ended_by_event:
-            st = self._static_at(t_end_seg, gear)
-            self.stats["max_pressure_jump"] = max(self.stats["max_pressure_jump"], abs(st["p_i"] - p_end))
-            return t_end_seg, k_first + m, TRACTION, gear, self.ref([t_end_seg])[0][0], p_end
+            self.fill(idx, BRAKE, gear, xx, held["A_eff"], np.maximum(Fb, 0.0), yy1)
+        x_end, Y_end = full(t_end, z_end)
+        x_end = {key: float(val) for key, val in x_end.items()}
+        if ended:
+            tm = rules.modes[rules.throttle_modes[clutch]]
+            self.start_blend(t_end, tm.xi(x_end, self.throttle_held(gear, clutch)))
+            return t_end, k_first + m, THROTTLE, gear, clutch, x_end
         if j_gear >= n:
-            return self.t[-1], n, NEUTRAL if neutral else BRAKING, gear, y[-1], p_end
-        return t_stop, j_gear, NEUTRAL if neutral else BRAKING, gear, float(self.ref([t_stop])[0][0]), p_end
+            return self.t[-1], n, BRAKE, gear, clutch, x_end
+        return t_stop, j_gear, BRAKE, gear, clutch, x_end
 
-    def _pressure_at(self, sol, p_grid, t_stop, t_cur, p0, rhs):
-        """p_i at t_stop (the grid point after the last one evaluated)."""
-        t_last = sol.t[-1] if len(sol.t) else t_cur
-        p_last = p_grid[-1] if len(p_grid) else p0
-        if t_stop - t_last <= 1e-12:
-            return float(p_last)
-        s2 = self.ode(rhs, t_last, t_stop, [p_last], None)
-        return float(s2.y[0][-1])
+    # -- saturated phase
+    def saturated(self, t_cur, k, gear, clutch, x):
+        """One grid interval at wide-open throttle, integrating the model forward."""
+        P, n, rules = self.P, len(self.t), self.rules
+        mode = rules.modes[rules.throttle_modes[clutch]]
+        held = self.throttle_held(gear, clutch)
+        names = [s for s in mode.solved + mode.eta]
+        rhs_fn = rules.model.mode(mode.name).rhs or rules.model.rhs
+        u = {"A_eff": P.throttle_area_max, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}
 
-    def _brake_force(self, y, y1, p, gear, neutral):
-        P = self.P
-        road, _ = sp.road_load(y, P)
-        if neutral:
-            return -road - self.m0 * y1
-        m_eff, _ = sp.effective_mass(y, gear, P)
-        return sp.traction_force(y, p, gear, P) - road - m_eff * y1
+        def rates(tt, z):
+            xx = dict(zip(names, z), **rules.held_states(clutch))
+            r = rhs_fn(xx, u, P, NUMERIC)
+            return [float(r[name]) for name in names]
 
-    def saturated(self, t_cur, k, gear, v, p):
-        """One grid interval at wide-open throttle, integrating (v, p_i) forward."""
-        P, n = self.P, len(self.t)
         if t_cur >= self.t[k] - 1e-9 * self.dt:         # at a grid point: try to rejoin, else record it
-            accel = float(sp.acceleration(v, p, gear, 0.0, P))
+            xi = mode.xi(x, held)
             old = self.blend
-            self.start_blend(self.t[k], v, accel)
+            self.start_blend(self.t[k], xi)
             hi = min(n, k + int(np.ceil(self.rejoin_time / self.dt)) + 1)
-            y, y1, y2 = self.ref_grid(k, hi)
-            if not np.any(_above_wide_open(sp.traction_inverse(y, y1, y2, gear, P), P)):
-                return self.t[k], k, TRACTION, gear, v, p
+            Y = self.ref_grid(k, hi, mode.r)
+            xw, Aw = self._throttle_path(mode, held, self.t[k], x[mode.eta[0]] if mode.eta else None,
+                                         self.t[k:hi], Y)
+            if not np.any(self._above_wide_open(xw, np.broadcast_to(Aw, Y[0].shape))):
+                return self.t[k], k, THROTTLE, gear, clutch, x
             self.blend = old
-            self.fill(k, SATURATED, gear, v, P.throttle_area_max, 0.0, p, accel)
-            self._note_saturation(self.t[k], abs(v - self.vd[k]))
+            self.fill(k, SATURATED, gear, x, P.throttle_area_max, 0.0, xi[1] if len(xi) > 1 else rates(0, [x[s] for s in names])[0])
+            self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
             t_cur, k = self.t[k], k + 1
         if k >= n:
-            return self.t[-1], n, SATURATED, gear, v, p
-
-        def rhs(tt, x):
-            vv, pp = x
-            omega = sp.engine_speed(vv, gear, P)[0]
-            return [float(sp.acceleration(vv, pp, gear, 0.0, P)), float(sp.manifold_pressure_rate(omega, pp, P.throttle_area_max, P))]
-
-        sol = self.ode(rhs, t_cur, self.t[k], [v, p], None)
-        return self.t[k], k, SATURATED, gear, float(sol.y[0][-1]), float(sol.y[1][-1])
+            return self.t[-1], n, SATURATED, gear, clutch, x
+        sol = self.ode(rates, t_cur, self.t[k], [x[s] for s in names], None, atol=self._atol(names))
+        x = dict(x)
+        x.update({s: float(sol.y[i][-1]) for i, s in enumerate(names)})
+        return self.t[k], k, SATURATED, gear, clutch, x
 
     def _note_saturation(self, tt, dev):
         last = self.saturations[-1] if self.saturations else None
@@ -337,62 +575,72 @@ class _Walker:
         else:
             self.saturations.append(Interval(tt, tt, dev))
 
-    def switch_gear(self, k, old, new, mode, v, p):
-        """Apply a gear change at grid point k with v and p_i continuous; returns the new mode."""
-        P, tk = self.P, self.t[k]
+    # -- gear changes
+    def switch_gear(self, k, old, new, phase, clutch, x):
+        """Apply a gear change at grid point k with the rules' state continuity; returns (phase, clutch, x)."""
+        rules, tk = self.rules, self.t[k]
         if new == 0:
-            return NEUTRAL
-        if mode == SATURATED:
-            return SATURATED
-        y, y1, _ = (x[0] for x in self.ref([tk]))
-        if mode == BRAKING and self._brake_force(np.array([y]), np.array([y1]), p, new, False)[0] >= 0.0:
-            return BRAKING
-        accel = float(sp.acceleration(v, p, new, 0.0, P))
-        self.start_blend(tk, v, accel)
-        return TRACTION
+            x, clutch = rules.declutch(x)
+            return BRAKE, clutch, x
+        if old == 0:
+            x, clutch = rules.engage(x, self.ratio(new))
+        else:
+            x, clutch = rules.shift(x, clutch, self.ratio(old), self.ratio(new))
+        if phase == SATURATED:
+            return SATURATED, clutch, x
+        if phase == BRAKE and old != 0:     # engaging from neutral means the driver wants drive
+            bm = rules.modes[rules.brake_modes[clutch]]
+            held = self.brake_held(new, clutch)
+            Y = [[float(a[0]) for a in self.ref([tk], 1)]]
+            if float(bm.input(x, Y, held)) >= 0.0:
+                return BRAKE, clutch, x
+        tm = rules.modes[rules.throttle_modes[clutch]]
+        self.start_blend(tk, tm.xi(x, self.throttle_held(new, clutch)))
+        return THROTTLE, clutch, x
 
     def run(self):
-        P, n = self.P, len(self.t)
-        t_cur, k, mode, gear, v, p = self.t[0], 0, NEUTRAL, 0, 0.0, self.p_idle
+        P, n, rules = self.P, len(self.t), self.rules
+        t_cur, k, phase, gear, clutch, x = self.t[0], 0, BRAKE, 0, "open", rules.initial_state()
         guard = 0
         while k < n:
             at_grid = abs(t_cur - self.t[k]) <= 1e-9 * self.dt
             decided = False
             if at_grid:
-                braking = mode in (BRAKING, NEUTRAL)
+                braking = phase == BRAKE
                 wants = True
                 if gear == 0:
-                    y, y1, _ = (x[0] for x in self.ref([self.t[k]]))
+                    y, y1 = (float(a[0]) for a in self.ref([self.t[k]], 1))
                     wants = self.m0 * y1 + sp.road_load(y, P)[0] > 0.0
-                new = sp.select_gear(gear, v, braking, wants, P)
+                new = sp.select_gear(gear, x["v"], braking, wants, P)
                 if new != gear:
-                    mode = self.switch_gear(k, gear, new, mode, v, p)
+                    phase, clutch, x = self.switch_gear(k, gear, new, phase, clutch, x)
                     gear = new
                 decided = True
-            prev = (t_cur, k, mode)
-            if mode == TRACTION:
-                t_cur, k, mode, gear, v, p = self.traction(t_cur, k, gear, decided)
-            elif mode in (BRAKING, NEUTRAL):
-                t_cur, k, mode, gear, v, p = self.braking(t_cur, k, gear, p, decided, neutral=mode == NEUTRAL)
+            prev = (t_cur, k, phase)
+            if phase == THROTTLE:
+                t_cur, k, phase, gear, clutch, x = self.throttle(t_cur, k, gear, clutch, x, decided)
+            elif phase == BRAKE:
+                t_cur, k, phase, gear, clutch, x = self.brake(t_cur, k, gear, clutch, x, decided)
             else:
-                t_cur, k, mode, gear, v, p = self.saturated(t_cur, k, gear, v, p)
-            guard = guard + 1 if (t_cur, k, mode) == prev else 0
+                t_cur, k, phase, gear, clutch, x = self.saturated(t_cur, k, gear, clutch, x)
+            guard = guard + 1 if (t_cur, k, phase) == prev else 0
             if guard > 3:
-                raise RuntimeError(f"inverse simulation made no progress at t = {t_cur:.3f} s in mode {mode}")
+                raise RuntimeError(f"inverse simulation made no progress at t = {t_cur:.3f} s in phase {phase}")
 
 
-def simulate_inverse(cycle: Cycle, params: sp.SPParams | None = None, *, a: float = 5.0, dt: float = 0.1,
+def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
                      rejoin_time: float = 2.0, rtol: float = 1e-8) -> SimulationResult:
-    """Inverse dynamic simulation of SP over ``cycle``.
+    """Inverse dynamic simulation of a power train over ``cycle``.
 
     Parameters
     ----------
     cycle : the drive cycle (raw, piecewise linear).
-    params : power-train parameters (default: the typical sedan).
+    params : power-train parameters; their type picks the model (``SPParams``: stiff,
+        ``FPParams``: flexible driveshaft). Default: the stiff sedan.
     a : tracking time constant of the implicit driver. [s]
     dt : output grid step; gear decisions are taken on this grid. [s]
     rejoin_time : duration of the blend back onto the smoothed cycle after a disturbance. [s]
-    rtol : relative tolerance of the ODE solves in braking, neutral and saturated phases.
+    rtol : relative tolerance of the ODE solves in brake and saturated phases.
     """
     P = params or sp.SPParams()
     if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
@@ -400,11 +648,12 @@ def simulate_inverse(cycle: Cycle, params: sp.SPParams | None = None, *, a: floa
     if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
         raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
     started = _time.perf_counter()
+    rules = _rules_for(P)
     cyc = with_rest_lead_in(cycle, a)
     driver = ImplicitDriver(cyc.time, cyc.speed, a)
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
-    walker = _Walker(driver, t, P, rejoin_time, rtol)
+    walker = _Walker(driver, t, rules, rejoin_time, rtol)
     walker.run()
     o = walker.out
     fuel = sp.fuel_rate(o["omega_e"], o["p_i"], P)
@@ -419,10 +668,10 @@ def simulate_inverse(cycle: Cycle, params: sp.SPParams | None = None, *, a: floa
         worst = max(s.max_deviation for s in walker.saturations)
         notes.append(f"throttle saturated at wide open in {len(walker.saturations)} interval(s), "
                      f"largest speed deviation {worst * 3.6:.2f} km/h")
-    stats = dict(walker.stats, wall_time=_time.perf_counter() - started, grid_points=n,
-                 modes={m: int(np.sum(walker.mode_of == m)) for m in (TRACTION, BRAKING, NEUTRAL, SATURATED)},
+    stats = dict(walker.stats, wall_time=_time.perf_counter() - started, grid_points=n, model=rules.model.name,
+                 modes={m: int(np.sum(walker.phase_of == m)) for m in (THROTTLE, BRAKE, SATURATED)},
                  tracking=tracking)
     return SimulationResult(t=t, v_ref=walker.vd, v=o["v"], A_eff=o["A_eff"], brake_force=o["brake_force"],
-                         gear=o["gear"], omega_e=o["omega_e"], p_i=o["p_i"], F_wheel=o["F_wheel"],
-                         fuel_rate=fuel, fuel_mass=fuel_mass, distance=distance,
-                         saturations=walker.saturations, notes=notes, stats=stats)
+                            gear=o["gear"], omega_e=o["omega_e"], p_i=o["p_i"], F_wheel=o["F_wheel"],
+                            fuel_rate=fuel, fuel_mass=fuel_mass, distance=distance, theta_d=o.get("theta_d"),
+                            saturations=walker.saturations, notes=notes, stats=stats)

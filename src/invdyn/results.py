@@ -42,6 +42,7 @@ class SimulationResult:
     fuel_rate: np.ndarray      # floored at idle flow [kg/s]
     fuel_mass: np.ndarray      # cumulative [kg]
     distance: np.ndarray       # cumulative [m]
+    theta_d: np.ndarray | None = None   # driveshaft twist, flexible power train only [rad]
     saturations: list[Interval] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     stats: dict = field(default_factory=dict)

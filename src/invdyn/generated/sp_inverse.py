@@ -206,7 +206,7 @@ def traction_beta_det(x, Y, held, P):
         _c13 = numpy.less(_c3, _c12)
         return (0.25*_c1*ambient_pressure*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c11,True], [-1.4142135623731*numpy.sqrt(_c10*(_c6 - _c9))*(1.0 - _c3)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c10*(numpy.select([_c13,_c11,True], [_c12**_c5,_c6,_c3**_c5], default=numpy.nan) - numpy.select([_c13,_c11,True], [_c12**_c8,_c9,_c3**_c8], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*intake_manifold_volume*numpy.sqrt(ambient_temperature*gas_constant)*(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c2/numpy.sqrt(_c2**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass)),)
 
-MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
+MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'eta_affine': False, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
 
 def braking_state(x, Y, held, P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
@@ -350,4 +350,4 @@ def braking_zd_jacobian(x, Y, held, P):
         _c17 = numpy.select([_c12,_c10,True], [_c11**_c3,_c4,_c15], default=numpy.nan) - numpy.select([_c12,_c10,True], [_c11**_c6,_c7,_c16], default=numpy.nan)
         return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c10,True], [1.4142135623731*_c1*numpy.sqrt(_c8*(_c4 - _c7))/(psi_linear_ratio - 1.0),0.707106781186548*numpy.sqrt(_c17*_c8)*(numpy.select([_c13,True], [0,_c14*_c15*_c3], default=numpy.nan) - numpy.select([_c13,True], [0,_c14*_c16*_c6], default=numpy.nan))/_c17], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
 
-MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
+MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
