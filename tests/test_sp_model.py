@@ -10,10 +10,20 @@ import pytest
 from scipy.optimize import brentq
 
 from invdyn import sp
+from invdyn.generated import sp_inverse
 from invdyn.sp import SPParams
 
 P = SPParams()
 KMH = 1.0 / 3.6
+
+
+def traction_inverse(v, dv, ddv, gear):
+    """The engine's generated traction inverse (psi^-1 and eq. 14) at (v, v', v'')."""
+    held = {"brake_force": 0.0, "drive_ratio": float(sp.total_ratio(gear, P))}
+    Y = [[v, dv, ddv]]
+    x = dict(zip(sp_inverse.MODES["traction"]["solved"], sp_inverse.traction_state({}, Y, held, P)))
+    (area,) = sp_inverse.traction_inputs(x, Y, held, P)
+    return {"p_i": x["p_i"], "A_eff": area, "omega_e": sp.engine_speed(v, gear, P)[0]}
 
 
 def _gear_speed_range(gear: int, P: SPParams) -> tuple[float, float]:
@@ -37,37 +47,34 @@ def _random_traction_states(n_per_gear=40, seed=20080501):
 
 # ----------------------------------------------------------------------------- inverse vs forward
 @pytest.mark.parametrize("gear, v, dv, ddv", _random_traction_states(), ids=[f"gear{g}" for g in range(1, 6)])
-def test_inverse_reproduces_forward_acceleration_and_pressure_rate(gear, v, dv, ddv):
-    r = sp.traction_inverse(v, dv, ddv, gear, P)
+def test_inverse_reproduces_forward_acceleration(gear, v, dv, ddv):
+    r = traction_inverse(v, dv, ddv, gear)
     # The forward model solves the same force balance: only round-off of the affine torque
     # (terms of ~1e3..1e4 N over m_eff ~ 1.6e3 kg) separates them, ~1e-15 m/s2 absolute.
     np.testing.assert_allclose(sp.acceleration(v, r["p_i"], gear, 0.0, P), dv, rtol=1e-10, atol=1e-12)
-    # dp_i/dt: A_eff was solved from the same balance; round-off of gain * cylinder flow
-    # (~1e6 Pa/s) is ~1e-10 Pa/s absolute.
-    rate = sp.manifold_pressure_rate(r["omega_e"], r["p_i"], r["A_eff"], P)
-    np.testing.assert_allclose(rate, r["dp_i"], rtol=1e-9, atol=1e-6)
 
 
 @pytest.mark.parametrize("gear, v, dv, ddv", _random_traction_states(n_per_gear=10, seed=7),
                          ids=[f"gear{g}" for g in range(1, 6)])
-def test_inverse_pressure_derivative_matches_time_derivative(gear, v, dv, ddv):
-    # Along v(t) = v + dv t + ddv t^2/2: (1) dp_i from the chain rule equals the central difference
-    # of p_i(t) from the inverse; (2) the forward acceleration with p_i linearised as
-    # p_i(0) + dp_i t has time derivative ddv. Central differences, step h = 1e-4 s: truncation
-    # h^2/6 times third time derivatives, largest in first gear near the clutch-slip smooth max
-    # (p_i''' ~ 1e5 Pa/s3, a''' ~ 5 m/s5), gives < 2e-4 Pa/s and < 1e-8 m/s3; round-off
-    # eps |p_i| / h ~ 1e-7 Pa/s. Tolerances: 1e-6 relative + 1e-2 Pa/s; 1e-7 m/s3.
+def test_inverse_throttle_gives_the_pressure_rate_the_trajectory_needs(gear, v, dv, ddv):
+    # Along v(t) = v + dv t + ddv t^2/2 the inverse gives p_i(t); the forward manifold rate at
+    # the inverse's A_eff must equal dp_i/dt, here a central difference with h = 1e-4 s:
+    # truncation h^2/6 d3p_i/dt3 (~1e5 Pa/s3 in first gear near the clutch-slip smooth max)
+    # < 2e-4 Pa/s; round-off eps |p_i| / h ~ 1e-7 Pa/s. Tolerance 1e-6 relative + 1e-2 Pa/s.
     h = 1e-4
-    r = sp.traction_inverse(v, dv, ddv, gear, P)
+    r = traction_inverse(v, dv, ddv, gear)
 
     def inv(t):
-        return sp.traction_inverse(v + dv * t + 0.5 * ddv * t * t, dv + ddv * t, ddv, gear, P)
+        return traction_inverse(v + dv * t + 0.5 * ddv * t * t, dv + ddv * t, ddv, gear)
 
     fd_p = (inv(h)["p_i"] - inv(-h)["p_i"]) / (2 * h)
-    np.testing.assert_allclose(r["dp_i"], fd_p, rtol=1e-6, atol=1e-2)
+    rate = sp.manifold_pressure_rate(r["omega_e"], r["p_i"], r["A_eff"], P)
+    np.testing.assert_allclose(rate, fd_p, rtol=1e-6, atol=1e-2)
 
+    # and the forward acceleration along that pressure, linearised in time, has derivative
+    # ddv (truncation < 1e-8 m/s3, as above)
     def acc(t):
-        return sp.acceleration(v + dv * t + 0.5 * ddv * t * t, r["p_i"] + r["dp_i"] * t, gear, 0.0, P)
+        return sp.acceleration(v + dv * t + 0.5 * ddv * t * t, r["p_i"] + rate * t, gear, 0.0, P)
 
     fd_a = (acc(h) - acc(-h)) / (2 * h)
     np.testing.assert_allclose(fd_a, ddv, rtol=0.0, atol=1e-7)
@@ -196,7 +203,7 @@ def test_wot_torque_plausible_for_2l_engine():
 def test_fuel_flow_at_50_kmh_plausible():
     # a mid-size petrol sedan at a steady 50 km/h burns about 4-6 L/100 km, i.e. 0.4-0.6 g/s;
     # 0.4-1.0 g/s accepts the model's constant indicated efficiency
-    r = sp.traction_inverse(50.0 * KMH, 0.0, 0.0, 3, P)
+    r = traction_inverse(50.0 * KMH, 0.0, 0.0, 3)
     fuel = sp.fuel_rate(r["omega_e"], r["p_i"], P)
     assert 0.4e-3 < fuel < 1.0e-3
     assert P.throttle_area_min < r["A_eff"] < P.throttle_area_max

@@ -288,37 +288,6 @@ def idle_state(P: SPParams):
     return float(omega), float(p), float(area)
 
 
-def throttle_for_pressure_rate(omega_e, p_i, dp_dt, P: SPParams):
-    """Effective throttle area that gives the manifold pressure rate dp_dt (eq. 14 for SP). [m2]"""
-    gain = P.gas_constant * P.intake_temperature / P.intake_manifold_volume
-    return (dp_dt / gain + cylinder_air_flow(omega_e, p_i, P)) / throttle_flow(1.0, p_i, P)
-
-
-def traction_inverse(v, dv, ddv, gear, P: SPParams):
-    """Static inversion in traction (relative degree 2): the state and input that give v(t).
-
-    From v, v' and v'' of the desired trajectory: the manifold pressure that gives the required
-    wheel force (engine torque is affine in p_i), its time derivative by the chain rule, and the
-    throttle area that produces that pressure rate. No numerical differentiation.
-
-    Returns
-    -------
-    dict with p_i [Pa], A_eff [m2], omega_e [rad/s], F_wheel [N]
-    """
-    omega, domega, ddomega = engine_speed(v, gear, P)
-    m_eff, dm_eff = effective_mass(v, gear, P)
-    road, droad = road_load(v, P)
-    ratio = total_ratio(gear, P) * P.driveline_efficiency / P.wheel_radius
-    c1, c0, dc0 = _torque_coefficients(omega, P)
-    force = m_eff * dv + road                                  # engine side force at the wheels
-    dforce = dm_eff * dv * dv + m_eff * ddv + droad * dv
-    p = (force / ratio - c0) / c1
-    dp = (dforce / ratio - dc0 * domega * dv) / c1
-    area = throttle_for_pressure_rate(omega, p, dp, P)
-    wheel = (P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2) * dv + road
-    return {"p_i": p, "dp_i": dp, "A_eff": area, "omega_e": omega, "F_wheel": wheel}
-
-
 # ----------------------------------------------------------------------------- gear selector
 def gear_for_speed(v: float, P: SPParams) -> int:
     """Lowest gear whose upshift speed lies above v (the gear engaged from neutral)."""
