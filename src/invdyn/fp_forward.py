@@ -37,6 +37,7 @@ from .tracking import check_tracking
 ATOL = (1e-7, 1e-5, 1e-9, 1e-2, 1e-10, 1e-6)
 _STATES = ("v", "omega_e", "theta_d", "p_i")
 _MAX_EVENTS = 1000
+_RELEASE_MARGIN = 1e-6      # [N]: the drive force must exceed the brake force by this to start moving
 
 
 def _x(z, at_rest=False) -> dict:
@@ -97,8 +98,10 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
         return y[0]
 
     def release(t, y, clutch, at_rest):
+        # strictly more than the brake force: a drive force equal to it (both 0 in neutral on a
+        # level road) holds the vehicle and must not fire the event again and again
         _, brake, _ = controls(t, y, clutch, True)
-        return drive_force(y, ratio, clutch, P) - brake
+        return drive_force(y, ratio, clutch, P) - brake - _RELEASE_MARGIN
 
     def lockup(t, y, clutch, at_rest):
         return float(fp.clutch_output_speed(_x(y, at_rest), ratio, P)) - P.idle_speed
