@@ -72,9 +72,6 @@ class FPParams(SPParams):
         "Torsional damping c of the driveshafts, wheel side: shuffle damping ratio 0.17 in 1st gear "
         "(modest, so shuffle shows); zero dynamics eigenvalue -k/c = -42 1/s.", 1.0, 1e5)
 
-    def __post_init__(self):
-        super().__post_init__()
-
 
 # ----------------------------------------------------------------------------- building blocks
 def wheel_mass(P: SPParams):

@@ -204,7 +204,13 @@ class FPForwardStepper:
         self.t = t + h
 
     def outputs(self) -> dict:
-        """v, omega_e, theta_d, p_i, accel, gear, clutch, fuel_rate, shaft_torque, F_wheel, fuel_mass, distance."""
+        """The outputs after the last step, as a dict.
+
+        v [m/s], omega_e [rad/s], theta_d [rad], p_i [Pa], accel [m/s2] (with the standstill
+        hold), gear (int), clutch (one of :data:`invdyn.fp.CLUTCH_STATES`), clutch_code (its
+        index: 0 open, 1 slipping, 2 locked), fuel_rate [kg/s] (floored at idle flow),
+        shaft_torque [N m], F_wheel = T_s / r [N], fuel_mass [kg], distance [m].
+        """
         P = self.P
         A_eff, brake_force, gear = self.inputs
         x = _x(self.x)
@@ -214,6 +220,7 @@ class FPForwardStepper:
         omega = x["omega_e"] if self.clutch == "locked" else float(P.idle_speed)
         return {"v": x["v"], "omega_e": omega, "theta_d": x["theta_d"], "p_i": x["p_i"],
                 "accel": float(fp.acceleration(x, u, self.clutch, P)), "gear": int(gear), "clutch": self.clutch,
+                "clutch_code": fp.CLUTCH_STATES.index(self.clutch),
                 "fuel_rate": float(sp.fuel_rate(omega, x["p_i"], P)), "shaft_torque": T_s,
                 "F_wheel": T_s / P.wheel_radius, "fuel_mass": float(self.x[4]), "distance": float(self.x[5])}
 
