@@ -145,6 +145,37 @@ def test_traction_zero_dynamics_eigenvalue_is_minus_k_over_c():
     assert jac == pytest.approx(-P.driveshaft_stiffness / P.driveshaft_damping, rel=1e-9)
 
 
+@pytest.mark.parametrize("mode", ["traction", "launch"])
+def test_generated_inverse_inverts_the_forward_rhs(mode):
+    """u_d from the generated module, given the y^(r) that the forward rhs produces with input A,
+    gives A back. y^(r) = d/dt of the generated xi_(r-1) along the forward rhs, by a central
+    difference with h = 1e-6 s: truncation ~h^2 (relative 1e-12), round-off eps |xi| / h ~ 1e-9
+    of y^(r) ~ 10..100 m/s^(r); measured relative error of A < 1e-10. Tolerance 1e-7."""
+    from invdyn.generated import fp_inverse
+
+    rng = np.random.default_rng(2008)
+    rhs = fp.rhs_locked if mode == "traction" else fp.rhs_slipping
+    r = fp_inverse.MODES[mode]["relative_degree"][0]
+    xi, inputs = getattr(fp_inverse, f"{mode}_xi"), getattr(fp_inverse, f"{mode}_inputs")
+    for _ in range(10):
+        ratio = float(sp.total_ratio(int(rng.integers(1, 4)), P))
+        x = {"v": rng.uniform(3.0, 20.0), "theta_d": rng.uniform(-0.02, 0.2), "p_i": rng.uniform(2e4, 8e4)}
+        if mode == "traction":
+            x["omega_e"] = ratio * x["v"] / P.wheel_radius * (1.0 + rng.uniform(-0.02, 0.02))
+            held = {"brake_force": 0.0, "drive_ratio": ratio}
+        else:
+            x["omega_e"] = P.idle_speed
+            held = {"brake_force": 0.0, "drive_ratio": ratio, "omega_e": P.idle_speed}
+        A = rng.uniform(1e-5, 2e-4)
+        f = rhs(x, {"A_eff": A, "brake_force": 0.0, "drive_ratio": ratio}, P)
+        h = 1e-6
+        ahead = {k: x[k] + h * float(f[k]) for k in x}
+        behind = {k: x[k] - h * float(f[k]) for k in x}
+        y_r = (xi(ahead, None, held, P)[-1] - xi(behind, None, held, P)[-1]) / (2 * h)
+        assert xi(x, None, held, P)[1] == pytest.approx(float(f["v"]), rel=1e-12)
+        assert inputs(x, [[0.0] * r + [y_r]], held, P)[0] == pytest.approx(A, rel=1e-7)
+
+
 # ----------------------------------------------------------------------------- clutch rules
 def test_gear_change_rules():
     i1, i2, i3 = (float(sp.total_ratio(g, P)) for g in (1, 2, 3))
