@@ -182,6 +182,9 @@ def analyse(model: ModelDefinition, mode: Mode | str) -> ModeAnalysis:
         to_x = {x_all[k]: v for k, v in solved.items()}
         zd = [e.subs(to_x) for e in eta_rate]
         zd_jac = sp.Matrix(zd).jacobian([x_all[n] for n in eta]) if eta else sp.zeros(0, 0)
+        # cancellations decide whether the zero dynamics are affine (FP: -k/c); simplify only
+        # entries small enough for it to be quick
+        zd_jac = zd_jac.applyfunc(lambda e: sp.simplify(e) if sp.count_ops(e) < 400 else e)
     return ModeAnalysis(model=model, mode=mode, states=states, held_inputs=held_inputs,
                         relative_degree=tuple(degrees), xi=xi, alpha=alpha, beta=beta, eta=tuple(eta),
                         solved=solved, inputs=inputs, eta_rate=eta_rate, zero_dynamics=zd,

@@ -260,17 +260,10 @@ def traction_zd_jacobian(x, Y, held, P):
     """ds/deta of mode traction, row by row."""
     driveshaft_damping = P.driveshaft_damping
     driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    omega_e = x['omega_e']
     with numpy.errstate(all='ignore'):
-        _c0 = engine_inertia**(-1.0)
-        _c1 = 0.25*engine_displacement*(friction_mep_1 + 2*friction_mep_2*omega_e)/numpy.pi
-        return (_c0*(-_c1 + 1.0*engine_inertia*(_c0*_c1*driveshaft_damping - driveshaft_stiffness)/driveshaft_damping),)
+        return (-1.0*driveshaft_stiffness/driveshaft_damping,)
 
-MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'eta_affine': False, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v', 'theta_d', 'p_i')}
+MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v', 'theta_d', 'p_i')}
 
 def braking_state(x, Y, held, P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
@@ -390,30 +383,32 @@ def braking_zd_jacobian(x, Y, held, P):
     psi_linear_ratio = P.psi_linear_ratio
     volumetric_efficiency = P.volumetric_efficiency
     with numpy.errstate(all='ignore'):
-        _c0 = engine_inertia**(-1.0)
-        _c1 = driveline_efficiency**(-1.0)
-        _c2 = 0.25*engine_displacement/numpy.pi
-        _c3 = drive_ratio**(-1.0)
-        _c4 = volumetric_efficiency/(gas_constant*intake_temperature)
-        _c5 = intake_manifold_volume**(-1.0)
-        _c6 = ambient_pressure**(-1.0)
-        _c7 = heat_capacity_ratio**(-1.0)
-        _c8 = 2.0*_c7
-        _c9 = psi_linear_ratio**_c8
-        _c10 = heat_capacity_ratio + 1.0
-        _c11 = _c10*_c7
-        _c12 = psi_linear_ratio**_c11
-        _c13 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-        _c14 = _c6*p_i
-        _c15 = numpy.less(psi_linear_ratio, _c14)
-        _c16 = (2.0/_c10)**_c13
-        _c17 = numpy.less(_c14, _c16)
-        _c18 = numpy.logical_or.reduce((_c15,_c17))
-        _c19 = p_i**(-1.0)
-        _c20 = _c14**_c8
-        _c21 = _c14**_c11
-        _c22 = -numpy.select([_c17,_c15,True], [_c16**_c11,_c12,_c21], default=numpy.nan) + numpy.select([_c17,_c15,True], [_c16**_c8,_c9,_c20], default=numpy.nan)
-        return (-_c0*(_c1*driveshaft_damping/drive_ratio**2 + _c2*(friction_mep_1 + 2*friction_mep_2*omega_e)), -_c0*_c1*_c3*driveshaft_stiffness, _c0*_c2*(_c4*fuel_heating_value*indicated_efficiency/air_fuel_ratio + 1.0), _c3, 0, 0, -_c2*_c5*p_i*volumetric_efficiency, 0, _c5*gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c15,True], [1.4142135623731*_c6*numpy.sqrt(_c13*(-_c12 + _c9))/(psi_linear_ratio - 1.0),0.707106781186548*numpy.sqrt(_c13*_c22)*(-numpy.select([_c18,True], [0,_c11*_c19*_c21], default=numpy.nan) + numpy.select([_c18,True], [0,_c19*_c20*_c8], default=numpy.nan))/_c22], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - _c2*_c4*omega_e))
+        _c0 = numpy.pi**(-1.0)
+        _c1 = drive_ratio**2
+        _c2 = 0.25*engine_displacement
+        _c3 = engine_inertia**(-1.0)
+        _c4 = _c3/driveline_efficiency
+        _c5 = drive_ratio**(-1.0)
+        _c6 = gas_constant*intake_temperature
+        _c7 = _c0/intake_manifold_volume
+        _c8 = _c2*volumetric_efficiency
+        _c9 = _c7*_c8
+        _c10 = psi_linear_ratio - 1.0
+        _c11 = numpy.sqrt(ambient_temperature*gas_constant)
+        _c12 = _c11*_c8*omega_e
+        _c13 = heat_capacity_ratio**(-1.0)
+        _c14 = 2.0*_c13
+        _c15 = heat_capacity_ratio + 1.0
+        _c16 = _c13*_c15
+        _c17 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c18 = numpy.pi*A_eff*_c6
+        _c19 = _c7/_c11
+        _c20 = p_i/ambient_pressure
+        _c21 = numpy.less(psi_linear_ratio, _c20)
+        _c22 = _c20**_c14
+        _c23 = _c20**_c16
+        _c24 = _c22 - _c23
+        return (-_c0*_c4*(_c1*_c2*driveline_efficiency*(friction_mep_1 + 2*friction_mep_2*omega_e) + numpy.pi*driveshaft_damping)/_c1, -_c4*_c5*driveshaft_stiffness, _c0*_c2*_c3*(_c6*air_fuel_ratio + fuel_heating_value*indicated_efficiency*volumetric_efficiency)/(air_fuel_ratio*gas_constant*intake_temperature), _c5, 0, 0, -_c9*p_i, 0, numpy.select([_c21,numpy.logical_or.reduce((_c21,numpy.less(_c20, (2.0/_c15)**_c17))),True], [_c19*(-_c10*_c12 + 1.4142135623731*_c18*numpy.sqrt(_c17*(psi_linear_ratio**_c14 - psi_linear_ratio**_c16)))/_c10,-_c9*omega_e,_c13*_c19*(-_c12*_c24*heat_capacity_ratio*p_i + _c18*ambient_pressure*numpy.sqrt(_c17*_c24)*(1.4142135623731*_c22 - 0.707106781186548*_c23*(heat_capacity_ratio + 1)))/(_c24*p_i)], default=numpy.nan))
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('omega_e', 'theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v',)}
 
@@ -729,25 +724,26 @@ def coast_zd_jacobian(x, Y, held, P):
     volumetric_efficiency = P.volumetric_efficiency
     with numpy.errstate(all='ignore'):
         _c0 = driveshaft_damping**(-1.0)
-        _c1 = volumetric_efficiency/(gas_constant*intake_temperature)
-        _c2 = 0.25*engine_displacement/numpy.pi
-        _c3 = ambient_pressure**(-1.0)
-        _c4 = heat_capacity_ratio**(-1.0)
-        _c5 = 2.0*_c4
-        _c6 = psi_linear_ratio**_c5
-        _c7 = heat_capacity_ratio + 1.0
-        _c8 = _c4*_c7
-        _c9 = psi_linear_ratio**_c8
-        _c10 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-        _c11 = _c3*p_i
-        _c12 = numpy.less(psi_linear_ratio, _c11)
-        _c13 = (2.0/_c7)**_c10
-        _c14 = numpy.less(_c11, _c13)
-        _c15 = numpy.logical_or.reduce((_c12,_c14))
-        _c16 = p_i**(-1.0)
-        _c17 = _c11**_c5
-        _c18 = _c11**_c8
-        _c19 = numpy.select([_c14,_c12,True], [_c13**_c5,_c6,_c17], default=numpy.nan) - numpy.select([_c14,_c12,True], [_c13**_c8,_c9,_c18], default=numpy.nan)
-        return (-_c0*driveshaft_stiffness, _c0*_c2*drive_ratio*driveline_efficiency*(_c1*fuel_heating_value*indicated_efficiency/air_fuel_ratio + 1.0), 0, gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c12,True], [1.4142135623731*_c3*numpy.sqrt(_c10*(_c6 - _c9))/(psi_linear_ratio - 1.0),0.707106781186548*numpy.sqrt(_c10*_c19)*(numpy.select([_c15,True], [0,_c16*_c17*_c5], default=numpy.nan) - numpy.select([_c15,True], [0,_c16*_c18*_c8], default=numpy.nan))/_c19], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - _c1*_c2*idle_speed)/intake_manifold_volume)
+        _c1 = numpy.pi**(-1.0)
+        _c2 = gas_constant*intake_temperature
+        _c3 = 0.25*engine_displacement
+        _c4 = psi_linear_ratio - 1.0
+        _c5 = numpy.sqrt(ambient_temperature*gas_constant)
+        _c6 = _c3*idle_speed*volumetric_efficiency
+        _c7 = _c5*_c6
+        _c8 = heat_capacity_ratio**(-1.0)
+        _c9 = 2.0*_c8
+        _c10 = heat_capacity_ratio + 1.0
+        _c11 = _c10*_c8
+        _c12 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c13 = numpy.pi*A_eff*_c2
+        _c14 = _c1/intake_manifold_volume
+        _c15 = _c14/_c5
+        _c16 = p_i/ambient_pressure
+        _c17 = numpy.less(psi_linear_ratio, _c16)
+        _c18 = _c16**_c9
+        _c19 = _c16**_c11
+        _c20 = _c18 - _c19
+        return (-_c0*driveshaft_stiffness, _c0*_c1*_c3*drive_ratio*driveline_efficiency*(_c2*air_fuel_ratio + fuel_heating_value*indicated_efficiency*volumetric_efficiency)/(air_fuel_ratio*gas_constant*intake_temperature), 0, numpy.select([_c17,numpy.logical_or.reduce((_c17,numpy.less(_c16, (2.0/_c10)**_c12))),True], [_c15*(1.4142135623731*_c13*numpy.sqrt(_c12*(-psi_linear_ratio**_c11 + psi_linear_ratio**_c9)) - _c4*_c7)/_c4,-_c14*_c6,_c15*_c8*(_c13*ambient_pressure*numpy.sqrt(_c12*_c20)*(1.4142135623731*_c18 - 0.707106781186548*_c19*(heat_capacity_ratio + 1)) - _c20*_c7*heat_capacity_ratio*p_i)/(_c20*p_i)], default=numpy.nan))
 
 MODES['coast'] = {'relative_degree': (1,), 'eta': ('theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': ('omega_e',), 'states': ('v', 'theta_d', 'p_i'), 'solved': ('v',)}

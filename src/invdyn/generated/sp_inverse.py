@@ -330,24 +330,26 @@ def braking_zd_jacobian(x, Y, held, P):
     wheel_radius = P.wheel_radius
     y0_0 = Y[0][0]
     with numpy.errstate(all='ignore'):
-        _c0 = drive_ratio*y0_0/wheel_radius
-        _c1 = ambient_pressure**(-1.0)
-        _c2 = heat_capacity_ratio**(-1.0)
-        _c3 = 2.0*_c2
-        _c4 = psi_linear_ratio**_c3
-        _c5 = heat_capacity_ratio + 1.0
-        _c6 = _c2*_c5
-        _c7 = psi_linear_ratio**_c6
-        _c8 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-        _c9 = _c1*p_i
-        _c10 = numpy.less(psi_linear_ratio, _c9)
-        _c11 = (2.0/_c5)**_c8
-        _c12 = numpy.less(_c9, _c11)
-        _c13 = numpy.logical_or.reduce((_c10,_c12))
-        _c14 = p_i**(-1.0)
-        _c15 = _c9**_c3
-        _c16 = _c9**_c6
-        _c17 = numpy.select([_c12,_c10,True], [_c11**_c3,_c4,_c15], default=numpy.nan) - numpy.select([_c12,_c10,True], [_c11**_c6,_c7,_c16], default=numpy.nan)
-        return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c10,True], [1.4142135623731*_c1*numpy.sqrt(_c8*(_c4 - _c7))/(psi_linear_ratio - 1.0),0.707106781186548*numpy.sqrt(_c17*_c8)*(numpy.select([_c13,True], [0,_c14*_c15*_c3], default=numpy.nan) - numpy.select([_c13,True], [0,_c14*_c16*_c6], default=numpy.nan))/_c17], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
+        _c0 = psi_linear_ratio - 1.0
+        _c1 = heat_capacity_ratio**(-1.0)
+        _c2 = 2.0*_c1
+        _c3 = heat_capacity_ratio + 1.0
+        _c4 = _c1*_c3
+        _c5 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c6 = abs(wheel_radius)
+        _c7 = numpy.pi*A_eff*_c6*gas_constant*intake_temperature*wheel_radius
+        _c8 = numpy.sqrt(ambient_temperature*gas_constant)
+        _c9 = drive_ratio*y0_0
+        _c10 = idle_speed*wheel_radius
+        _c11 = 0.125*engine_displacement*volumetric_efficiency*(_c10*_c6 + _c6*_c9 + wheel_radius*numpy.sqrt(launch_slip_width**2*wheel_radius**2 + (-_c10 + _c9)**2))
+        _c12 = _c11*_c8
+        _c13 = 1/(numpy.pi*_c6*intake_manifold_volume*wheel_radius)
+        _c14 = _c13/_c8
+        _c15 = p_i/ambient_pressure
+        _c16 = numpy.less(psi_linear_ratio, _c15)
+        _c17 = _c15**_c2
+        _c18 = _c15**_c4
+        _c19 = _c17 - _c18
+        return (numpy.select([_c16,numpy.logical_or.reduce((_c16,numpy.less(_c15, (2.0/_c3)**_c5))),True], [_c14*(-_c0*_c12 + 1.4142135623731*_c7*numpy.sqrt(_c5*(psi_linear_ratio**_c2 - psi_linear_ratio**_c4)))/_c0,-_c11*_c13,_c1*_c14*(-_c12*_c19*heat_capacity_ratio*p_i + _c7*ambient_pressure*numpy.sqrt(_c19*_c5)*(1.4142135623731*_c17 - 0.707106781186548*_c18*(heat_capacity_ratio + 1)))/(_c19*p_i)], default=numpy.nan),)
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
