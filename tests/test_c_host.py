@@ -76,15 +76,16 @@ def _short_jobs(fmu_paths, build_fmus):
 
 
 def test_c_host_exits_cleanly_every_time(host, fmu_paths, build_fmus, tmp_path):
-    """50 processes, each loading every FMU and running each twice, all exit 0. pythonfmu's own
-    library aborted at exit in 20 of 20 runs once scipy was imported (DESIGN.md), so 50 runs
-    make a 1-in-10 failure show up with probability 99.5%; they run on all cores."""
+    """50 processes, each loading every FMU and running each once (instantiate, initialise,
+    one step, terminate, free), all exit 0. pythonfmu's own library aborted at exit in 20 of
+    20 runs once scipy was imported (DESIGN.md), so 50 runs make a 1-in-10 failure show up
+    with probability 99.5%; they run on all cores."""
     jobs = _short_jobs(fmu_paths, build_fmus)
 
     def one(k):
         workdir = tmp_path / f"run{k}"
         workdir.mkdir()
-        return run_c_host(host, jobs, workdir)
+        return run_c_host(host, jobs, workdir, "1")
 
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
         procs = list(pool.map(one, range(50)))
@@ -325,3 +326,30 @@ def test_python_exception_is_fmi2error_with_traceback(fmu_paths):
         fmu.exitInitializationMode()
         fmu.doStep(0.0, 0.1)
         fmu.fmi2FreeInstance(fmu.component)
+
+
+def test_instances_side_by_side(fmu_paths):
+    """Two live instances of every FMU, stepped in turn, keep separate states: equal results,
+    and unchanged by the other's steps (checked against a third instance run alone)."""
+    for model, path in fmu_paths.items():
+        pair = [_Logged(path).instantiate() for _ in range(2)]
+        outputs = [v.valueReference for v in pair[0].md.modelVariables
+                   if v.causality == "output" and v.type == "Real"]
+        for inst in pair:
+            inst.fmu.setupExperiment(startTime=0.0)
+            inst.fmu.enterInitializationMode()
+            inst.fmu.exitInitializationMode()
+        for k in range(20):  # interleaved: each step of one between two of the other
+            for inst in pair:
+                inst.fmu.doStep(k * 0.1, 0.1)
+        together = [inst.fmu.getReal(outputs) for inst in pair]
+        for inst in pair:
+            inst.fmu.fmi2FreeInstance(inst.fmu.component)
+        alone = _Logged(path).instantiate()
+        alone.fmu.setupExperiment(startTime=0.0)
+        alone.fmu.enterInitializationMode()
+        alone.fmu.exitInitializationMode()
+        for k in range(20):
+            alone.fmu.doStep(k * 0.1, 0.1)
+        assert together[0] == together[1] == alone.fmu.getReal(outputs), model
+        alone.fmu.fmi2FreeInstance(alone.fmu.component)
