@@ -15,7 +15,7 @@ import gc
 import os
 import sys
 import traceback
-from urllib.parse import unquote, urlparse
+from urllib.parse import urlparse
 from urllib.request import url2pathname
 
 OK, WARNING, DISCARD, ERROR, FATAL = range(5)
@@ -61,7 +61,7 @@ def _resource_path(location):
         raise ValueError(f"fmuResourceLocation {location!r} is not a file URI")
     if url.netloc not in ("", "localhost"):
         raise ValueError(f"fmuResourceLocation {location!r} is not on this machine")
-    return os.path.normpath(url2pathname(unquote(url.path)))
+    return os.path.normpath(url2pathname(url.path))  # url2pathname also decodes %XX
 
 
 def instantiate(component, instance_name, module_name, class_name, resource_location,

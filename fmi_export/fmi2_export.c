@@ -138,8 +138,6 @@ static int resolve_python(void *lib, char *err, size_t n) {
     RESOLVE(IsInitialized, "Py_IsInitialized");
     RESOLVE(InitializeEx, "Py_InitializeEx");
     RESOLVE(DecodeLocale, "Py_DecodeLocale");
-    RESOLVE(IgnoreEnvironmentFlag, "Py_IgnoreEnvironmentFlag");
-    RESOLVE(NoUserSiteDirectory, "Py_NoUserSiteDirectory");
     RESOLVE(EvalSaveThread, "PyEval_SaveThread");
     RESOLVE(GILStateEnsure, "PyGILState_Ensure");
     RESOLVE(GILStateRelease, "PyGILState_Release");
@@ -156,7 +154,10 @@ static int resolve_python(void *lib, char *err, size_t n) {
     RESOLVE(LongAsLong, "PyLong_AsLong");
     RESOLVE(ErrPrint, "PyErr_Print");
     RESOLVE(None, "_Py_NoneStruct");
-    py.SetProgramName = dlsym(lib, "Py_SetProgramName"); /* needed only to start Python */
+    /* needed only to start Python (deprecated since 3.11, still exported) */
+    py.SetProgramName = dlsym(lib, "Py_SetProgramName");
+    py.IgnoreEnvironmentFlag = dlsym(lib, "Py_IgnoreEnvironmentFlag");
+    py.NoUserSiteDirectory = dlsym(lib, "Py_NoUserSiteDirectory");
     return 0;
 }
 
@@ -206,8 +207,9 @@ static int start_python(char *err, size_t n) {
             return -1;
         }
         py.SetProgramName(program); /* finds the stdlib and a venv's pyvenv.cfg from here */
-        *py.IgnoreEnvironmentFlag = 1; /* the host's PYTHONPATH/PYTHONHOME are not ours */
-        *py.NoUserSiteDirectory = 1;
+        /* the host's PYTHONPATH/PYTHONHOME and the user's site-packages are not ours */
+        if (py.IgnoreEnvironmentFlag) *py.IgnoreEnvironmentFlag = 1;
+        if (py.NoUserSiteDirectory) *py.NoUserSiteDirectory = 1;
         py.InitializeEx(0); /* 0: the host keeps its signal handlers */
         py.EvalSaveThread(); /* release the GIL: any host thread may take it */
     }
