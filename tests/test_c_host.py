@@ -358,3 +358,29 @@ def test_instances_side_by_side(fmu_paths):
             alone.fmu.doStep(k * 0.1, 0.1)
         assert together[0] == together[1] == alone.fmu.getReal(outputs), model
         alone.fmu.fmi2FreeInstance(alone.fmu.component)
+
+
+def test_python_children_exit_cleanly(fmu_paths, build_fmus, tmp_path):
+    """fmpy processes that ran every FMU leave through normal interpreter finalisation with
+    status 0. With pythonfmu's library most children of one script here aborted at exit
+    (DESIGN.md), though children of this script exited 0 also with it (6 of 6, measured):
+    a regression guard for the exit path in a Python host, not a reproduction."""
+    import subprocess
+    import sys
+
+    script = "\n".join([
+        "from fmpy import simulate_fmu",
+        *(f"simulate_fmu({str(p)!r}, stop_time={2 * build_fmus.SPECS[m].default_experiment[2]!r}, "
+          f"step_size={build_fmus.SPECS[m].default_experiment[2]!r})" for m, p in fmu_paths.items()),
+        "print('DONE')",
+    ])
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+
+    def one(k):
+        return subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=300)
+
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
+        procs = list(pool.map(one, range(6)))
+    assert [p.returncode for p in procs] == [0] * 6, next(p.stderr[-2000:] for p in procs if p.returncode)
+    assert all("DONE" in p.stdout for p in procs)
