@@ -7,7 +7,7 @@ process never share it) and calls :func:`setup`, :func:`instantiate` and the met
 are read and written here with ctypes, so the C side needs no Python headers.
 
 Every entry point returns an FMI status and never raises: a Python exception becomes
-``fmi2Error`` with its traceback in the FMI log (on stderr while debug logging is off). The FMI 2.0 co-simulation state machine is
+``fmi2Error`` with its traceback in the FMI log (see :meth:`Instance.log` for when). The FMI 2.0 co-simulation state machine is
 checked here: a call in the wrong state is an ``fmi2Error`` with a message, not a crash.
 """
 import ctypes
@@ -42,14 +42,16 @@ C_TYPES = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "Boolean": ctypes.c
            "String": ctypes.c_char_p}
 
 _log_function = None
+_python_host = True  # the host is a Python program (not an interpreter that a layer started)
 
 
-def setup(log_address):
+def setup(log_address, python_host):
     """Bind the C logging function ``void log(void *component, int status, const char
-    *category, const char *message)`` at `log_address`."""
-    global _log_function
+    *category, const char *message)`` at `log_address`; `python_host`: see Instance.log."""
+    global _log_function, _python_host
     _log_function = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_int, ctypes.c_char_p,
                                      ctypes.c_char_p)(log_address)
+    _python_host = bool(python_host)
 
 
 def _resource_path(location):
@@ -102,15 +104,16 @@ class Instance:
     # ------------------------------------------------------------------ logging
 
     def log(self, status, message, category=None):
-        """Hand `message` to the host's logger while debug logging is on (in the categories
-        the host asked for; warnings and errors in any); otherwise write warnings and errors
-        to stderr, as pythonfmu does. (fmpy's logger proxy keeps one global pointer to the
-        last Python logger it wrapped, which may be freed by then: calling the host's logger
-        with logging off crashes fmpy processes that never asked for messages.)"""
+        """Hand `message` to the host's logger: everything while debug logging is on (debug
+        messages in the categories the host asked for); with it off, warnings and errors
+        only, and in a Python host not even those: they go to stderr, as with pythonfmu.
+        (fmpy's logger proxy keeps one global pointer to the last Python logger it wrapped,
+        which may be freed by then: calling the host's logger with logging off crashes fmpy
+        processes that never asked for messages.)"""
         if category is None:
             category = {WARNING: "logStatusWarning", DISCARD: "logStatusDiscard",
                         ERROR: "logStatusError", FATAL: "logStatusFatal"}.get(status, "logAll")
-        if not self.logging_on:
+        if not self.logging_on and (status < WARNING or _python_host):
             if status >= WARNING:
                 print(f"[{category}] {self.name}: {message}", file=sys.stderr, flush=True)
             return

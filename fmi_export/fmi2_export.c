@@ -69,7 +69,7 @@ static struct {
     PyObject *(*CallMethod)(PyObject *, const char *, const char *, ...);
     long (*LongAsLong)(PyObject *);
     void (*ErrPrint)(void);
-    PyObject *None;
+    PyObject *None, *True;
 } py;
 
 static pthread_mutex_t init_lock = PTHREAD_MUTEX_INITIALIZER;
@@ -87,15 +87,20 @@ typedef struct {
 
 /* ------------------------------------------------------------------ logging */
 
-/* The host's logger while debug logging is on, else stderr for warnings and errors (see
- * Instance.log in fmi2_bridge.py for why nothing goes to the logger with logging off). */
+/* -1 until known: 1 if the host is a Python program, 0 if an export layer started Python. */
+static int python_host = -1;
+
+/* The host's logger: everything while debug logging is on; with it off, warnings and errors
+ * only, and in a Python host not even those (stderr instead, see Instance.log in
+ * fmi2_bridge.py). Before Python runs in the process the host cannot be Python. */
 static void vlog(fmi2CallbackLogger logger, fmi2ComponentEnvironment env, int logging_on,
                  const char *name, fmi2Status status, const char *category, const char *format,
                  va_list args) {
     char message[4096];
+    int in_python = python_host >= 0 ? python_host : dlsym(RTLD_DEFAULT, "Py_IsInitialized") != NULL;
     vsnprintf(message, sizeof message, format, args);
-    if (logger && logging_on) /* the text is an argument: a % in it is not a directive */
-        logger(env, name ? name : "", status, category, "%s", message);
+    if (logger && (logging_on || (status >= fmi2Warning && !in_python)))
+        logger(env, name ? name : "", status, category, "%s", message); /* a % in it is text */
     else if (status >= fmi2Warning)
         fprintf(stderr, "[%s] %s: %s\n", category, name ? name : "", message);
 }
@@ -154,6 +159,7 @@ static int resolve_python(void *lib, char *err, size_t n) {
     RESOLVE(LongAsLong, "PyLong_AsLong");
     RESOLVE(ErrPrint, "PyErr_Print");
     RESOLVE(None, "_Py_NoneStruct");
+    RESOLVE(True, "_Py_TrueStruct");
     /* needed only to start Python (deprecated since 3.11, still exported) */
     py.SetProgramName = dlsym(lib, "Py_SetProgramName");
     py.IgnoreEnvironmentFlag = dlsym(lib, "Py_IgnoreEnvironmentFlag");
@@ -167,7 +173,7 @@ static const char *setting(const char *variable, const char *recorded) {
 }
 
 /* Find or start an interpreter; called with init_lock held. */
-static int start_python(char *err, size_t n) {
+static int start_python(char *err, size_t n, int *started) {
     void *lib = RTLD_DEFAULT;
     const char *libpython = setting(ENV_LIBPYTHON, DEFAULT_LIBPYTHON);
     const char *python = setting(ENV_PYTHON, DEFAULT_PYTHON);
@@ -211,17 +217,24 @@ static int start_python(char *err, size_t n) {
         if (py.IgnoreEnvironmentFlag) *py.IgnoreEnvironmentFlag = 1;
         if (py.NoUserSiteDirectory) *py.NoUserSiteDirectory = 1;
         py.InitializeEx(0); /* 0: the host keeps its signal handlers */
+        *started = 1;
         py.EvalSaveThread(); /* release the GIL: any host thread may take it */
     }
     return 0;
 }
 
 /* Run fmi2_bridge.py in a private namespace; called with the GIL held. */
-static int load_bridge(char *err, size_t n) {
+static int load_bridge(char *err, size_t n, int started) {
+    /* sys._invdyn_fmi2_embedded marks an interpreter that an export layer (this FMU's or
+     * another's) started: then the host is not Python */
     static const char loader[] =
         "try:\n"
+        "    import sys\n"
+        "    if _started:\n"
+        "        sys._invdyn_fmi2_embedded = True\n"
+        "    _host_is_python = not getattr(sys, '_invdyn_fmi2_embedded', False)\n"
         "    exec(compile(_source, '<" MODEL_IDENTIFIER " fmi2_bridge.py>', 'exec'), globals())\n"
-        "    setup(_log_address)\n"
+        "    setup(_log_address, _host_is_python)\n"
         "    _error = None\n"
         "except BaseException:\n"
         "    import traceback\n"
@@ -237,7 +250,8 @@ static int load_bridge(char *err, size_t n) {
     py.DecRef(value);
     {   /* the address of bridge_log, for fmi2_bridge.setup() */
         char line[64];
-        snprintf(line, sizeof line, "_log_address = %llu\n", (unsigned long long)(uintptr_t)&bridge_log);
+        snprintf(line, sizeof line, "_log_address = %llu\n_started = %d\n",
+                 (unsigned long long)(uintptr_t)&bridge_log, started);
         result = py.RunString(line, Py_file_input, ns, ns);
         if (result) py.DecRef(result);
     }
@@ -255,6 +269,7 @@ static int load_bridge(char *err, size_t n) {
         py.DecRef(ns);
         return -1;
     }
+    python_host = py.DictGetItemString(ns, "_host_is_python") == py.True;
     bridge = ns;
     return 0;
 }
@@ -330,9 +345,10 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
 
     pthread_mutex_lock(&init_lock);
     if (!python_ready) {
-        if (start_python(err, sizeof err) == 0) {
+        int started = 0;
+        if (start_python(err, sizeof err, &started) == 0) {
             gil = py.GILStateEnsure();
-            failed = load_bridge(err, sizeof err);
+            failed = load_bridge(err, sizeof err, started);
             py.GILStateRelease(gil);
             python_ready = !failed;
         } else {

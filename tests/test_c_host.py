@@ -192,6 +192,25 @@ def test_override_points_at_another_environment(host, fmu_paths, tmp_path):
     assert "Traceback" in proc.stderr and "No module named 'numpy'" in proc.stderr, proc.stderr[-2000:]
 
 
+def test_c_host_gets_the_traceback_with_logging_off(host, fmu_paths, tmp_path):
+    """In a C host a Python exception reaches the FMI logger as fmi2Error with its traceback
+    even with debug logging off (only a Python host gets it on stderr instead)."""
+    for model, path in fmu_paths.items():
+        job = job_for(path, 0.2, 0.1)
+        param = next(v for v in job.md.modelVariables if v.causality == "parameter"
+                     and v.type == "Real" and v.max is not None)
+        job.sets = [("real", param.valueReference, [float(param.max) + 10 * abs(float(param.max)) + 1])]
+        jobfile = tmp_path / f"{model}.txt"
+        jobfile.write_text("\n".join(job.lines()) + "\n")
+        import subprocess
+
+        proc = subprocess.run([str(host), str(jobfile)], env={"FMI2_HOST_LOGGING": "0"},
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "fmi2ExitInitializationMode returned 3" in proc.stderr, proc.stderr
+        logged = [line for line in proc.stderr.split("LOG [")[1:] if line.split()[1] == "3"]
+        assert any("Traceback (most recent call last)" in m and param.name in m for m in logged), proc.stderr
+
+
 # --------------------------------------------------------------------------- FMI compliance
 
 def test_every_fmu_validates_and_declares_no_direct_feedthrough(fmu_paths):

@@ -144,7 +144,9 @@ static void run(const Api *api, const Job *job, int run_no, int n_steps, int pri
     fmi2Component c;
     long steps = n_steps >= 0 ? n_steps : (long)(job->stop / job->step + 0.5);
     snprintf(resources, sizeof resources, "file://%s/resources", job->dir);
-    c = api->instantiate(job->id, fmi2CoSimulation, job->guid, resources, &callbacks, fmi2False, fmi2True);
+    const char *logging = getenv("FMI2_HOST_LOGGING");
+    c = api->instantiate(job->id, fmi2CoSimulation, job->guid, resources, &callbacks, fmi2False,
+                         logging && !strcmp(logging, "0") ? fmi2False : fmi2True);
     if (!c) die("%s: fmi2Instantiate returned NULL", job->id);
     check(api->setup(c, fmi2False, 0.0, 0.0, fmi2True, job->stop), job, "fmi2SetupExperiment");
     check(api->enter_init(c), job, "fmi2EnterInitializationMode");
