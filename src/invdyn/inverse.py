@@ -34,7 +34,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from . import sp
+from . import fp, sp
 from .cycles import Cycle, with_rest_lead_in
 from .driver import ImplicitDriver, smooth_step_down
 from .modeldef import ModelDefinition
@@ -45,6 +45,7 @@ from .tracking import check_tracking
 THROTTLE, BRAKE, SATURATED = "throttle", "brake", "saturated"
 _CHUNK = 512            # grid points inverted per vectorised block
 _TINY = 1e-9            # relative size below which an output mismatch needs no blend
+_RELEASE = 1e-3         # [N] brake force below -_RELEASE ends a brake phase
 
 
 # ----------------------------------------------------------------------------- reference
@@ -153,6 +154,9 @@ class _PowertrainRules:
 
     throttle_modes = {"locked": "traction"}
     brake_modes = {"locked": "braking", "open": "braking"}
+    #: Blend back onto v_d after a gear change or a saturation [s]: SP's mismatch is one of
+    #: speed and acceleration, which a slow return keeps small
+    rejoin_time = 2.0
     outputs = ("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel")
 
     def __init__(self, model: ModelDefinition, P):
@@ -170,25 +174,29 @@ class _PowertrainRules:
     def held_states(self, clutch) -> dict:
         return {}
 
-    def engage(self, x, ratio):
-        return dict(x), "locked"
-
-    def shift(self, x, clutch, old_ratio, new_ratio):
-        return dict(x), clutch
-
-    def declutch(self, x):
-        return dict(x), "open"
+    def change_gear(self, x, clutch, old_ratio, new_ratio):
+        """State and clutch state after a gear change (total ratios, 0 = neutral)."""
+        return dict(x), "open" if new_ratio == 0.0 else "locked"
 
     def lock_margin(self, x, held):
         return None
 
 
 class _FPRules(_PowertrainRules):
-    """FP: the clutch slips at launch (engine at idle) and locks when the speeds meet."""
+    """FP: the clutch slips at launch (engine at idle) and locks when the speeds meet; the
+    rules are :mod:`invdyn.fp`'s, the ones the forward stepper applies."""
 
     throttle_modes = {"locked": "traction", "slipping": "launch"}
     brake_modes = {"locked": "braking", "slipping": "coast", "open": "coast"}
     outputs = _PowertrainRules.outputs + ("theta_d",)
+    #: FP's mismatch after a shift is in v'' (the engine inertia meets the new ratio); the
+    #: blend's s^2 term grows with the rejoin time, so FP returns fast (NEDC: no saturation
+    #: at 0.5 s, 3 saturated samples at 1 s, 825 at 4 s)
+    rejoin_time = 0.5
+
+    def __init__(self, model, P):
+        super().__init__(model, P)
+        self.omega_idle, self.p_idle, self.A_idle = fp.idle_state(P)
 
     def initial_state(self):
         return {"v": 0.0, "omega_e": self.omega_idle, "theta_d": 0.0, "p_i": self.p_idle}
@@ -199,35 +207,12 @@ class _FPRules(_PowertrainRules):
     def held_states(self, clutch):
         return {} if clutch == "locked" else {"omega_e": self.omega_idle}
 
-    def _twist_rate_slipping(self, x, ratio):
-        rates = self.model.mode("coast").rhs(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio}, self.P, NUMERIC)
-        return float(rates["theta_d"])
-
-    def engage(self, x, ratio):
-        x = dict(x)
-        if ratio * x["v"] / self.P.wheel_radius >= self.omega_idle:
-            x["omega_e"] = ratio * (self._twist_rate_slipping(x, 0.0) + x["v"] / self.P.wheel_radius)
-            return x, "locked"
-        x["omega_e"] = self.omega_idle
-        return x, "slipping"
-
-    def shift(self, x, clutch, old_ratio, new_ratio):
-        x = dict(x)
-        if clutch == "locked":
-            x["omega_e"] = x["omega_e"] * new_ratio / old_ratio
-        return x, clutch
-
-    def declutch(self, x):
-        x = dict(x)
-        x["omega_e"] = self.omega_idle
-        return x, "open"
+    def change_gear(self, x, clutch, old_ratio, new_ratio):
+        return fp.change_gear(x, clutch, old_ratio, new_ratio, self.P)
 
     def lock_margin(self, x, held):
-        """Clutch output speed minus idle: lock-up where it reaches zero. [rad/s]"""
-        ratio = held["drive_ratio"]
-        rates = self.model.mode("launch").rhs(x, {"A_eff": held.get("A_eff", 0.0), "brake_force": 0.0,
-                                                  "drive_ratio": ratio}, self.P, NUMERIC)
-        return ratio * (rates["theta_d"] + x["v"] / self.P.wheel_radius) - self.omega_idle
+        """Clutch output speed minus idle: the clutch locks where it reaches zero. [rad/s]"""
+        return fp.clutch_output_speed(x, held["drive_ratio"], self.P) - self.omega_idle
 
 
 def _rules_for(params):
@@ -477,9 +462,18 @@ class _Walker:
 
         # the reference between grid points: cubic Hermite in (y, y') and (y', y''); its error,
         # about dt^4 max|y^(4)| / 384, is far below the solver tolerance, at 1/50 of the cost
-        # of evaluating the driver
+        # of evaluating the driver. A blend's derivatives are too large for that (FP's rejoin
+        # is short): while one is active the reference is evaluated exactly.
         lo_i, hi_i = max(k - 1, 0), min(n, j_gear + 1)
         ref_at = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
+        if self.blend is not None and self.blend.t0 + self.blend.duration > t_cur:
+            grid_ref, blend_end = ref_at, self.blend.t0 + self.blend.duration
+
+            def ref_at(tt):
+                if tt >= blend_end:
+                    return grid_ref(tt)
+                y0, y1_ = self.ref([tt], 1)
+                return float(y0[0]), float(y1_[0])
         names = mode.eta
 
         def full(tt, z):
@@ -492,8 +486,11 @@ class _Walker:
             return [float(r) for r in mode.eta_rate(xx, Y, held)]
 
         def released(tt, z):
+            # the brake is released where the force it must give falls below -_RELEASE: the
+            # margin makes a release right at the start of the phase (the throttle demand only
+            # grazed the closed throttle) an event, which a crossing at exactly 0 is not
             xx, Y = full(tt, z)
-            return float(mode.input(xx, Y, held))
+            return float(mode.input(xx, Y, held)) + _RELEASE
 
         released.terminal, released.direction = True, -1.0
         z0 = [x0[name] for name in names]
@@ -579,13 +576,9 @@ class _Walker:
     def switch_gear(self, k, old, new, phase, clutch, x):
         """Apply a gear change at grid point k with the rules' state continuity; returns (phase, clutch, x)."""
         rules, tk = self.rules, self.t[k]
+        x, clutch = rules.change_gear(x, clutch, self.ratio(old), self.ratio(new))
         if new == 0:
-            x, clutch = rules.declutch(x)
             return BRAKE, clutch, x
-        if old == 0:
-            x, clutch = rules.engage(x, self.ratio(new))
-        else:
-            x, clutch = rules.shift(x, clutch, self.ratio(old), self.ratio(new))
         if phase == SATURATED:
             return SATURATED, clutch, x
         if phase == BRAKE and old != 0:     # engaging from neutral means the driver wants drive
@@ -629,7 +622,7 @@ class _Walker:
 
 
 def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
-                     rejoin_time: float = 2.0, rtol: float = 1e-8) -> SimulationResult:
+                     rejoin_time: float | None = None, rtol: float = 1e-8) -> SimulationResult:
     """Inverse dynamic simulation of a power train over ``cycle``.
 
     Parameters
@@ -639,16 +632,18 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
         ``FPParams``: flexible driveshaft). Default: the stiff sedan.
     a : tracking time constant of the implicit driver. [s]
     dt : output grid step; gear decisions are taken on this grid. [s]
-    rejoin_time : duration of the blend back onto the smoothed cycle after a disturbance. [s]
+    rejoin_time : duration of the blend back onto the smoothed cycle after a disturbance
+        (default: the model's, SP 2 s, FP 0.5 s). [s]
     rtol : relative tolerance of the ODE solves in brake and saturated phases.
     """
     P = params or sp.SPParams()
     if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
         raise ValueError(f"dt must be in (0, 1] s, got {dt}")
-    if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
-        raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
     started = _time.perf_counter()
     rules = _rules_for(P)
+    rejoin_time = rules.rejoin_time if rejoin_time is None else rejoin_time
+    if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
+        raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
     cyc = with_rest_lead_in(cycle, a)
     driver = ImplicitDriver(cyc.time, cyc.speed, a)
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
