@@ -25,7 +25,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Mapping
 
-from .results import INVERSE_OUTPUTS
+from .fp import FPParams
+from .results import FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
 from .sp import SPParams
 
 BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
@@ -52,6 +53,8 @@ SI_UNITS: dict[str, dict[str, int]] = {
     "J/(kg.K)": {"m": 2, "s": -2, "K": -1},
     "Pa.s/rad": {"kg": 1, "m": -1, "s": -1, "rad": -1},
     "Pa.s2/rad2": {"kg": 1, "m": -1, "rad": -2},
+    "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
+    "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
 }
 """Unit name -> exponents of the SI base units (``factor`` 1, ``offset`` 0)."""
 
@@ -220,11 +223,12 @@ def _singular(name: str) -> str:
     return name[:-1] if name.endswith("s") else name
 
 
-def sp_parameter_vars(params: SPParams | None = None) -> tuple[Var, ...]:
-    """FMU parameters for every ``SPParams`` field, starts from `params` (default values)."""
-    params = SPParams() if params is None else params
+def sp_parameter_vars(params: SPParams | None = None, params_type: type = SPParams) -> tuple[Var, ...]:
+    """FMU parameters for every field of ``params_type`` (``SPParams`` or a subclass such as
+    ``FPParams``), starts from `params` (default values)."""
+    params = params_type() if params is None else params
     out = []
-    for f in fields(SPParams):
+    for f in fields(params_type):
         meta = f.metadata
         unit, num, den = _fmu_unit(meta["unit"])
         converted = ("" if (num, den) == (1.0, 1.0)
@@ -253,11 +257,11 @@ def sp_parameter_vars(params: SPParams | None = None) -> tuple[Var, ...]:
 
 def values_from_params(params: SPParams) -> dict[str, float]:
     """FMU parameter values (FMU units) of a parameter set: name -> value."""
-    return {v.name: v.start for v in sp_parameter_vars(params)}
+    return {v.name: v.start for v in sp_parameter_vars(params, type(params))}
 
 
-def params_from_values(spec: FmuSpec, values: Mapping[str, float]) -> SPParams:
-    """The ``SPParams`` that the FMU parameter `values` (FMU units) describe.
+def params_from_values(spec: FmuSpec, values: Mapping[str, float], params_type: type = SPParams) -> SPParams:
+    """The ``params_type`` instance that the FMU parameter `values` (FMU units) describe.
 
     Each value is checked against its FMU range first, so that the message names the FMU
     variable and unit; ``SPParams`` then checks what involves several fields.
@@ -269,7 +273,7 @@ def params_from_values(spec: FmuSpec, values: Mapping[str, float]) -> SPParams:
     """
     kwargs: dict[str, object] = {}
     tuples: dict[str, dict[int, float]] = {}
-    units = {f.name: f.metadata["unit"] for f in fields(SPParams)}
+    units = {f.name: f.metadata["unit"] for f in fields(params_type)}
     for var in spec.parameters:
         if var.field is None:
             continue
@@ -283,7 +287,7 @@ def params_from_values(spec: FmuSpec, values: Mapping[str, float]) -> SPParams:
     for name, items in tuples.items():
         kwargs[name] = tuple(items[i] for i in range(len(items)))
     try:
-        return SPParams(**kwargs)
+        return params_type(**kwargs)
     except ValueError as exc:
         raise ValueError(f"invalid vehicle parameters: {exc}") from None
 
@@ -352,5 +356,40 @@ FORWARD = FmuSpec(
 )
 """``StiffPowertrainForward``: the same model stepped forward from its inputs."""
 
-SPECS: dict[str, FmuSpec] = {spec.model_identifier: spec for spec in (INVERSE, FORWARD)}
+def _inverse_outputs(table):
+    return tuple(Var(name, "output", "discrete" if name in _INTEGER_OUTPUTS else "continuous",
+                     "Integer" if name in _INTEGER_OUTPUTS else "Real",
+                     None if name in _INTEGER_OUTPUTS else unit, description)
+                 for name, unit, description in table)
+
+
+FP_INVERSE = FmuSpec(
+    model_identifier="FlexiblePowertrainInverse",
+    description=(
+        "Flexible power train (Froberg & Nielsen 2008, FP: driveshaft spring and damper, relative "
+        "degree 3, stable zero dynamics) driven through a drive cycle by inverse simulation; the "
+        "smoothed cycle, the zero dynamics and the required inputs are computed at initialisation."
+    ),
+    variables=(*INVERSE.variables[:3], *sp_parameter_vars(params_type=FPParams),
+               *_inverse_outputs(FP_INVERSE_OUTPUTS)),
+    default_experiment=(0.0, NEDC_DURATION, 0.1),
+)
+"""``FlexiblePowertrainInverse``: cycle in, required inputs and the four states out."""
+
+FP_FORWARD = FmuSpec(
+    model_identifier="FlexiblePowertrainForward",
+    description=(
+        "Flexible power train (Froberg & Nielsen 2008, FP), forward dynamic simulation: throttle "
+        "area, brake force and gear in, vehicle, engine and driveshaft states out; starts at rest "
+        "in neutral, idling, the clutch slipping at launch and locking when the speeds meet."
+    ),
+    variables=(*FORWARD.variables[:3], *sp_parameter_vars(params_type=FPParams),
+               *(v for v in FORWARD.variables if v.causality == "output"),
+               Var("theta_d", "output", "continuous", "Real", "rad",
+                   "Driveshaft twist at the wheels (both shafts together)")),
+    default_experiment=(0.0, NEDC_DURATION, 0.1),
+)
+"""``FlexiblePowertrainForward``: the FP model stepped forward from its inputs."""
+
+SPECS: dict[str, FmuSpec] = {spec.model_identifier: spec for spec in (INVERSE, FORWARD, FP_INVERSE, FP_FORWARD)}
 """Model identifier -> spec."""

@@ -37,7 +37,8 @@ from .tracking import check_tracking
 ATOL = (1e-7, 1e-5, 1e-9, 1e-2, 1e-10, 1e-6)
 _STATES = ("v", "omega_e", "theta_d", "p_i")
 _MAX_EVENTS = 1000
-_RELEASE_MARGIN = 1e-6      # [N]: the drive force must exceed the brake force by this to start moving
+_RELEASE_MARGIN = 0.1       # [N]: the drive force must exceed the brake force by this to start moving
+# (smaller margins let round-off of a zero net force at rest chatter between stop and release)
 
 
 def _x(z, at_rest=False) -> dict:
@@ -92,7 +93,7 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
 
     def held(t, y, clutch):
         _, brake, _ = controls(t, y, clutch, True)
-        return drive_force(y, ratio, clutch, P) <= brake
+        return drive_force(y, ratio, clutch, P) <= brake + _RELEASE_MARGIN   # as the release event
 
     def stop(t, y, clutch, at_rest):
         return y[0]
@@ -119,8 +120,15 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
         events = [release if at_rest else stop]
         if clutch == "slipping" and ratio > 0.0:
             events.append(lockup)
-        sol = solve_ivp(rhs, (t0, t1), z, method="LSODA", rtol=rtol, atol=atol, args=(clutch, at_rest),
-                        events=events)
+        try:
+            sol = solve_ivp(rhs, (t0, t1), z, method="LSODA", rtol=rtol, atol=atol, args=(clutch, at_rest),
+                            events=events)
+        except ValueError:
+            # scipy locates events on LSODA's interpolant, which can miss the sign change the
+            # step itself saw (brentq: "f(a) and f(b) must have different signs"): Radau's
+            # collocation interpolant agrees with its steps
+            sol = solve_ivp(rhs, (t0, t1), z, method="Radau", rtol=rtol, atol=atol, args=(clutch, at_rest),
+                            events=events)
         if not sol.success:
             raise RuntimeError(f"FP forward model: solver failed at t = {t0:.3f} s: {sol.message}")
         stats["nfev"] += sol.nfev

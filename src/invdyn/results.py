@@ -75,7 +75,11 @@ INVERSE_OUTPUTS = (
 )
 
 
-def sample(result: SimulationResult, t: float) -> dict:
+#: Outputs of an inverse simulation of the flexible power train (FP).
+FP_INVERSE_OUTPUTS = INVERSE_OUTPUTS + (("theta_d", "rad", "Driveshaft twist at the wheels (both shafts together)"),)
+
+
+def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
     """All outputs of ``result`` at time ``t`` [s].
 
     Real outputs are interpolated linearly between grid points; the gear is the value at the
@@ -86,7 +90,7 @@ def sample(result: SimulationResult, t: float) -> dict:
     k = int(np.searchsorted(result.t, t + 1e-9 * (result.t[1] - result.t[0]), side="right")) - 1
     k = min(max(k, 0), len(result.t) - 1)
     out = {}
-    for name, _, _ in INVERSE_OUTPUTS:
+    for name, _, _ in outputs:
         arr = getattr(result, name)
         if name == "gear":
             out[name] = int(arr[k])
