@@ -45,6 +45,7 @@ SI_UNITS: dict[str, dict[str, int]] = {
     "m/s2": {"m": 1, "s": -2},
     "rad/s": {"rad": 1, "s": -1},
     "kg/s": {"kg": 1, "s": -1},
+    "kg/rad": {"kg": 1, "rad": -1},
     "kg/m3": {"kg": 1, "m": -3},
     "kg.m2": {"kg": 1, "m": 2},
     "N": {"kg": 1, "m": 1, "s": -2},
@@ -393,3 +394,6 @@ FP_FORWARD = FmuSpec(
 
 SPECS: dict[str, FmuSpec] = {spec.model_identifier: spec for spec in (INVERSE, FORWARD, FP_INVERSE, FP_FORWARD)}
 """Model identifier -> spec."""
+
+from .de_spec import DE_SPECS  # noqa: E402
+SPECS.update(DE_SPECS)

@@ -126,7 +126,12 @@ class ZeroDynamics:
                 zp[j] = zp[j] + dz
                 xp = dict(x, **{name: zp[k] for k, name in enumerate(self.others)})
                 jac[:, :, j] = ((self.xi(xp, Y) - target) / tscale - r).T / dz[:, None]
-            step = np.linalg.solve(jac, -r.T[:, :, None])[:, :, 0].T
+            try:
+                step = np.linalg.solve(jac, -r.T[:, :, None])[:, :, 0].T
+            except np.linalg.LinAlgError:
+                raise StableInversionError(f"{self.model.name}/{self.mode}: psi^-1 (Newton on xi = Y): singular "
+                                           "Jacobian of xi in the non-eta states: the outputs do not determine "
+                                           "the state here") from None
             z = z + step
         raise StableInversionError(f"{self.model.name}/{self.mode}: psi^-1 (Newton on xi = Y) did not converge in "
                                    f"{max_iter} iterations (residual {err:.3g}): the desired outputs are not "
@@ -358,7 +363,7 @@ def solve_stable_inversion(zd: ZeroDynamics, t: np.ndarray, Y, *, eta_guess=None
     if cls.kind == "none":
         raise ValueError(f"{where} has no zero dynamics: its inverse is static")
     eta_star, A = cls.eta, cls.jacobian
-    scale = np.abs(eta_star)
+    scale = np.where(np.abs(eta_star) > 0.0, np.abs(eta_star), 1.0)   # relative where eta* != 0
     As = A * scale[None, :] / scale[:, None]                   # A in scaled coordinates zeta = (eta - eta*)/scale
     lam, V = np.linalg.eig(As)
     if np.linalg.cond(V) > 1e8:
