@@ -43,19 +43,26 @@ _UNSET_OUTPUT = {"Real": 0.0, "Integer": 0}
 
 
 def bind_package(name: str = "invdyn") -> None:
-    """Let an already imported package `name` also find its submodules in this FMU's copy.
+    """Let an already imported package `name`, and each of its subpackages imported so far,
+    also find modules in this FMU's copy.
 
     pythonfmu puts the FMU's ``resources/`` on ``sys.path`` before it imports the slave;
-    every ``<entry>/<name>`` package folder on ``sys.path`` that the package does not search
-    yet is appended to its ``__path__`` (so the folder it was first imported from still wins).
+    every ``<entry>/<name>[/<subpackage>]`` folder on ``sys.path`` that the package does not
+    search yet is appended to its ``__path__`` (so the folder it was first imported from
+    still wins). Subpackages matter as much as the package: a module imported lazily (say
+    ``invdyn.generated.<model>``) is looked up in its subpackage's ``__path__``.
     """
-    package = sys.modules.get(name)
-    if package is None:
-        return
-    for entry in sys.path:
-        folder = os.path.join(entry, name)
-        if folder not in package.__path__ and os.path.isfile(os.path.join(folder, "__init__.py")):
-            package.__path__.append(folder)
+    for module_name, module in list(sys.modules.items()):
+        if module_name != name and not module_name.startswith(name + "."):
+            continue
+        path = getattr(module, "__path__", None)
+        if path is None:  # a module, not a package
+            continue
+        relative = os.path.join(*module_name.split("."))
+        for entry in sys.path:
+            folder = os.path.join(entry, relative)
+            if folder not in path and os.path.isfile(os.path.join(folder, "__init__.py")):
+                path.append(folder)
 
 
 def _register(slave: Fmi2Slave, var: Var) -> None:
