@@ -239,3 +239,10 @@ def test_stable_inversion_is_generic_linear_nonminimum_phase_example():
                     for k, tk in enumerate(t)])
     # trapezoid quadrature of the reference and the first-order hold of the scheme: O(h^2)
     assert np.max(np.abs(res.eta[0] - ref)) < 1e-4
+
+
+def test_a_constant_column_is_held_and_a_lambda_step_alone_inverts():
+    table = SetpointTable("lambda only", [0.0, 2.0, 3.0, 8.0], [1.745, 1.745, 2.3, 2.3], [0.078] * 4)
+    res = simulate_de_inverse(table, P)
+    assert np.all(res.reference["x_egr"] == 0.078) and np.all(res.reference["dx_egr"] == 0.0)
+    assert res.iterations < 60 and res.residual < 1e-10

@@ -171,6 +171,11 @@ def desired_outputs(table: SetpointTable, t, a: float) -> list:
     out = []
     for values in (table.lambda_, table.x_egr):
         first = float(values[0])
+        t = np.asarray(t, dtype=float)
+        if np.all(values == first):
+            # ImplicitDriver fails on a signal without breakpoints (IndexError in _cycle_slope)
+            out.append([np.full(t.shape, first), np.zeros(t.shape)])
+            continue
         y, dy = ImplicitDriver(table.time, values - first, a).derivatives(t, 1)
         out.append([y + first, dy])
     return out
