@@ -1,0 +1,579 @@
+"""Batch inverse simulation of the stiff power train (SP): many parameter sets, one cycle.
+
+The solo walker (:func:`invdyn.inverse.simulate_inverse`) is hybrid and adaptive: it finds
+mode switches between grid points by root finding and integrates the brake phases with LSODA
+at ``rtol = 1e-8``. That costs 0.5-1 s per NEDC run, mostly Python overhead. For a sweep this
+module runs the *same phase logic on the same grid*, compiled with numba and parallel over
+the cases, with two simplifications that are the whole difference to the solo run:
+
+* **Switch times between grid points** are interpolated linearly (throttle -> brake: where the
+  required throttle area crosses the closed throttle; brake -> throttle: the release is taken
+  at the first grid point whose brake force is below -1e-3 N, the solo walker's margin)
+  instead of being found by root finding; the state is continuous across either switch, so
+  the error is one of timing within one grid step.
+* **The manifold pressure in brake phases** (the zero dynamics, a 1-D ODE per case) is
+  stepped by an exponential Rosenbrock-Euler scheme (second order, exact for the linear
+  choked-throttle case with the engine speed frozen at the sub-step's midpoint) with
+  ``substeps`` sub-steps per grid interval, on the reference interpolated by cubic Hermite
+  between grid points (as the solo walker does), instead of LSODA.
+
+Everything else is the solo walker's: v = the reference (the smoothed cycle plus the blends),
+the generated traction inverse written out in closed form (tests check it against
+``invdyn.generated.sp_inverse``), the sampled gear selector with its braking/neutral rules,
+the blend back onto v_d after each gear change (the solo's Taylor-polynomial blend with the
+driver's smooth step), the closed-throttle / idle-area brake phases, the fuel integrand
+max(model flow, idle flow) and the trapezoidal sums. Cases that saturate (required throttle
+above wide open, which the solo walker integrates forward at full throttle) are *not*
+computed here: they come back flagged, and :func:`simulate_inverse_batch` reruns each of
+them with the solo walker. FP is not batched (its traction zero dynamics, launch slip and
+clutch lock-up need the walker); FP cases run solo.
+
+Agreement with the solo walker is tested (``tests/test_sweep_batch.py``): fuel within 0.2 %,
+and in practice about 0.01 %; see the README section *Design-space sweeps*.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, fields
+from types import SimpleNamespace
+
+import numpy as np
+
+from . import sp
+from .cycles import Cycle, with_rest_lead_in
+from .driver import ImplicitDriver, smooth_step_down
+from .results import fuel_per_100km
+from .tracking import tolerance_band
+
+try:                                    # numba is a declared dependency; the pure-Python
+    import numba                        # fallback keeps the module importable without it
+    _njit = numba.njit
+    _prange = numba.prange
+    HAVE_NUMBA = True
+except ImportError:                     # pragma: no cover - only without numba
+    HAVE_NUMBA = False
+
+    def _njit(*args, **kwargs):
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+    _prange = range
+
+#: Flags of a batch case.
+OK, SATURATED, INVALID = 0, 1, 2
+FLAG_NAMES = {OK: "ok", SATURATED: "saturated", INVALID: "invalid"}
+
+_RELEASE = 1e-3         # [N] as the solo walker: brake force below -_RELEASE releases the brake
+_TINY = 1e-9            # as the solo walker: output mismatch below which no blend starts
+_SP_REJOIN = 2.0        # [s] SP's rejoin time (invdyn.inverse._PowertrainRules.rejoin_time)
+
+# scalar parameters in the order the kernel reads them from a case row
+_SCALARS = ("vehicle_mass", "wheel_radius", "drag_coefficient", "frontal_area", "air_density",
+            "rolling_coefficient", "rolling_speed_scale", "road_grade", "gravity", "wheel_inertia",
+            "final_drive_ratio", "driveline_efficiency", "declutch_speed", "launch_slip_width",
+            "engine_displacement", "engine_inertia", "idle_speed", "intake_manifold_volume",
+            "intake_temperature", "ambient_pressure", "ambient_temperature", "exhaust_pressure",
+            "gas_constant", "heat_capacity_ratio", "volumetric_efficiency", "air_fuel_ratio",
+            "fuel_heating_value", "indicated_efficiency", "friction_mep_0", "friction_mep_1",
+            "friction_mep_2", "throttle_area_min", "throttle_area_max", "psi_linear_ratio",
+            "idle_fuel_rate")
+_IDX = {name: i for i, name in enumerate(_SCALARS)}
+# derived per-case constants appended after the scalars
+_DERIVED = ("p_idle", "A_idle", "crit", "psi_crit", "psi_lin", "c1", "pc", "gain", "kflow", "cq",
+            "drag", "roll", "grade", "inv_vs")
+for _j, _name in enumerate(_DERIVED):
+    _IDX[_name] = len(_SCALARS) + _j
+_NCOL = len(_SCALARS) + len(_DERIVED)
+
+
+# ----------------------------------------------------------------------------- compiled physics
+@_njit(cache=True, fastmath=False)
+def _psi(pr, g, crit, psi_crit, lin, psi_lin):
+    """Psi(Pi) and dPsi/dPi of sp.psi (choked / subsonic / linear near Pi = 1)."""
+    if pr > lin:
+        return psi_lin * (1.0 - pr) / (1.0 - lin), -psi_lin / (1.0 - lin)
+    if pr < crit:
+        return psi_crit, 0.0
+    q = pr ** (1.0 / g)                     # Pi^(1/g); Pi^(2/g) = q^2, Pi^((g+1)/g) = Pi q
+    c = 2.0 * g / (g - 1.0)
+    inner = q * q - pr * q
+    root = math.sqrt(c * inner)
+    dinner = (2.0 / g) * q * q / pr - ((g + 1.0) / g) * q
+    return root, 0.5 * c * dinner / root
+
+
+@_njit(cache=True)
+def _engine(v, ratio, pp):
+    """Engine speed and its first two v-derivatives (sp.engine_speed_at)."""
+    rr = ratio / pp[1]
+    d = rr * v - pp[16]
+    w = pp[13]
+    root = math.sqrt(d * d + w * w)
+    return 0.5 * (rr * v + pp[16] + root), 0.5 * (1.0 + d / root) * rr, 0.5 * w * w / root**3 * rr * rr
+
+
+@_njit(cache=True)
+def _road(v, pp):
+    """Road load and its v-derivative (sp.road_load; constants precomputed in the case row)."""
+    x = v * pp[_INVVS]
+    if x > 19.5:                        # tanh is 1 to double precision: skip the call
+        th, dth = 1.0, 0.0
+    else:
+        th = math.tanh(x)
+        dth = 1.0 - th * th
+    drag = pp[_DRAG]
+    rc = pp[_ROLL]
+    return (drag * v * abs(v) + rc * th + pp[_GRADE],
+            2.0 * drag * abs(v) + rc * dth * pp[_INVVS])
+
+
+@_njit(cache=True)
+def _meff(v, ratio, pp, d1, d2):
+    """Effective mass and its v-derivative (sp.effective_mass_at) from the engine-speed slopes."""
+    base = pp[0] + pp[9] / (pp[1] * pp[1])
+    coupling = pp[15] * pp[11] * ratio / pp[1]
+    return base + coupling * d1, coupling * d2
+
+
+@_njit(cache=True)
+def _torque_c0(omega, pp):
+    """c0(omega) and dc0/domega of the affine engine torque T = c1 p + c0."""
+    pc = pp[_PC]
+    return (-pc * (pp[21] + pp[28] + pp[29] * omega + pp[30] * omega * omega),
+            -pc * (pp[29] + 2.0 * pp[30] * omega))
+
+
+_PC = _IDX["pc"]
+_C1 = _IDX["c1"]
+_GAIN = _IDX["gain"]
+_KFLOW = _IDX["kflow"]
+_CQ = _IDX["cq"]
+_CRIT = _IDX["crit"]
+_PSIC = _IDX["psi_crit"]
+_PSIL = _IDX["psi_lin"]
+_PIDLE = _IDX["p_idle"]
+_AIDLE = _IDX["A_idle"]
+_DRAG = _IDX["drag"]
+_ROLL = _IDX["roll"]
+_GRADE = _IDX["grade"]
+_INVVS = _IDX["inv_vs"]
+
+
+@_njit(cache=True)
+def _traction(y0, y1, y2, ratio, pp):
+    """SP traction inverse (mode ``traction``): manifold pressure, throttle area, engine speed.
+
+    p from the force balance m_eff(v) y' = F_trac(v, p) - F_road(v) (brake released), its time
+    derivative along y, and A_eff from the manifold equation dp/dt = gain (A K Psi - cylinder flow).
+    """
+    omega, d1, d2 = _engine(y0, ratio, pp)
+    m, dm = _meff(y0, ratio, pp, d1, d2)
+    road, droad = _road(y0, pp)
+    c0, dc0 = _torque_c0(omega, pp)
+    k = ratio / pp[1] * pp[11]                  # wheel force per engine torque
+    c1 = pp[_C1]
+    p = ((m * y1 + road) / k - c0) / c1
+    dp = ((dm * y1 * y1 + m * y2 + droad * y1) / k - dc0 * d1 * y1) / c1
+    psi, _ = _psi(p / pp[19], pp[23], pp[_CRIT], pp[_PSIC], pp[33], pp[_PSIL])
+    area = (dp / pp[_GAIN] + pp[_CQ] * omega * p) / (pp[_KFLOW] * psi)
+    return p, area, omega
+
+
+@_njit(cache=True)
+def _accel_implied(v, p, ratio, pp):
+    """dv/dt that state (v, p) implies with the brake released (traction xi[1])."""
+    omega, d1, d2 = _engine(v, ratio, pp)
+    m, _ = _meff(v, ratio, pp, d1, d2)
+    road, _ = _road(v, pp)
+    c0, _ = _torque_c0(omega, pp)
+    return ((pp[_C1] * p + c0) * ratio / pp[1] * pp[11] - road) / m
+
+
+@_njit(cache=True)
+def _brake_force(v, a, p, ratio, pp):
+    """Brake force that makes (v, p) follow acceleration a (mode ``braking``). [N]"""
+    omega, d1, d2 = _engine(v, ratio, pp)
+    m, _ = _meff(v, ratio, pp, d1, d2)
+    road, _ = _road(v, pp)
+    c0, _ = _torque_c0(omega, pp)
+    return (pp[_C1] * p + c0) * ratio / pp[1] * pp[11] - road - m * a
+
+
+@_njit(cache=True)
+def _manifold_step(p, h, v_mid, area, ratio, pp):
+    """One exponential Rosenbrock-Euler step of dp/dt = gain (A K Psi(p/pa) - cq omega p)."""
+    omega, _, _ = _engine(v_mid, ratio, pp)
+    pa = pp[19]
+    psi, dpsi = _psi(p / pa, pp[23], pp[_CRIT], pp[_PSIC], pp[33], pp[_PSIL])
+    gain, kf, cq = pp[_GAIN], pp[_KFLOW], pp[_CQ]
+    f = gain * (area * kf * psi - cq * omega * p)
+    jac = gain * (area * kf * dpsi / pa - cq * omega)
+    z = jac * h
+    phi1 = 1.0 + z / 2.0 + z * z / 6.0 + z * z * z / 24.0 if abs(z) < 1e-3 else math.expm1(z) / z
+    return p + h * phi1 * f
+
+
+@_njit(cache=True)
+def _hermite(s, dt, a0, a1, b0, b1):
+    """Cubic Hermite value at fraction s of an interval from values a0, b0 and slopes a1, b1."""
+    h00 = 2 * s**3 - 3 * s**2 + 1
+    h10 = s**3 - 2 * s**2 + s
+    h01 = -2 * s**3 + 3 * s**2
+    h11 = s**3 - s**2
+    return h00 * a0 + h10 * dt * a1 + h01 * b0 + h11 * dt * b1
+
+
+@_njit(cache=True)
+def _select_gear(gear, kmh, braking, wants, ng, up, down, declutch):
+    """sp.select_gear on arrays of shift speeds [km/h]."""
+    if gear == 0:
+        if not wants:
+            return 0
+        g = 1
+        while g < ng and kmh > up[g - 1]:
+            g += 1
+        return g
+    if braking and kmh < declutch:
+        return 0
+    if gear < ng and kmh > up[gear - 1]:
+        return gear + 1
+    if gear > 1 and kmh < down[gear - 2]:
+        return gear - 1
+    return gear
+
+
+@_njit(cache=True, parallel=True)
+def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, S0, S1, S2, substeps,
+           fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out):
+    """The solo walker's phase logic on the grid, one case per (parallel) loop iteration."""
+    ncase = pp.shape[0]
+    n = vd0.shape[0]
+    nS = S0.shape[0]
+    for i in _prange(ncase):
+        P = pp[i]
+        ng = ngears[i]
+        up = ups[i]
+        down = downs[i]
+        declutch = P[12]
+        a_min, a_max, pa = P[31], P[32], P[19]
+        m0 = P[0] + P[9] / (P[1] * P[1])
+        # state
+        gear = 0
+        braking = True                  # BRAKE phase (closed throttle or idle area in neutral)
+        p = P[_PIDLE]
+        b_on = False
+        b_k0 = 0
+        b_e0 = 0.0
+        b_e1 = 0.0
+        flag = 0
+        fuel = 0.0
+        dist = 0.0
+        dev = 0.0
+        excess = 0.0
+        nbrake = 0
+        prev_f = 0.0
+        prev_v = 0.0
+        py0 = 0.0
+        py1 = 0.0
+        pA = 0.0
+        pp_tr = 0.0
+        for k in range(n):
+            # reference at k with the active blend
+            y0, y1, y2 = vd0[k], vd1[k], vd2[k]
+            if b_on:
+                j = k - b_k0
+                if 0 <= j < nS:
+                    s = j * dt
+                    pe, pe1 = b_e0 + b_e1 * s, b_e1
+                    y0 += pe * S0[j]
+                    y1 += pe1 * S0[j] + pe * S1[j]
+                    y2 += 2.0 * pe1 * S1[j] + pe * S2[j]
+                else:
+                    b_on = False
+            ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]
+            just_braked = False
+            # (a) arrive at t_k in the current phase and gear
+            if k > 0:
+                if not braking:
+                    p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    if A > a_max or p_tr >= pa:
+                        flag = 1
+                        break
+                    if A < a_min:           # the throttle closes inside (t_{k-1}, t_k]
+                        frac = (pA - a_min) / (pA - A) if pA - A > 0.0 else 0.0
+                        frac = min(max(frac, 0.0), 1.0)
+                        p = pp_tr + frac * (p_tr - pp_tr)
+                        h = (1.0 - frac) * dt / substeps
+                        for q in range(substeps):
+                            sm = frac + (1.0 - frac) * (q + 0.5) / substeps
+                            vm = _hermite(sm, dt, py0, py1, y0, y1)
+                            p = _manifold_step(p, h, vm, a_min, ratio, P)
+                        braking = True
+                        just_braked = True
+                    else:
+                        p, pA, pp_tr = p_tr, A, p_tr
+                else:
+                    area = P[_AIDLE] if gear == 0 else a_min
+                    h = dt / substeps
+                    for q in range(substeps):
+                        sm = (q + 0.5) / substeps
+                        vm = _hermite(sm, dt, py0, py1, y0, y1)
+                        p = _manifold_step(p, h, vm, area, ratio, P)
+                    if gear != 0 and _brake_force(y0, y1, p, ratio, P) < -_RELEASE:
+                        # released inside (t_{k-1}, t_k]: the state is continuous, throttle from here
+                        if b_on:        # a blend still active continues from its value now
+                            j = k - b_k0
+                            s = j * dt
+                            e0 = (b_e0 + b_e1 * s) * S0[j]
+                            e1 = b_e1 * S0[j] + (b_e0 + b_e1 * s) * S1[j]
+                            b_k0, b_e0, b_e1 = k, e0, e1
+                            y2 = vd2[k]
+                        braking = False
+                        p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                        if A > a_max or p_tr >= pa:
+                            flag = 1
+                            break
+                        p, pA, pp_tr = p_tr, max(A, a_min), p_tr
+            # (b) the gear decision at t_k
+            wants = True
+            if gear == 0:
+                road0, _ = _road(y0, P)
+                wants = m0 * y1 + road0 > 0.0
+            new = _select_gear(gear, 3.6 * y0, braking, wants, ng, up, down, declutch)
+            if new != gear:
+                old = gear
+                gear = new
+                ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]
+                to_throttle = False
+                if gear == 0:
+                    braking = True
+                elif not braking:
+                    to_throttle = True
+                elif old != 0 and _brake_force(y0, y1, p, ratio, P) >= 0.0:
+                    to_throttle = False
+                else:
+                    to_throttle = True
+                if to_throttle:
+                    braking = False
+                    # blend: the reference passes through the state's output derivatives
+                    e0 = y0 - vd0[k]
+                    e1 = _accel_implied(y0, p, ratio, P) - vd1[k]
+                    if abs(e0) < _TINY * (1.0 + abs(vd0[k])) and abs(e1) < _TINY * (1.0 + abs(vd1[k])):
+                        b_on = False
+                    else:
+                        b_on, b_k0, b_e0, b_e1 = True, k, e0, e1
+                    y0 = vd0[k] + b_e0 * S0[0] if b_on else vd0[k]
+                    y1 = vd1[k] + (b_e1 * S0[0] + b_e0 * S1[0]) if b_on else vd1[k]
+                    y2 = vd2[k] + (2.0 * b_e1 * S1[0] + b_e0 * S2[0]) if b_on else vd2[k]
+                    p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    if A > a_max or p_tr >= pa:
+                        flag = 1
+                        break
+                    if A < a_min:           # decided at the grid point: brake from here, state kept
+                        braking = True
+                    else:
+                        p, pA, pp_tr = p_tr, A, p_tr
+            if braking:
+                nbrake += 1
+            # (d) outputs at t_k
+            omega, _, _ = _engine(y0, ratio, P)
+            f = P[_CQ] * omega * p / P[25]
+            if f < P[34]:
+                f = P[34]
+            if k > 0:
+                fuel += 0.5 * (f + prev_f) * dt
+                dist += 0.5 * (y0 + prev_v) * dt
+            prev_f, prev_v = f, y0
+            py0, py1 = y0, y1
+            if not braking:
+                pp_tr = p
+            d = abs(y0 - vc[k])
+            if d > dev:
+                dev = d
+            ex = max(lower[k] - y0, y0 - upper[k], 0.0)
+            if ex > excess:
+                excess = ex
+        fuel_out[i] = fuel
+        dist_out[i] = dist
+        dev_out[i] = dev
+        excess_out[i] = excess
+        flag_out[i] = flag
+        brake_out[i] = nbrake
+
+
+# ----------------------------------------------------------------------------- Python side
+@dataclass
+class BatchResult:
+    """Per-case results of :func:`simulate_inverse_batch` (arrays over the cases).
+
+    Attributes
+    ----------
+    fuel_mass : fuel burnt over the cycle [kg]
+    distance : distance travelled [m]
+    fuel_l_per_100km : fuel consumption [L/100 km]
+    max_deviation : largest |v - v_cycle| on the grid [m/s]
+    band_excess : largest distance beyond the cycle's tolerance band, 0 inside [m/s]
+    saturation_time : time at wide-open throttle (solo cases only; batch cases have none) [s]
+    engine : "batch" or "solo" per case (solo: the batch path could not compute it)
+    flags : why a case went solo ("ok" for batch cases, "saturated", "invalid")
+    errors : per case, None or the one-line reason it has no result (NaN figures)
+    brake_points : grid points in brake phases
+    wall_time : seconds for the whole batch, and per case (solo runs: their own) [s]
+    """
+
+    fuel_mass: np.ndarray
+    distance: np.ndarray
+    fuel_l_per_100km: np.ndarray
+    max_deviation: np.ndarray
+    band_excess: np.ndarray
+    saturation_time: np.ndarray
+    engine: list
+    flags: list
+    errors: list
+    brake_points: np.ndarray
+    wall_time: float
+    case_time: np.ndarray
+
+
+def _blend_tables(dt: float, T: float):
+    """S(x), S'(x)/T, S''(x)/T^2 at x = j dt / T for j = 0, 1, ... while x <= 1."""
+    m = int(np.floor(T / dt + 1e-9)) + 1
+    x = np.arange(m) * dt / T
+    return (smooth_step_down(x, 0), smooth_step_down(x, 1) / T, smooth_step_down(x, 2) / T**2)
+
+
+def case_table(params: list) -> tuple:
+    """Kernel arrays from a list of SPParams: (pp, ratios, ups, downs, ngears)."""
+    n = len(params)
+    pp = np.empty((n, _NCOL))
+    for i, P in enumerate(params):
+        pp[i, : len(_SCALARS)] = [getattr(P, name) for name in _SCALARS]
+    ns = SimpleNamespace(**{name: pp[:, _IDX[name]] for name in _SCALARS})
+    omega_idle = sp.engine_speed_at(0.0, 0.0, ns)[0]
+    c1, c0, _ = sp._torque_coefficients(omega_idle, ns)
+    p_idle = -c0 / c1
+    A_idle = sp.cylinder_air_flow(omega_idle, p_idle, ns) / sp.throttle_flow(1.0, p_idle, ns)
+    g = ns.heat_capacity_ratio
+    crit = (2.0 / (g + 1.0)) ** (g / (g - 1.0))
+    psi_crit = np.sqrt(2.0 * g / (g - 1.0) * (crit ** (2.0 / g) - crit ** ((g + 1.0) / g)))
+    lin = ns.psi_linear_ratio
+    psi_lin = np.sqrt(2.0 * g / (g - 1.0) * (lin ** (2.0 / g) - lin ** ((g + 1.0) / g)))
+    derived = {"p_idle": p_idle, "A_idle": A_idle, "crit": crit, "psi_crit": psi_crit, "psi_lin": psi_lin,
+               "c1": c1, "pc": ns.engine_displacement / (4.0 * np.pi),
+               "gain": ns.gas_constant * ns.intake_temperature / ns.intake_manifold_volume,
+               "kflow": ns.ambient_pressure / np.sqrt(ns.gas_constant * ns.ambient_temperature),
+               "cq": ns.volumetric_efficiency * ns.engine_displacement / (4.0 * np.pi * ns.gas_constant * ns.intake_temperature),
+               "drag": 0.5 * ns.air_density * ns.drag_coefficient * ns.frontal_area,
+               "roll": ns.rolling_coefficient * ns.vehicle_mass * ns.gravity * np.cos(ns.road_grade),
+               "grade": ns.vehicle_mass * ns.gravity * np.sin(ns.road_grade),
+               "inv_vs": 1.0 / ns.rolling_speed_scale}
+    for name, value in derived.items():
+        pp[:, _IDX[name]] = value
+    ng = np.array([P.n_gears for P in params], dtype=np.int64)
+    width = int(ng.max()) if n else 1
+    ratios = np.zeros((n, width))
+    ups = np.full((n, max(width - 1, 1)), np.inf)
+    downs = np.full((n, max(width - 1, 1)), -np.inf)
+    for i, P in enumerate(params):
+        ratios[i, : P.n_gears] = P.gear_ratios
+        ups[i, : P.n_gears - 1] = P.upshift_speeds
+        downs[i, : P.n_gears - 1] = P.downshift_speeds
+    return pp, ratios, ups, downs, ng
+
+
+class BatchGrid:
+    """The shared part of a batch on one cycle: grid, smoothed cycle, band, blend tables."""
+
+    def __init__(self, cycle: Cycle, a: float = 5.0, dt: float = 0.1, rejoin_time: float = _SP_REJOIN):
+        if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
+            raise ValueError(f"dt must be in (0, 1] s, got {dt}")
+        self.cycle, self.a, self.dt = cycle, a, dt
+        cyc = with_rest_lead_in(cycle, a)
+        self.lead_cycle = cyc
+        driver = ImplicitDriver(cyc.time, cyc.speed, a)
+        n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
+        self.t = np.arange(n) * dt
+        self.vd0, self.vd1, self.vd2 = (np.ascontiguousarray(x) for x in driver.derivatives(self.t, 2))
+        self.vc = np.ascontiguousarray(cyc.speed_at(self.t))
+        self.lower, self.upper = (np.ascontiguousarray(x) for x in tolerance_band(cyc, self.t))
+        self.S0, self.S1, self.S2 = (np.ascontiguousarray(x) for x in _blend_tables(dt, rejoin_time))
+
+
+def run_kernel(grid: BatchGrid, params: list, substeps: int = 2):
+    """Run the compiled kernel on SPParams ``params``; raw per-case arrays."""
+    pp, ratios, ups, downs, ng = case_table(params)
+    n = len(params)
+    out = [np.zeros(n) for _ in range(4)] + [np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)]
+    invalid = ~(pp[:, _IDX["A_idle"]] > pp[:, _IDX["throttle_area_min"]])
+    if n:
+        _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vc, grid.lower, grid.upper,
+               grid.S0, grid.S1, grid.S2, int(substeps), *out)
+    out[4][invalid] = INVALID
+    return out
+
+
+def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: float = 0.1, substeps: int = 2,
+                           fallback: bool = True, grid: BatchGrid | None = None) -> BatchResult:
+    """Inverse simulation of SP over ``cycle`` for every parameter set in ``params``.
+
+    Parameters
+    ----------
+    cycle : the drive cycle.
+    params : list of :class:`invdyn.sp.SPParams` (FP parameters are not batched: use the solo walker).
+    a : tracking time constant of the implicit driver. [s]
+    dt : grid step, as in the solo walker. [s]
+    substeps : exponential sub-steps of the manifold pressure per grid step in brake phases.
+    fallback : rerun each case the batch path cannot compute (saturation, invalid idle) with
+        :func:`invdyn.inverse.simulate_inverse`; else such cases stay NaN.
+    grid : a prepared :class:`BatchGrid` for this cycle, a and dt (reused across calls).
+    """
+    for P in params:
+        if type(P) is not sp.SPParams:
+            raise TypeError(f"the batch path takes SPParams only, got {type(P).__name__}")
+    started = _time.perf_counter()
+    grid = grid or BatchGrid(cycle, a, dt)
+    fuel, dist, dev, excess, flags, nbrake = run_kernel(grid, params, substeps)
+    n = len(params)
+    density = np.array([P.fuel_density for P in params])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l100 = fuel / density / (dist / 1e5)
+    batch_time = _time.perf_counter() - started
+    engine = ["batch"] * n
+    sat = np.zeros(n)
+    case_time = np.full(n, batch_time / max(n, 1))
+    flag_names = [FLAG_NAMES[int(f)] for f in flags]
+    errors = [None] * n
+    for i in np.flatnonzero(flags != OK):
+        if not fallback or flags[i] == INVALID:
+            fuel[i] = dist[i] = l100[i] = dev[i] = excess[i] = sat[i] = np.nan
+            if flags[i] == INVALID:
+                try:
+                    sp.idle_state(params[i])
+                    errors[i] = "invalid idle operating point"
+                except ValueError as exc:
+                    errors[i] = str(exc)
+            continue
+        from .inverse import simulate_inverse
+        t0 = _time.perf_counter()
+        try:
+            r = simulate_inverse(cycle, params[i], a=a, dt=dt)
+        except (ValueError, RuntimeError) as exc:
+            fuel[i] = dist[i] = l100[i] = dev[i] = excess[i] = sat[i] = np.nan
+            errors[i] = str(exc)
+            engine[i] = "solo"
+            continue
+        finally:
+            case_time[i] = _time.perf_counter() - t0
+        fuel[i], dist[i] = r.fuel_mass[-1], r.distance[-1]
+        l100[i] = fuel_per_100km(fuel[i], dist[i], params[i].fuel_density)
+        vc = with_rest_lead_in(cycle, a).speed_at(r.t)
+        dev[i] = float(np.max(np.abs(r.v - vc)))
+        excess[i] = r.stats["tracking"].max_excess
+        sat[i] = r.stats["modes"]["saturated"] * dt
+        nbrake[i] = r.stats["modes"]["brake"]
+        engine[i] = "solo"
+    return BatchResult(fuel_mass=fuel, distance=dist, fuel_l_per_100km=l100, max_deviation=dev, band_excess=excess,
+                       saturation_time=sat, engine=engine, flags=flag_names, errors=errors, brake_points=nbrake,
+                       wall_time=_time.perf_counter() - started, case_time=case_time)
