@@ -47,6 +47,13 @@ def test_nominal_point_is_the_papers_stationary_point():
     assert abs(rates["p_i"]) < 1e-3 and abs(rates["p_e"]) < 1e-3 and abs(rates["omega_t"]) < 1e-6
 
 
+def test_stored_calibration_is_the_computed_one():
+    Q = de.calibrate_stationary(P)
+    # the defaults carry 6 significant digits
+    assert P.compressor_flow_coefficient == pytest.approx(Q.compressor_flow_coefficient, rel=1e-5)
+    assert P.turbine_efficiency == pytest.approx(Q.turbine_efficiency, rel=1e-5)
+
+
 def test_eigenvalues_at_the_papers_point():
     x, u = de.nominal(P)
     y = de.output(x, P)

@@ -34,9 +34,9 @@ a typical 13 L heavy-duty diesel at 1500 rpm and mid-high load (about 1300 N m),
 manifold volumes and the turbo inertia of the size Wahlstrom reports for a Scania 13 L engine
 (about 20 L per manifold, a few 1e-4 kg m2), fine-tuned so that the zero dynamics at the
 paper's stationary point linearise to the paper's eigenvalues -6.8 and +15.8 and the slowest
-forward eigenvalue (the turbo) is the paper's -1.26 (see :func:`calibration`). Two
-coefficients are calibrated so that the paper's point is stationary: the compressor flow
-coefficient and the turbine efficiency.
+forward eigenvalue (the turbo) is the paper's -1.26. Two coefficients are calibrated so that
+the paper's point is stationary, the compressor flow coefficient and the turbine efficiency
+(:func:`calibrate_stationary` recomputes them for other parameter values).
 """
 from __future__ import annotations
 
@@ -226,6 +226,22 @@ def stationary_state(u, P: DEParams, guess=None):
     if ok != 1 or np.max(np.abs(f(z))) > 1e-9:
         raise ValueError(f"DE: no stationary state found for inputs {u}: {msg}")
     return {k: float(v) for k, v in x.items()}
+
+
+def calibrate_stationary(P: DEParams, point=None) -> DEParams:
+    """``P`` with the compressor flow coefficient and the turbine efficiency that make ``point``
+    (default: the paper's) stationary with the EGR valve held at its ``A_egr``.
+
+    The intake balance fixes the compressor flow (W_c = W_cyl - W_egr), the turbo power balance
+    the turbine efficiency (the exhaust balance then gives the VGT area).
+    """
+    x = dict(point or PAPER_POINT)
+    w_egr = egr_flow(x["p_i"], x["p_e"], x["A_egr"], P)
+    w_c = cylinder_flow(x["p_i"], P) - w_egr
+    P1 = P.replace(compressor_flow_coefficient=float(w_c / x["omega_t"]))
+    A_vgt = stationary_inputs_at(x, P1)["A_vgt"]
+    eta_t = P1.turbine_efficiency * compressor_power(x["p_i"], x["omega_t"], P1) / turbine_power(x["p_e"], A_vgt, P1)
+    return P1.replace(turbine_efficiency=float(eta_t))
 
 
 def nominal(P: DEParams):
