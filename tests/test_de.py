@@ -253,3 +253,29 @@ def test_a_constant_column_is_held_and_a_lambda_step_alone_inverts():
     res = simulate_de_inverse(table, P)
     assert np.all(res.reference["x_egr"] == 0.078) and np.all(res.reference["dx_egr"] == 0.0)
     assert res.iterations < 60 and res.residual < 1e-10
+
+
+def test_generated_code_agrees_with_the_model_definition():
+    """The committed generated inverse against the numeric equations of de.py (regenerating it
+    takes minutes, see the report on beta.det): with u = u_d(x, Y) the outputs move at the
+    demanded rates, and eta' is the model's rate of p_i and p_e."""
+    rng = np.random.default_rng(1)
+    n = 5
+    x = {"p_i": rng.uniform(1.8e5, 2.4e5, n), "p_e": rng.uniform(2.5e5, 3.0e5, n),
+         "omega_t": rng.uniform(6000.0, 8000.0, n), "A_egr": rng.uniform(0.5e-4, 2e-4, n)}
+    rates_y = [rng.uniform(-0.2, 0.2, n), rng.uniform(-0.02, 0.02, n)]
+    y = de.output(x, P)
+    Y = [[y["lambda"], rates_y[0]], [y["x_egr"], rates_y[1]]]
+    u = dict(zip(("u_egr", "A_vgt"), de_inverse.gas_flow_inputs(x, Y, {}, P)))
+    f = de.rhs(x, u, P)
+    h = 1e-6
+    ahead = de.output({k: x[k] + h * f[k] for k in x}, P)
+    behind = de.output({k: x[k] - h * f[k] for k in x}, P)
+    for i, name in enumerate(("lambda", "x_egr")):
+        # central difference along the flow: O(h^2) ~ 1e-9 relative
+        assert (ahead[name] - behind[name]) / (2 * h) == pytest.approx(rates_y[i], rel=1e-5, abs=1e-8)
+    eta_rate = de_inverse.gas_flow_eta_rate(x, Y, {}, P)
+    assert eta_rate[0] == pytest.approx(f["p_i"], rel=1e-10)
+    assert eta_rate[1] == pytest.approx(f["p_e"], rel=1e-10)
+    xi = de_inverse.gas_flow_xi(x, Y, {}, P)
+    assert xi[0] == pytest.approx(y["lambda"], rel=1e-12) and xi[1] == pytest.approx(y["x_egr"], rel=1e-12)
