@@ -214,7 +214,10 @@ def _check(model, method, cycles):
     if method not in METHODS:
         raise SweepError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     for cycle in cycles:
-        _cycle(cycle)          # a bad cycle is an error before anything runs
+        try:
+            _cycle(cycle)          # a bad cycle is an error before anything runs
+        except ValueError as exc:  # CycleError
+            raise SweepError(str(exc)) from None
 
 
 @lru_cache(maxsize=32)
@@ -490,7 +493,7 @@ def _dask_rows(chunks, scheduler, workers, engine):
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError:   # pragma: no cover
-        raise SweepError("--scheduler needs dask[distributed]: pip install 'dask[distributed]'") from None
+        raise SweepError("--scheduler needs Dask: pip install 'invdyn[cluster]' (dask[distributed])") from None
     cluster = None
     if scheduler == "local":
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)

@@ -1,0 +1,137 @@
+"""Sweeps: grid and cases parsing, incremental rows, resume, the Dask path, the report."""
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from invdyn import sweep
+from invdyn.sweep import SweepError
+
+
+def _cases(n_mass=3, cycles=("NEDC",)):
+    axes = [sweep.parse_grid_spec("SP", "a=4,5"), sweep.parse_grid_spec("SP", f"vehicle_mass=1100:1700:{n_mass}")]
+    return sweep.grid_cases("SP", list(cycles), "inverse", axes)
+
+
+def _strip(rows):
+    """Rows keyed by case id without the timing columns."""
+    return {r["case_id"]: {k: v for k, v in r.items() if k not in sweep.TIMING_FIELDS} for r in rows}
+
+
+def test_grid_axes():
+    assert sweep.parse_grid_spec("SP", "vehicle_mass=1000:2000:3") == ("vehicle_mass", [1000.0, 1500.0, 2000.0])
+    assert sweep.parse_grid_spec("SP", "a=4, 5") == ("a", [4.0, 5.0])
+    name, values = sweep.parse_grid_spec("SP", "gear_ratios=3.5,2,1.3,1,0.8;3.8,2.1,1.4,1,0.8")
+    assert values == [(3.5, 2.0, 1.3, 1.0, 0.8), (3.8, 2.1, 1.4, 1.0, 0.8)]
+    for bad in ("nonsense=1,2", "vehicle_mass=", "vehicle_mass=1:2", "vehicle_mass=heavy", "vehicle_mass=1:2:x"):
+        with pytest.raises(SweepError):
+            sweep.parse_grid_spec("SP", bad)
+    cases = _cases()
+    assert len(cases) == 6 and len({c.case_id for c in cases}) == 6
+    assert cases[0].case_id == _cases()[0].case_id          # stable across runs
+    with pytest.raises(SweepError):
+        sweep.grid_cases("SP", ["no_such_cycle"], "inverse", [("a", [5.0])])
+
+
+def test_cases_csv(tmp_path):
+    path = tmp_path / "cases.csv"
+    path.write_text("# two cars\nvehicle_mass,wheel_radius,cycle\n1200,0.3,NEDC\n1600,0.32,HWFET\n")
+    cases = sweep.csv_cases("SP", [], "inverse", path)
+    assert [(c.cycle, c.settings()) for c in cases] == [("NEDC", {"vehicle_mass": 1200.0, "wheel_radius": 0.3}),
+                                                        ("HWFET", {"vehicle_mass": 1600.0, "wheel_radius": 0.32})]
+    path.write_text("vehicle_mass\n1200\nheavy\n")
+    with pytest.raises(SweepError, match="row 3"):
+        sweep.csv_cases("SP", ["NEDC"], "inverse", path)
+
+
+def test_invalid_case_is_a_row_with_its_reason(tmp_path):
+    cases = sweep.grid_cases("SP", ["NEDC"], "inverse", [("vehicle_mass", [1500.0, 99.0])])
+    rows = sweep.run_sweep(cases, tmp_path / "out.csv", progress=False).rows
+    assert rows[0]["status"] == "ok" and rows[1]["status"].startswith("error: vehicle_mass = 99.0 kg is outside")
+
+
+def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
+    cases = _cases()
+    full = sweep.run_sweep(cases, tmp_path / "full.csv", chunk_size=2, progress=False)
+    assert full.computed == 6
+
+    out = tmp_path / "part.csv"
+
+    def stop(n):
+        if n >= 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(cases, out, chunk_size=2, progress=False, on_chunk=stop)
+    header, rows = sweep.read_rows(out)
+    assert len(rows) == 2                                     # what finished is on disk
+    with pytest.raises(SweepError, match="--resume"):
+        sweep.run_sweep(cases, out, progress=False)
+    with open(out, "a") as fh:                                # a row torn by a kill mid-write
+        fh.write("deadbeef,3,SP,NE")
+    seen = []
+    real = sweep.run_chunk
+
+    def counting(chunk, *args, **kwargs):
+        seen.extend(c.case_id for c in chunk)
+        return real(chunk, *args, **kwargs)
+
+    sweep.run_chunk = counting
+    try:
+        resumed = sweep.run_sweep(cases, out, resume=True, chunk_size=2, progress=False)
+    finally:
+        sweep.run_chunk = real
+    assert resumed.skipped == 2 and resumed.computed == 4
+    assert not set(seen) & {r["case_id"] for r in rows}       # finished cases were not recomputed
+    _, merged = sweep.read_rows(out)
+    _, reference = sweep.read_rows(tmp_path / "full.csv")
+    assert len(merged) == 6 and _strip(merged) == _strip(reference)
+    again = sweep.run_sweep(cases, out, resume=True, progress=False)
+    assert again.computed == 0 and again.skipped == 6
+
+
+def test_resume_refuses_another_sweeps_file(tmp_path):
+    out = tmp_path / "out.csv"
+    sweep.run_sweep(_cases(1), out, progress=False)
+    other = sweep.grid_cases("SP", ["NEDC"], "inverse", [("wheel_radius", [0.3])])
+    with pytest.raises(SweepError, match="different sweep"):
+        sweep.run_sweep(other, out, resume=True, progress=False)
+
+
+def test_dask_local_cluster_gives_the_serial_rows(tmp_path):
+    """A LocalCluster of 2 worker processes; chunks of 2 so both workers get work."""
+    from distributed import LocalCluster
+
+    cases = _cases()
+    serial = sweep.run_sweep(cases, tmp_path / "serial.csv", progress=False)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        dist = sweep.run_sweep(cases, tmp_path / "dask.csv", scheduler=cluster.scheduler_address, chunk_size=2,
+                               progress=False)
+    assert dist.computed == serial.computed == 6
+    _, a = sweep.read_rows(tmp_path / "serial.csv")
+    _, b = sweep.read_rows(tmp_path / "dask.csv")
+    assert _strip(a) == _strip(b)
+
+
+def test_consistency_and_report(tmp_path):
+    header = ["case_id", "case", "model", "cycle", "method", "a", "wheel_radius", *sweep.RESULT_FIELDS]
+    fuel = {("inverse", "4", "0.3"): 8.595, ("inverse", "5", "0.3"): 8.627, ("inverse", "4", "0.45"): 7.265,
+            ("inverse", "5", "0.45"): 7.271, ("forward", "4", "0.3"): 8.619, ("forward", "5", "0.3"): 8.634,
+            ("forward", "4", "0.45"): 7.315, ("forward", "5", "0.45"): 7.293}     # the paper's Table I
+    path = tmp_path / "t1.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        for i, ((method, a, r), f) in enumerate(fuel.items()):
+            w.writerow([f"id{i}", i, "SP", "NEDC", method, a, r, f, 0, 0, 0, 0, "batch", "ok", 0.001])
+    h, rows = sweep.load_results(path)
+    entries = {e["method"]: e for e in sweep.consistency(rows, h, "a", "wheel_radius")}
+    assert entries["inverse"]["consistent"] and not entries["forward"]["consistent"]
+    text = sweep.write_report(path, png=tmp_path / "t1.png", ranking_csv=tmp_path / "rank.csv", rank_by="a",
+                              across="wheel_radius")
+    assert "NOT consistent" in text and (tmp_path / "t1.png").stat().st_size > 1000
+    ranked = list(csv.DictReader(open(tmp_path / "rank.csv")))
+    assert ranked[0]["rank"] == "1" and float(ranked[0]["fuel_l_per_100km"]) == 7.293
+    with pytest.raises(SweepError):
+        sweep.consistency(rows, h, "vehicle_mass", "a")

@@ -1,0 +1,107 @@
+"""The compiled SP batch inverse against the generated inverse and the solo walker."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from invdyn import batch, sp
+from invdyn.cycles import load_cycle, with_rest_lead_in
+from invdyn.generated import sp_inverse
+from invdyn.inverse import simulate_inverse
+
+NEDC = load_cycle("NEDC")
+
+
+def _row(P):
+    return batch.case_table([P])[0][0]
+
+
+@pytest.mark.parametrize("P", [sp.SPParams(), sp.SPParams(vehicle_mass=1100.0, wheel_radius=0.42, road_grade=0.02,
+                                                          engine_displacement=1.6e-3)])
+def test_compiled_traction_and_braking_equal_the_generated_inverse(P):
+    """Same equations, other algebraic arrangement: agreement to round-off (1e-9 relative)."""
+    pp = _row(P)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        y0, y1, y2 = rng.uniform(0.5, 35.0), rng.uniform(-1.0, 1.5), rng.uniform(-0.5, 0.5)
+        gear = int(rng.integers(1, P.n_gears + 1))
+        ratio = float(sp.total_ratio(gear, P))
+        held = {"brake_force": 0.0, "drive_ratio": ratio}
+        x = dict(zip(("v", "p_i"), sp_inverse.traction_state({}, [[y0, y1]], held, P)))
+        A_gen = sp_inverse.traction_inputs(x, [[y0, y1, y2]], held, P)[0]
+        p, A, omega = batch._traction(y0, y1, y2, ratio, pp)
+        assert p == pytest.approx(x["p_i"], rel=1e-9, abs=1e-6)
+        assert A == pytest.approx(A_gen, rel=1e-9, abs=1e-15)
+        assert omega == pytest.approx(sp.engine_speed_at(y0, ratio, P)[0], rel=1e-12)
+        pb = rng.uniform(2e4, 9e4)
+        Fb = sp_inverse.braking_inputs({"v": y0, "p_i": pb}, [[y0, y1]], {"A_eff": P.throttle_area_min, "drive_ratio": ratio}, P)[0]
+        assert batch._brake_force(y0, y1, pb, ratio, pp) == pytest.approx(Fb, rel=1e-9, abs=1e-8)
+
+
+def test_psi_and_its_slope():
+    """Psi equals sp.psi; its slope matches a central difference (5e-6 relative: O(h^2) of the difference)."""
+    P = sp.SPParams()
+    pp = _row(P)
+    args = (P.heat_capacity_ratio, pp[batch._CRIT], pp[batch._PSIC], P.psi_linear_ratio, pp[batch._PSIL])
+    for pr in np.linspace(0.1, 0.99, 40):
+        value, slope = batch._psi(pr, *args)
+        assert value == pytest.approx(float(sp.psi(pr, P)), rel=1e-12)
+        h = 1e-6
+        fd = (float(sp.psi(pr + h, P)) - float(sp.psi(pr - h, P))) / (2 * h)
+        if abs(pr - P.psi_linear_ratio) > 2 * h and abs(pr - pp[batch._CRIT]) > 2 * h:
+            assert slope == pytest.approx(fd, rel=5e-6, abs=1e-9)
+
+
+CASES = [sp.SPParams(), sp.SPParams(vehicle_mass=1100.0), sp.SPParams(wheel_radius=0.45),
+         sp.SPParams(engine_displacement=1.6e-3, final_drive_ratio=3.5)]
+
+
+@pytest.fixture(scope="module")
+def solo_and_batch():
+    solo = [simulate_inverse(NEDC, P) for P in CASES]
+    res = batch.simulate_inverse_batch(NEDC, CASES)
+    return solo, res
+
+
+def test_batch_equals_solo_on_nedc(solo_and_batch):
+    """Fuel within 1e-4 relative (measured: below 1e-6). The batch path walks the solo
+    walker's phases on the same grid; it differs only in the timing of a switch inside one
+    grid step (interpolated, not root-found) and in the brake-phase manifold pressure
+    (exponential sub-steps, not LSODA at rtol 1e-8), which enters the fuel mostly through the
+    idle-flow floor. Distance within 1e-7 (v is the reference in both); brake-phase grid points
+    within 2 of the solo count (one switch may land on the neighbouring grid point)."""
+    solo, res = solo_and_batch
+    assert res.engine == ["batch"] * len(CASES) and res.flags == ["ok"] * len(CASES)
+    vc = with_rest_lead_in(NEDC, 5.0).speed_at(solo[0].t)
+    for i, r in enumerate(solo):
+        assert res.fuel_l_per_100km[i] == pytest.approx(r.fuel_l_per_100km(CASES[i].fuel_density), rel=1e-4)
+        assert res.distance[i] == pytest.approx(r.distance[-1], rel=1e-7)
+        assert abs(int(res.brake_points[i]) - r.stats["modes"]["brake"]) <= 2
+        assert res.band_excess[i] == pytest.approx(r.stats["tracking"].max_excess, abs=1e-4)
+        assert res.max_deviation[i] == pytest.approx(float(np.max(np.abs(r.v - vc))), abs=1e-4)
+
+
+def test_saturating_case_falls_back_to_solo():
+    """A 1900 kg car on 0.45 m wheels with a long final drive cannot follow the EUDC at wide
+    open throttle: the batch path flags it and the row is the solo walker's."""
+    P = sp.SPParams(vehicle_mass=1900.0, wheel_radius=0.45, final_drive_ratio=3.4)
+    res = batch.simulate_inverse_batch(NEDC, [sp.SPParams(), P])
+    assert res.flags == ["ok", "saturated"] and res.engine == ["batch", "solo"]
+    assert res.saturation_time[1] > 0.0 and res.saturation_time[0] == 0.0
+    solo = simulate_inverse(NEDC, P)
+    assert res.fuel_l_per_100km[1] == solo.fuel_l_per_100km(P.fuel_density)
+
+
+def test_invalid_idle_is_an_error_not_a_number():
+    P = sp.SPParams(engine_displacement=1.0e-3)      # the closed throttle leaks more than idle needs
+    res = batch.simulate_inverse_batch(NEDC, [P], fallback=True)
+    assert res.flags == ["invalid"] and math.isnan(res.fuel_l_per_100km[0])
+    assert "throttle_area_min" in res.errors[0]
+
+
+def test_batch_takes_sp_only():
+    from invdyn.fp import FPParams
+    with pytest.raises(TypeError):
+        batch.simulate_inverse_batch(NEDC, [FPParams()])
