@@ -89,7 +89,7 @@ _NCOL = len(_SCALARS) + len(_DERIVED)
 
 
 # ----------------------------------------------------------------------------- compiled physics
-@_njit(cache=True, fastmath=False)
+@_njit(cache=True, fastmath=True)
 def _psi(pr, g, crit, psi_crit, lin, psi_lin):
     """Psi(Pi) and dPsi/dPi of sp.psi (choked / subsonic / linear near Pi = 1)."""
     if pr > lin:
@@ -104,7 +104,7 @@ def _psi(pr, g, crit, psi_crit, lin, psi_lin):
     return root, 0.5 * c * dinner / root
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _engine(v, ratio, pp):
     """Engine speed and its first two v-derivatives (sp.engine_speed_at)."""
     rr = ratio / pp[1]
@@ -114,7 +114,7 @@ def _engine(v, ratio, pp):
     return 0.5 * (rr * v + pp[16] + root), 0.5 * (1.0 + d / root) * rr, 0.5 * w * w / root**3 * rr * rr
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _road(v, pp):
     """Road load and its v-derivative (sp.road_load; constants precomputed in the case row)."""
     x = v * pp[_INVVS]
@@ -129,7 +129,7 @@ def _road(v, pp):
             2.0 * drag * abs(v) + rc * dth * pp[_INVVS])
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _meff(v, ratio, pp, d1, d2):
     """Effective mass and its v-derivative (sp.effective_mass_at) from the engine-speed slopes."""
     base = pp[0] + pp[9] / (pp[1] * pp[1])
@@ -137,7 +137,7 @@ def _meff(v, ratio, pp, d1, d2):
     return base + coupling * d1, coupling * d2
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _torque_c0(omega, pp):
     """c0(omega) and dc0/domega of the affine engine torque T = c1 p + c0."""
     pc = pp[_PC]
@@ -161,7 +161,7 @@ _GRADE = _IDX["grade"]
 _INVVS = _IDX["inv_vs"]
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _traction(y0, y1, y2, ratio, pp):
     """SP traction inverse (mode ``traction``): manifold pressure, throttle area, engine speed.
 
@@ -181,7 +181,7 @@ def _traction(y0, y1, y2, ratio, pp):
     return p, area, omega
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _accel_implied(v, p, ratio, pp):
     """dv/dt that state (v, p) implies with the brake released (traction xi[1])."""
     omega, d1, d2 = _engine(v, ratio, pp)
@@ -191,7 +191,7 @@ def _accel_implied(v, p, ratio, pp):
     return ((pp[_C1] * p + c0) * ratio / pp[1] * pp[11] - road) / m
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _brake_force(v, a, p, ratio, pp):
     """Brake force that makes (v, p) follow acceleration a (mode ``braking``). [N]"""
     omega, d1, d2 = _engine(v, ratio, pp)
@@ -201,7 +201,7 @@ def _brake_force(v, a, p, ratio, pp):
     return (pp[_C1] * p + c0) * ratio / pp[1] * pp[11] - road - m * a
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _manifold_step(p, h, v_mid, area, ratio, pp):
     """One exponential Rosenbrock-Euler step of dp/dt = gain (A K Psi(p/pa) - cq omega p)."""
     omega, _, _ = _engine(v_mid, ratio, pp)
@@ -215,7 +215,7 @@ def _manifold_step(p, h, v_mid, area, ratio, pp):
     return p + h * phi1 * f
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _hermite(s, dt, a0, a1, b0, b1):
     """Cubic Hermite value at fraction s of an interval from values a0, b0 and slopes a1, b1."""
     h00 = 2 * s**3 - 3 * s**2 + 1
@@ -225,7 +225,7 @@ def _hermite(s, dt, a0, a1, b0, b1):
     return h00 * a0 + h10 * dt * a1 + h01 * b0 + h11 * dt * b1
 
 
-@_njit(cache=True)
+@_njit(cache=True, fastmath=True)
 def _select_gear(gear, kmh, braking, wants, ng, up, down, declutch):
     """sp.select_gear on arrays of shift speeds [km/h]."""
     if gear == 0:
@@ -244,7 +244,7 @@ def _select_gear(gear, kmh, braking, wants, ng, up, down, declutch):
     return gear
 
 
-@_njit(cache=True, parallel=True)
+@_njit(cache=True, parallel=True, fastmath=True)
 def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, S0, S1, S2, substeps,
            fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out):
     """The solo walker's phase logic on the grid, one case per (parallel) loop iteration."""
@@ -279,6 +279,8 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         py1 = 0.0
         pA = 0.0
         pp_tr = 0.0
+        c_y0 = c_y1 = c_y2 = c_ratio = c_p = c_A = c_omega = np.nan      # traction cache
+        s_pin = s_y0 = s_y1 = s_py0 = s_py1 = s_area = s_ratio = s_pout = np.nan   # brake-step cache
         for k in range(n):
             # reference at k with the active blend
             y0, y1, y2 = vd0[k], vd1[k], vd2[k]
@@ -297,7 +299,13 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
             # (a) arrive at t_k in the current phase and gear
             if k > 0:
                 if not braking:
-                    p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    # a constant reference (cruise: v_d = v_c exactly) gives the same inverse:
+                    # reuse it (exact, the same inputs give the same numbers)
+                    if y0 == c_y0 and y1 == c_y1 and y2 == c_y2 and ratio == c_ratio:
+                        p_tr, A, omega = c_p, c_A, c_omega
+                    else:
+                        p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                        c_y0, c_y1, c_y2, c_ratio, c_p, c_A, c_omega = y0, y1, y2, ratio, p_tr, A, omega
                     if A > a_max or p_tr >= pa:
                         flag = 1
                         break
@@ -316,11 +324,18 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                         p, pA, pp_tr = p_tr, A, p_tr
                 else:
                     area = P[_AIDLE] if gear == 0 else a_min
-                    h = dt / substeps
-                    for q in range(substeps):
-                        sm = (q + 0.5) / substeps
-                        vm = _hermite(sm, dt, py0, py1, y0, y1)
-                        p = _manifold_step(p, h, vm, area, ratio, P)
+                    # at rest or at a steady state the step repeats itself: reuse it (exact)
+                    if p == s_pin and y0 == s_y0 and y1 == s_y1 and py0 == s_py0 and py1 == s_py1 \
+                            and area == s_area and ratio == s_ratio:
+                        p = s_pout
+                    else:
+                        s_pin, s_y0, s_y1, s_py0, s_py1, s_area, s_ratio = p, y0, y1, py0, py1, area, ratio
+                        h = dt / substeps
+                        for q in range(substeps):
+                            sm = (q + 0.5) / substeps
+                            vm = _hermite(sm, dt, py0, py1, y0, y1)
+                            p = _manifold_step(p, h, vm, area, ratio, P)
+                        s_pout = p
                     if gear != 0 and _brake_force(y0, y1, p, ratio, P) < -_RELEASE:
                         # released inside (t_{k-1}, t_k]: the state is continuous, throttle from here
                         if b_on:        # a blend still active continues from its value now
