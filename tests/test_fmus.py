@@ -430,7 +430,7 @@ def test_fmus_run_on_their_own_resources(fmu_paths, tmp_path):
         from fmpy import simulate_fmu
         for path in {[str(p) for p in fmu_paths.values()]!r}:
             res = simulate_fmu(path, stop_time=5.0, step_size=0.1)   # extracts, runs, deletes
-            assert res["v"][-1] >= 0.0
+            assert abs(res["time"][-1] - 5.0) < 1e-9
         import invdyn
         print("INVDYN", invdyn.__file__)
     """, cwd=tmp_path)

@@ -34,7 +34,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from . import fp, sp
+from . import fp, models, sp
+# imported now, not on first use: a host may delete an FMU's extracted package folder after
+# loading it, and a later import from there fails (see fmu_src/_slave_support.py)
+from .generated import fp_inverse, sp_inverse  # noqa: F401
 from .cycles import Cycle, with_rest_lead_in
 from .driver import ImplicitDriver, smooth_step_down
 from .modeldef import ModelDefinition
@@ -181,6 +184,9 @@ class _PowertrainRules:
     def lock_margin(self, x, held):
         return None
 
+    def lock_up(self, x):
+        return dict(x), "locked"
+
 
 class _FPRules(_PowertrainRules):
     """FP: the clutch slips at launch (engine at idle) and locks when the speeds meet; the
@@ -210,6 +216,9 @@ class _FPRules(_PowertrainRules):
     def change_gear(self, x, clutch, old_ratio, new_ratio):
         return fp.change_gear(x, clutch, old_ratio, new_ratio, self.P)
 
+    def lock_up(self, x):
+        return fp.lock_up(x, self.P), "locked"
+
     def lock_margin(self, x, held):
         """Clutch output speed minus idle: the clutch locks where it reaches zero. [rad/s]"""
         return fp.clutch_output_speed(x, held["drive_ratio"], self.P) - self.omega_idle
@@ -217,8 +226,7 @@ class _FPRules(_PowertrainRules):
 
 def _rules_for(params):
     """The model whose parameter type ``params`` is, with its hybrid rules."""
-    from .models import MODELS
-    for model in MODELS.values():
+    for model in models.MODELS.values():
         if type(params) is model.params:
             return _RULES.get(model.name, _PowertrainRules)(model, params)
     raise TypeError(f"no power-train model takes parameters of type {type(params).__name__}")
@@ -245,7 +253,7 @@ class _Walker:
         self.blend: Blend | None = None
         self.saturations: list[Interval] = []
         self.stats = {"ode_rhs_evaluations": 0, "ode_steps": 0, "ode_solves": 0, "blends": 0,
-                      "exponential_steps": 0, "max_state_jump": 0.0}
+                      "exponential_steps": 0, "lockup_times": []}
         self.m0 = self.P.vehicle_mass + self.P.wheel_inertia / self.P.wheel_radius**2
 
     # -- reference y = v_d + blend
@@ -372,6 +380,23 @@ class _Walker:
         x = mode.state({name: eta}, [Y], held)
         return x, mode.input(x, [Y], held)
 
+    def _crossing(self, mode, held, t_cur, x_start, k, j, at, g):
+        """Where g(state, throttle) changes sign between the grid point before j (or t_cur)
+        and grid point j: the time and the state there, on the throttle phase's own path."""
+        t_lo = max(t_cur, self.t[j - 1]) if j > 0 else t_cur
+        x_lo = x_start if j == k else at(j - 1 - k)
+
+        def point(tt):
+            e0 = x_lo[mode.eta[0]] if mode.eta else None
+            xt, At = self._throttle_path(mode, held, t_lo, e0, np.array([tt]), self.ref([tt], mode.r))
+            return {key: float(np.ravel(val)[0]) for key, val in xt.items()}, float(np.ravel(At)[0])
+
+        def f(tt):
+            return g(*point(tt))
+
+        t_x = brentq(f, t_lo, self.t[j], xtol=1e-10) if f(t_lo) * f(self.t[j]) < 0 else t_lo
+        return t_x, point(t_x)[0]
+
     def throttle(self, t_cur, k, gear, clutch, x0, decided):
         P, n, rules = self.P, len(self.t), self.rules
         mode = rules.modes[rules.throttle_modes[clutch]]
@@ -403,12 +428,15 @@ class _Walker:
 
             if j_end == j_gear and j_gear < min(j_bad, j_lock):     # a gear change: decide it on arrival
                 return self.t[j_gear], j_gear, THROTTLE, gear, clutch, at(j_gear - k)
-            if j_lock <= j_bad and j_lock < hi:                     # clutch lock-up on this grid point
-                xs = at(j_lock - k)
-                xs["omega_e"] = float(margin[j_lock - k]) + rules.omega_idle
-                self.stats["max_state_jump"] = max(self.stats["max_state_jump"], float(margin[j_lock - k]))
-                self.start_blend(self.t[j_lock], rules.modes[rules.throttle_modes["locked"]].xi(xs, self.throttle_held(gear, "locked")))
-                return self.t[j_lock], j_lock, THROTTLE, gear, "locked", xs
+            if j_lock <= j_bad and j_lock < hi:                     # clutch lock-up
+                def margin_at(xt, At):
+                    return float(rules.lock_margin(xt, held))
+
+                t_lock, xs = self._crossing(mode, held, t_cur, x_start, k, j_lock, at, margin_at)
+                xs, clutch = rules.lock_up(xs)                       # omega_e = idle = omega_c there
+                self.stats["lockup_times"].append(t_lock)
+                self.start_blend(t_lock, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
+                return t_lock, j_lock, THROTTLE, gear, clutch, xs
             if j_bad < hi:
                 jj = j_bad - k
                 too_low = not above[jj]
@@ -416,23 +444,12 @@ class _Walker:
                 if j_bad == k and (decided or t_cur >= self.t[k] - 1e-9 * self.dt):
                     t_sw, xs = t_cur, x_start
                 else:
-                    t_lo = max(t_cur, self.t[j_bad - 1]) if j_bad > 0 else t_cur
-                    x_lo = x_start if j_bad == k else at(jj - 1)
-
-                    def point(tt):
-                        Yt = self.ref([tt], mode.r)
-                        e0 = x_lo[mode.eta[0]] if mode.eta else None
-                        xt, At = self._throttle_path(mode, held, t_lo, e0, np.array([tt]), Yt)
-                        return {key: float(np.ravel(val)[0]) for key, val in xt.items()}, float(np.ravel(At)[0])
-
-                    def f(tt):
-                        xt, At = point(tt)
+                    def bound(xt, At):
                         if too_low:
                             return At - P.throttle_area_min
                         return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
 
-                    t_sw = brentq(f, t_lo, self.t[j_bad], xtol=1e-10) if f(t_lo) * f(self.t[j_bad]) < 0 else t_lo
-                    xs = point(t_sw)[0]
+                    t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound)
                 return t_sw, j_bad, new_phase, gear, clutch, xs
             if hi == n:
                 return self.t[-1], n, THROTTLE, gear, clutch, at(hi - 1 - k)
