@@ -1,7 +1,8 @@
 """FMU ``DieselGasFlowForward``: the diesel gas flow (DE) stepped forward from its inputs.
 
-Starts in the stationary state of the inputs set before the end of initialisation
-(``DEForwardStepper.reset``); each step advances the model by ``h`` with the inputs held.
+Starts in the stationary state with the outputs ``lambda_start`` and ``x_egr_start``
+(``DEForwardStepper.reset_to_outputs``; independent of the inputs, which a host may connect
+only after initialisation); each step advances the model by ``h`` with the inputs held.
 Variables: :data:`invdyn.de_spec.DE_FORWARD`.
 """
 from _slave_support import SpecSlave, bind_package
@@ -16,10 +17,8 @@ class DieselGasFlowForward(SpecSlave):
     spec = DE_FORWARD
 
     def initialize(self, parameters):
-        for var in self.spec.inputs:
-            var.check(getattr(self, var.name))
         self.stepper = DEForwardStepper(de_params_from_values(self.spec, parameters))
-        self.stepper.reset(self.u_egr, self.A_vgt)
+        self.stepper.reset_to_outputs(parameters["lambda_start"], parameters["x_egr_start"])
         self.set_outputs(self.stepper.outputs())
 
     def step(self, t, h):

@@ -82,3 +82,20 @@ def test_inverse_fmu_reports_a_bad_table(fmu_paths, tmp_path):
     bad.write_text("time,lambda\n0,1.7\n5,1.7\n")
     with pytest.raises(Exception):
         _inverse(fmu_paths, setpoints=str(bad))
+
+
+def test_forward_fmu_starts_stationary_at_the_demo_start(fmu_paths):
+    """Independent of the inputs at initialisation (a host may connect them only afterwards):
+    with the inputs that hold DE_DEMO's first set-points, nothing moves."""
+    from invdyn import de
+    from invdyn.de_spec import START_OUTPUTS
+
+    demo = load_setpoints("DE_DEMO")
+    assert START_OUTPUTS == (demo.lambda_[0], demo.x_egr[0])
+    _, u = de.stationary_for_outputs(*START_OUTPUTS, de.DEParams())
+    res = simulate_fmu(str(fmu_paths["DieselGasFlowForward"]), stop_time=1.0, step_size=STEP,
+                       output_interval=STEP, start_values={"u_egr": 0.0, "A_vgt": 0.0}, output=["lambda"],
+                       input=np.array([(0.0, u["u_egr"], u["A_vgt"])],
+                                      dtype=[("time", float), ("u_egr", float), ("A_vgt", float)]))
+    # the stationary solve converges to 1e-13; held inputs keep it there
+    assert res["lambda"] == pytest.approx(START_OUTPUTS[0], rel=1e-9)

@@ -244,6 +244,36 @@ def calibrate_stationary(P: DEParams, point=None) -> DEParams:
     return P1.replace(turbine_efficiency=float(eta_t))
 
 
+def stationary_for_outputs(lam: float, x_egr: float, P: DEParams, guess=None):
+    """The stationary state and inputs at which the outputs are ``lam`` and ``x_egr`` [1].
+
+    omega_t and A_egr follow from the outputs (:func:`psi_inverse_closed_form`); p_i, p_e and
+    A_vgt from the three balances. Returns (x, u) dicts; raises ValueError if none is found.
+    """
+    from scipy.optimize import fsolve
+
+    x0 = guess or PAPER_POINT
+    u0 = stationary_inputs_at(x0, P)
+    z0 = np.array([x0["p_i"], x0["p_e"], u0["A_vgt"]])
+
+    def state(z):
+        rest = psi_inverse_closed_form((z[0], z[1]), (lam, x_egr), P)
+        return {"p_i": z[0], "p_e": z[1], **rest}
+
+    def f(q):
+        z = q * z0
+        x = state(z)
+        r = rhs(x, {"u_egr": x["A_egr"], "A_vgt": z[2]}, P)
+        return np.array([r["p_i"] / z0[0], r["p_e"] / z0[1], r["omega_t"] / x["omega_t"]])
+
+    q, info, ok, msg = fsolve(f, np.ones(3), full_output=True, xtol=1e-13)
+    if ok != 1 or not np.all(np.isfinite(q)) or np.max(np.abs(f(q))) > 1e-9:
+        raise ValueError(f"DE: no stationary point with lambda = {lam:g}, x_egr = {x_egr:g}: {msg}")
+    z = q * z0
+    x = {k: float(v) for k, v in state(z).items()}
+    return x, {"u_egr": x["A_egr"], "A_vgt": float(z[2])}
+
+
 def nominal(P: DEParams):
     """Stationary operating point near the paper's: inputs that hold the paper's p_e and A_egr,
     and the state they keep stationary. Returns (x, u) dicts."""

@@ -330,6 +330,11 @@ class DEForwardStepper:
         x = de.stationary_state({"u_egr": float(u_egr), "A_vgt": float(A_vgt)}, self.P)
         self.x = np.array([x[n] for n in de.STATE_NAMES])
 
+    def reset_to_outputs(self, lam: float, x_egr: float) -> None:
+        """Start in the stationary state where the outputs are ``lam`` and ``x_egr`` [1]."""
+        x, _ = de.stationary_for_outputs(float(lam), float(x_egr), self.P)
+        self.x = np.array([x[n] for n in de.STATE_NAMES])
+
     def step(self, t: float, h: float, u_egr: float, A_vgt: float) -> None:
         """Advance by ``h`` [s] with the inputs held."""
         if h <= 0.0:

@@ -23,6 +23,9 @@ DEMO_DURATION = 20.0
 STEP = 0.01
 """Default communication step of both FMUs. [s]"""
 
+START_OUTPUTS = (1.745, 0.078)
+"""lambda and x_egr of the forward FMU's default start state: the first set-points of DE_DEMO. [1]"""
+
 
 def de_parameter_vars(params: DEParams | None = None) -> tuple[Var, ...]:
     """One fixed Real parameter per ``DEParams`` field, start from `params` (default values)."""
@@ -102,13 +105,19 @@ def _build() -> dict:
         description=(
             "Diesel engine gas flow with EGR and VGT (Froberg & Nielsen 2008, DE), forward simulation: EGR "
             "valve command and VGT area in, lambda, x_egr and the states out; starts in the stationary state "
-            "of the inputs it has at initialisation."
+            "with the outputs lambda_start and x_egr_start."
         ),
         variables=(
             Var("u_egr", "input", "continuous", "Real", "m2", "EGR valve area command (first-order actuator input)",
                 start=_U_EGR0, min=0.0),
             Var("A_vgt", "input", "continuous", "Real", "m2", "Effective area of the variable-geometry turbine",
                 start=_A_VGT0, min=0.0),
+            Var("lambda_start", "parameter", "fixed", "Real", "1",
+                "The model starts in the stationary state with this lambda (default: DE_DEMO's first set-point)",
+                start=START_OUTPUTS[0], min=0.5, max=5.0),
+            Var("x_egr_start", "parameter", "fixed", "Real", "1",
+                "The model starts in the stationary state with this x_egr (default: DE_DEMO's first set-point)",
+                start=START_OUTPUTS[1], min=0.0, max=0.6),
             *de_parameter_vars(),
             Var("lambda", "output", "continuous", "Real", "1", "Normalised air-fuel ratio of the fresh charge"),
             Var("x_egr", "output", "continuous", "Real", "1", "EGR fraction of the cylinder charge"),
