@@ -83,15 +83,35 @@ def test_batch_equals_solo_on_nedc(solo_and_batch):
         assert res.max_deviation[i] == pytest.approx(float(np.max(np.abs(r.v - vc))), abs=1e-4)
 
 
-def test_saturating_case_falls_back_to_solo():
-    """A 1900 kg car on 0.45 m wheels with a long final drive cannot follow the EUDC at wide
-    open throttle: the batch path flags it and the row is the solo walker's."""
+def test_saturating_case_on_the_batch_path():
+    """A 1900 kg car on 0.45 m wheels with a long final drive cannot follow the EUDC: wide open
+    for about 31 s. The batch path integrates the saturated phases forward and rejoins as the
+    walker does: fuel within 1e-4 (measured 8e-7), saturated time within 0.3 s (3 grid points)."""
     P = sp.SPParams(vehicle_mass=1900.0, wheel_radius=0.45, final_drive_ratio=3.4)
     res = batch.simulate_inverse_batch(NEDC, [sp.SPParams(), P])
-    assert res.flags == ["ok", "saturated"] and res.engine == ["batch", "solo"]
-    assert res.saturation_time[1] > 0.0 and res.saturation_time[0] == 0.0
+    assert res.flags == ["ok", "ok"] and res.engine == ["batch", "batch"]
     solo = simulate_inverse(NEDC, P)
-    assert res.fuel_l_per_100km[1] == solo.fuel_l_per_100km(P.fuel_density)
+    sat = solo.stats["modes"]["saturated"] * 0.1
+    assert sat > 10.0 and res.saturation_time[0] == 0.0
+    assert res.saturation_time[1] == pytest.approx(sat, abs=0.3)
+    assert res.fuel_l_per_100km[1] == pytest.approx(solo.fuel_l_per_100km(P.fuel_density), rel=1e-4)
+    assert res.band_excess[1] == pytest.approx(solo.stats["tracking"].max_excess, abs=1e-3)
+
+
+def test_cases_the_kernel_leaves_go_solo(monkeypatch):
+    """A case the kernel flags (non-finite state) is rerun by the solo walker."""
+    real = batch.run_kernel
+
+    def flag_second(grid, params, substeps=2, trace=False):
+        out = real(grid, params, substeps, trace)
+        out[4][1] = batch.FALLBACK
+        return out
+
+    monkeypatch.setattr(batch, "run_kernel", flag_second)
+    P = sp.SPParams(vehicle_mass=1200.0)
+    res = batch.simulate_inverse_batch(NEDC, [sp.SPParams(), P])
+    assert res.engine == ["batch", "solo"] and res.flags == ["ok", "fallback"]
+    assert res.fuel_l_per_100km[1] == simulate_inverse(NEDC, P).fuel_l_per_100km(P.fuel_density)
 
 
 def test_invalid_idle_is_an_error_not_a_number():

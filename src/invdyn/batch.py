@@ -62,8 +62,8 @@ except ImportError:                     # pragma: no cover - only without numba
     _prange = range
 
 #: Flags of a batch case.
-OK, SATURATED, INVALID = 0, 1, 2
-FLAG_NAMES = {OK: "ok", SATURATED: "saturated", INVALID: "invalid"}
+OK, FALLBACK, INVALID = 0, 1, 2
+FLAG_NAMES = {OK: "ok", FALLBACK: "fallback", INVALID: "invalid"}
 
 _RELEASE = 1e-3         # [N] as the solo walker: brake force below -_RELEASE releases the brake
 _TINY = 1e-9            # as the solo walker: output mismatch below which no blend starts
@@ -244,10 +244,54 @@ def _select_gear(gear, kmh, braking, wants, ng, up, down, declutch):
     return gear
 
 
+@_njit(cache=True, fastmath=True)
+def _wide_open(v, p, h_total, nsub, ratio, pp):
+    """Integrate (v, p) forward at wide-open throttle over h_total: explicit midpoint in v,
+    exponential Rosenbrock-Euler in p (the stiff state), nsub sub-steps."""
+    h = h_total / nsub
+    a_max = pp[32]
+    for _ in range(nsub):
+        a1 = _accel_implied(v, p, ratio, pp)
+        vm = v + 0.5 * h * a1
+        pn = _manifold_step(p, h, vm, a_max, ratio, pp)
+        v = v + h * _accel_implied(vm, 0.5 * (p + pn), ratio, pp)
+        p = pn
+    return v, p
+
+
+@_njit(cache=True, fastmath=True)
+def _blend_ref(k, j, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt):
+    """v_d plus the blend (e0 + e1 s) S(s / T) at grid k, j grid steps after the blend's start."""
+    if j < 0 or j >= S0.shape[0]:
+        return vd0[k], vd1[k], vd2[k]
+    s = j * dt
+    pe = e0 + e1 * s
+    return (vd0[k] + pe * S0[j], vd1[k] + e1 * S0[j] + pe * S1[j],
+            vd2[k] + 2.0 * e1 * S1[j] + pe * S2[j])
+
+
+@_njit(cache=True, fastmath=True)
+def _can_rejoin(k, n, e0, e1, ratio, pp, vd0, vd1, vd2, S0, S1, S2, dt):
+    """The solo walker's test at a saturated grid point: does the throttle path along a blend
+    from the present state stay below wide open for the whole rejoin time?"""
+    hi = min(n, k + S0.shape[0])
+    for kk in range(k, hi):
+        y0, y1, y2 = _blend_ref(kk, kk - k, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
+        p_tr, A, _ = _traction(y0, y1, y2, ratio, pp)
+        if A > pp[32] or p_tr >= pp[19]:
+            return False
+    return True
+
+
 @_njit(cache=True, parallel=True, fastmath=True)
 def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, S0, S1, S2, substeps,
-           fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out):
-    """The solo walker's phase logic on the grid, one case per (parallel) loop iteration."""
+           fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out, sat_out, trace):
+    """The solo walker's phase logic on the grid, one case per (parallel) loop iteration.
+
+    Phases as in :mod:`invdyn.inverse`: THROTTLE (v = reference, static inverse), BRAKE
+    (closed throttle, or the idle area in neutral; p integrated), SATURATED (wide open,
+    (v, p) integrated forward, rejoin tested at each grid point as the walker does).
+    """
     ncase = pp.shape[0]
     n = vd0.shape[0]
     nS = S0.shape[0]
@@ -259,10 +303,13 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         declutch = P[12]
         a_min, a_max, pa = P[31], P[32], P[19]
         m0 = P[0] + P[9] / (P[1] * P[1])
+        sat_sub = 8 * substeps
         # state
         gear = 0
         braking = True                  # BRAKE phase (closed throttle or idle area in neutral)
+        sat = False                     # SATURATED phase (wide-open throttle, v its own state)
         p = P[_PIDLE]
+        v = 0.0
         b_on = False
         b_k0 = 0
         b_e0 = 0.0
@@ -273,10 +320,12 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         dev = 0.0
         excess = 0.0
         nbrake = 0
+        nsat = 0
         prev_f = 0.0
         prev_v = 0.0
         py0 = 0.0
         py1 = 0.0
+        py2 = 0.0
         pA = 0.0
         pp_tr = 0.0
         c_y0 = c_y1 = c_y2 = c_ratio = c_p = c_A = c_omega = np.nan      # traction cache
@@ -287,18 +336,17 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
             if b_on:
                 j = k - b_k0
                 if 0 <= j < nS:
-                    s = j * dt
-                    pe, pe1 = b_e0 + b_e1 * s, b_e1
-                    y0 += pe * S0[j]
-                    y1 += pe1 * S0[j] + pe * S1[j]
-                    y2 += 2.0 * pe1 * S1[j] + pe * S2[j]
+                    y0, y1, y2 = _blend_ref(k, j, vd0, vd1, vd2, b_e0, b_e1, S0, S1, S2, dt)
                 else:
                     b_on = False
             ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]
-            just_braked = False
+            check_rejoin = False
             # (a) arrive at t_k in the current phase and gear
             if k > 0:
-                if not braking:
+                if sat:
+                    v, p = _wide_open(v, p, dt, sat_sub, ratio, P)
+                    check_rejoin = True
+                elif not braking:
                     # a constant reference (cruise: v_d = v_c exactly) gives the same inverse:
                     # reuse it (exact, the same inputs give the same numbers)
                     if y0 == c_y0 and y1 == c_y1 and y2 == c_y2 and ratio == c_ratio:
@@ -306,10 +354,24 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                     else:
                         p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
                         c_y0, c_y1, c_y2, c_ratio, c_p, c_A, c_omega = y0, y1, y2, ratio, p_tr, A, omega
-                    if A > a_max or p_tr >= pa:
-                        flag = 1
-                        break
-                    if A < a_min:           # the throttle closes inside (t_{k-1}, t_k]
+                    if A > a_max or p_tr >= pa:     # wide open inside (t_{k-1}, t_k]
+                        # A grows steeply towards wide open: bisect for the switch time on the
+                        # reference interpolated between the grid points (the walker root-finds)
+                        lo, hi = 0.0, 1.0
+                        v, p = py0, pp_tr
+                        for _ in range(30):
+                            mid = 0.5 * (lo + hi)
+                            m0_, m1_, m2_ = (_hermite(mid, dt, py0, py1, y0, y1), _hermite(mid, dt, py1, py2, y1, y2),
+                                             py2 + mid * (y2 - py2))
+                            pm, Am, _ = _traction(m0_, m1_, m2_, ratio, P)
+                            if Am > a_max or pm >= pa:
+                                hi = mid
+                            else:
+                                lo, v, p = mid, m0_, pm
+                        v, p = _wide_open(v, p, (1.0 - lo) * dt, sat_sub, ratio, P)
+                        sat = True
+                        check_rejoin = True
+                    elif A < a_min:           # the throttle closes inside (t_{k-1}, t_k]
                         frac = (pA - a_min) / (pA - A) if pA - A > 0.0 else 0.0
                         frac = min(max(frac, 0.0), 1.0)
                         p = pp_tr + frac * (p_tr - pp_tr)
@@ -319,7 +381,6 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                             vm = _hermite(sm, dt, py0, py1, y0, y1)
                             p = _manifold_step(p, h, vm, a_min, ratio, P)
                         braking = True
-                        just_braked = True
                     else:
                         p, pA, pp_tr = p_tr, A, p_tr
                 else:
@@ -348,15 +409,19 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                         braking = False
                         p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
                         if A > a_max or p_tr >= pa:
-                            flag = 1
-                            break
-                        p, pA, pp_tr = p_tr, max(A, a_min), p_tr
+                            sat = True
+                            v = y0
+                            check_rejoin = True
+                        else:
+                            p, pA, pp_tr = p_tr, max(A, a_min), p_tr
+            if not sat:
+                v = y0
             # (b) the gear decision at t_k
             wants = True
             if gear == 0:
                 road0, _ = _road(y0, P)
                 wants = m0 * y1 + road0 > 0.0
-            new = _select_gear(gear, 3.6 * y0, braking, wants, ng, up, down, declutch)
+            new = _select_gear(gear, 3.6 * v, braking, wants, ng, up, down, declutch)
             if new != gear:
                 old = gear
                 gear = new
@@ -364,6 +429,8 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                 to_throttle = False
                 if gear == 0:
                     braking = True
+                elif sat:
+                    to_throttle = False     # stays at wide open; the rejoin test follows
                 elif not braking:
                     to_throttle = True
                 elif old != 0 and _brake_force(y0, y1, p, ratio, P) >= 0.0:
@@ -377,37 +444,65 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                     e1 = _accel_implied(y0, p, ratio, P) - vd1[k]
                     if abs(e0) < _TINY * (1.0 + abs(vd0[k])) and abs(e1) < _TINY * (1.0 + abs(vd1[k])):
                         b_on = False
+                        y0, y1, y2 = vd0[k], vd1[k], vd2[k]
                     else:
                         b_on, b_k0, b_e0, b_e1 = True, k, e0, e1
-                    y0 = vd0[k] + b_e0 * S0[0] if b_on else vd0[k]
-                    y1 = vd1[k] + (b_e1 * S0[0] + b_e0 * S1[0]) if b_on else vd1[k]
-                    y2 = vd2[k] + (2.0 * b_e1 * S1[0] + b_e0 * S2[0]) if b_on else vd2[k]
+                        y0, y1, y2 = _blend_ref(k, 0, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
                     p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
-                    if A > a_max or p_tr >= pa:
-                        flag = 1
-                        break
-                    if A < a_min:           # decided at the grid point: brake from here, state kept
+                    if A > a_max or p_tr >= pa:     # decided at the grid point: wide open from here
+                        sat = True
+                        v = y0
+                        check_rejoin = True
+                    elif A < a_min:           # decided at the grid point: brake from here, state kept
                         braking = True
                     else:
                         p, pA, pp_tr = p_tr, A, p_tr
+            # (c) at wide open: rejoin along a blend if the throttle path allows it, else stay
+            if sat and check_rejoin:
+                e0 = v - vd0[k]
+                e1 = _accel_implied(v, p, ratio, P) - vd1[k]
+                tiny = abs(e0) < _TINY * (1.0 + abs(vd0[k])) and abs(e1) < _TINY * (1.0 + abs(vd1[k]))
+                if tiny:
+                    e0 = e1 = 0.0
+                if _can_rejoin(k, n, e0, e1, ratio, P, vd0, vd1, vd2, S0, S1, S2, dt):
+                    sat = False
+                    b_on, b_k0, b_e0, b_e1 = (not tiny), k, e0, e1
+                    y0, y1, y2 = _blend_ref(k, 0, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
+                    p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    if A < a_min:
+                        braking = True
+                    else:
+                        p, pA, pp_tr = p_tr, A, p_tr
+                    v = y0
+            if not (v == v) or not (p == p):
+                flag = 1                    # not finite: leave it to the solo walker
+                break
             if braking:
                 nbrake += 1
+            if sat:
+                nsat += 1
             # (d) outputs at t_k
-            omega, _, _ = _engine(y0, ratio, P)
+            omega, _, _ = _engine(v, ratio, P)
             f = P[_CQ] * omega * p / P[25]
             if f < P[34]:
                 f = P[34]
             if k > 0:
                 fuel += 0.5 * (f + prev_f) * dt
-                dist += 0.5 * (y0 + prev_v) * dt
-            prev_f, prev_v = f, y0
-            py0, py1 = y0, y1
-            if not braking:
-                pp_tr = p
-            d = abs(y0 - vc[k])
+                dist += 0.5 * (v + prev_v) * dt
+            prev_f, prev_v = f, v
+            if trace.shape[0]:
+                trace[i, 0, k] = v
+                trace[i, 1, k] = p
+                trace[i, 2, k] = gear
+                trace[i, 3, k] = 2 if sat else (1 if braking else 0)
+            if sat:
+                py0, py1, py2 = v, _accel_implied(v, p, ratio, P), 0.0
+            else:
+                py0, py1, py2 = y0, y1, y2
+            d = abs(v - vc[k])
             if d > dev:
                 dev = d
-            ex = max(lower[k] - y0, y0 - upper[k], 0.0)
+            ex = max(lower[k] - v, v - upper[k], 0.0)
             if ex > excess:
                 excess = ex
         fuel_out[i] = fuel
@@ -416,6 +511,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         excess_out[i] = excess
         flag_out[i] = flag
         brake_out[i] = nbrake
+        sat_out[i] = nsat
 
 
 # ----------------------------------------------------------------------------- Python side
@@ -516,17 +612,22 @@ class BatchGrid:
         self.S0, self.S1, self.S2 = (np.ascontiguousarray(x) for x in _blend_tables(dt, rejoin_time))
 
 
-def run_kernel(grid: BatchGrid, params: list, substeps: int = 2):
-    """Run the compiled kernel on SPParams ``params``; raw per-case arrays."""
+def run_kernel(grid: BatchGrid, params: list, substeps: int = 2, trace: bool = False):
+    """Run the compiled kernel on SPParams ``params``; raw per-case arrays.
+
+    With ``trace`` the last item is an array (cases, 4, grid) of v [m/s], p_i [Pa], gear and
+    phase (0 throttle, 1 brake, 2 saturated) on the grid; else an empty array.
+    """
     pp, ratios, ups, downs, ng = case_table(params)
     n = len(params)
-    out = [np.zeros(n) for _ in range(4)] + [np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)]
+    out = [np.zeros(n) for _ in range(4)] + [np.zeros(n, dtype=np.int64) for _ in range(3)]
     invalid = ~(pp[:, _IDX["A_idle"]] > pp[:, _IDX["throttle_area_min"]])
+    tr = np.zeros((n, 4, len(grid.t)) if trace else (0, 4, 0))
     if n:
         _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vc, grid.lower, grid.upper,
-               grid.S0, grid.S1, grid.S2, int(substeps), *out)
+               grid.S0, grid.S1, grid.S2, int(substeps), *out, tr)
     out[4][invalid] = INVALID
-    return out
+    return out + [tr]
 
 
 def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: float = 0.1, substeps: int = 2,
@@ -549,14 +650,14 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
             raise TypeError(f"the batch path takes SPParams only, got {type(P).__name__}")
     started = _time.perf_counter()
     grid = grid or BatchGrid(cycle, a, dt)
-    fuel, dist, dev, excess, flags, nbrake = run_kernel(grid, params, substeps)
+    fuel, dist, dev, excess, flags, nbrake, nsat, _ = run_kernel(grid, params, substeps)
     n = len(params)
     density = np.array([P.fuel_density for P in params])
     with np.errstate(divide="ignore", invalid="ignore"):
         l100 = fuel / density / (dist / 1e5)
     batch_time = _time.perf_counter() - started
     engine = ["batch"] * n
-    sat = np.zeros(n)
+    sat = nsat * dt
     case_time = np.full(n, batch_time / max(n, 1))
     flag_names = [FLAG_NAMES[int(f)] for f in flags]
     errors = [None] * n

@@ -327,8 +327,8 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
                     "max_tracking_error_kmh": res.max_deviation[i] / KMH, "band_excess_kmh": res.band_excess[i] / KMH,
                     "saturation_time_s": res.saturation_time[i]}
             status = "ok" if res.errors[i] is None else "error: " + res.errors[i]
-            if res.flags[i] == "saturated" and res.errors[i] is None:
-                status = "ok (saturated: solo)"
+            if res.flags[i] == "fallback" and res.errors[i] is None:
+                status = "ok (solo fallback)"
             rows[c.index] = _row(c, figs, res.engine[i], status, float(res.case_time[i]))
     return [rows[c.index] for c in cases]
 
