@@ -1,35 +1,45 @@
 """Batch inverse simulation of the stiff power train (SP): many parameter sets, one cycle.
 
 The solo walker (:func:`invdyn.inverse.simulate_inverse`) is hybrid and adaptive: it finds
-mode switches between grid points by root finding and integrates the brake phases with LSODA
-at ``rtol = 1e-8``. That costs 0.5-1 s per NEDC run, mostly Python overhead. For a sweep this
-module runs the *same phase logic on the same grid*, compiled with numba and parallel over
-the cases, with two simplifications that are the whole difference to the solo run:
+mode switches between grid points by root finding and integrates the brake and saturated
+phases with LSODA at ``rtol = 1e-8``. That costs 0.5-1 s per NEDC run, mostly Python
+overhead. For a sweep this module runs the *same phase logic on the same grid*, compiled with
+numba and parallel over the cases (one case per loop iteration, scalar code), with three
+simplifications that are the whole difference to the solo run:
 
-* **Switch times between grid points** are interpolated linearly (throttle -> brake: where the
-  required throttle area crosses the closed throttle; brake -> throttle: the release is taken
-  at the first grid point whose brake force is below -1e-3 N, the solo walker's margin)
-  instead of being found by root finding; the state is continuous across either switch, so
-  the error is one of timing within one grid step.
-* **The manifold pressure in brake phases** (the zero dynamics, a 1-D ODE per case) is
-  stepped by an exponential Rosenbrock-Euler scheme (second order, exact for the linear
-  choked-throttle case with the engine speed frozen at the sub-step's midpoint) with
-  ``substeps`` sub-steps per grid interval, on the reference interpolated by cubic Hermite
-  between grid points (as the solo walker does), instead of LSODA.
+* **Switch times between grid points**: throttle -> brake where the required throttle area,
+  interpolated linearly between the grid points, crosses the closed throttle; brake ->
+  throttle at the first grid point whose brake force is below -1e-3 N (the walker's release
+  margin); throttle -> wide open by bisection of the exact inverse on the reference
+  interpolated (cubic Hermite) between the grid points. The walker root-finds all three.
+  The state is continuous across each switch, so the error is one of timing within a step.
+* **Brake phases**: the manifold pressure (the zero dynamics, a 1-D ODE per case) is stepped
+  by an exponential Rosenbrock-Euler scheme (second order; exact for the linear choked
+  closed-throttle case with the engine speed frozen at the sub-step's midpoint), ``substeps``
+  sub-steps per grid step, on the reference interpolated by cubic Hermite (as the walker does).
+* **Saturated phases** (wide-open throttle): (v, p_i) integrated forward with ``8 substeps``
+  sub-steps per grid step (explicit midpoint in v, exponential Rosenbrock-Euler in p_i); at
+  each grid point the walker's rejoin test (the throttle path along a blend from the present
+  state stays below wide open for the rejoin time) decides the return.
 
-Everything else is the solo walker's: v = the reference (the smoothed cycle plus the blends),
-the generated traction inverse written out in closed form (tests check it against
-``invdyn.generated.sp_inverse``), the sampled gear selector with its braking/neutral rules,
-the blend back onto v_d after each gear change (the solo's Taylor-polynomial blend with the
-driver's smooth step), the closed-throttle / idle-area brake phases, the fuel integrand
-max(model flow, idle flow) and the trapezoidal sums. Cases that saturate (required throttle
-above wide open, which the solo walker integrates forward at full throttle) are *not*
-computed here: they come back flagged, and :func:`simulate_inverse_batch` reruns each of
-them with the solo walker. FP is not batched (its traction zero dynamics, launch slip and
-clutch lock-up need the walker); FP cases run solo.
+Everything else is the solo walker's: v = the reference (the smoothed cycle plus the blends)
+outside saturation, the generated traction inverse written out in closed form (tests check it
+against ``invdyn.generated.sp_inverse``), the sampled gear selector with its braking/neutral
+rules, the blend back onto v_d after each gear change and rejoin (the walker's Taylor
+polynomial times the driver's smooth step), the brake phases at closed throttle (idle area in
+neutral), the fuel integrand max(model flow, idle flow) and the trapezoidal sums. A blend that
+is still active at a brake release is continued from its value and slope there (the walker
+restarts it at the release time between grid points).
 
-Agreement with the solo walker is tested (``tests/test_sweep_batch.py``): fuel within 0.2 %,
-and in practice about 0.01 %; see the README section *Design-space sweeps*.
+Cases the kernel cannot finish (a non-finite state) come back flagged and
+:func:`simulate_inverse_batch` reruns them with the solo walker; cases whose closed throttle
+leaks more than idle needs are errors, as in the solo walker. FP is not batched (its traction
+zero dynamics, launch slip and clutch lock-up need the walker's FP rules); FP cases run solo.
+
+Agreement with the solo walker (``tests/test_sweep_batch.py``; README *Design-space sweeps*):
+NEDC fuel within 1e-6 relative with and without saturation (tested at 1e-4); heavily
+saturated US06/WLTC cases within 7e-5, the worst found 1.6e-3 (a car that is at wide open for
+a third of US06, where a grazing brake release after a rejoin lands on another grid point).
 """
 from __future__ import annotations
 

@@ -136,7 +136,7 @@ def parse_grid_spec(model: str, spec: str) -> tuple[str, list]:
         if count < 1:
             raise SweepError(f"grid axis {name}: COUNT must be at least 1")
         parse_value(model, name, str(lo))
-        values = [float(x) for x in np.linspace(lo, hi, count)]
+        values = [float(f"{x:.12g}") for x in np.linspace(lo, hi, count)]   # 3.9, not 3.9000000000000004
     else:
         values = [parse_value(model, name, part) for part in text.split(",") if part.strip()]
     if not values:
@@ -605,19 +605,22 @@ def consistency(rows, header, rank_by: str, across: str) -> list[dict]:
     return out
 
 
-def format_consistency(entries, rank_by, across, limit: int = 12) -> str:
-    lines = [f"ranking of {rank_by} by fuel (best first) across {across}:"]
-    for e in entries[:limit]:
+def format_consistency(entries, rank_by, across, limit: int = 4) -> str:
+    """Text of :func:`consistency`: the groups where the ranking changes first, then examples."""
+    n_ok = sum(e["consistent"] for e in entries)
+    lines = [f"ranking of {rank_by} by fuel (best first) across {across}: "
+             f"consistent in {n_ok} of {len(entries)} group(s) of the other parameters"]
+    shown = [e for e in entries if not e["consistent"]][:limit]
+    shown += [e for e in entries if e["consistent"]][: max(1, limit - len(shown)) if n_ok else 0]
+    for e in shown:
         other = ", ".join(f"{k}={v}" for k, v in e["others"].items())
         lines.append(f"  {e['cycle']} {e['method']}" + (f" [{other}]" if other else "") +
                      f": {'consistent' if e['consistent'] else 'NOT consistent'}")
         for av, pairs in e["orders"].items():
             order = " < ".join(f"{rank_by}={v} ({f:.4f})" for v, f in pairs)
             lines.append(f"    {across}={av}: {order}")
-    if len(entries) > limit:
-        lines.append(f"  ... {len(entries) - limit} more groups")
-    n_ok = sum(e["consistent"] for e in entries)
-    lines.append(f"  consistent in {n_ok} of {len(entries)} group(s)")
+    if len(entries) > len(shown):
+        lines.append(f"  ({len(entries) - len(shown)} more group(s) not shown)")
     return "\n".join(lines)
 
 
@@ -668,27 +671,33 @@ def _plot_report(png, rows, names, rank_by=None, across=None):
     groups = sorted({(r["cycle"], r["method"]) for r in rows})
     for ax, name in zip(axes.flat, panels):
         if name == "consistency":
+            # the ranking made visible: mean fuel of each rank_by value above the best one,
+            # per value of across (lines that keep their order = a consistent ranking)
             for av in sorted({r[across] for r in rows}, key=_float):
                 sel = [r for r in rows if r[across] == av]
                 xs = sorted({_float(r[rank_by]) for r in sel})
-                ys = [np.mean([r["fuel_l_per_100km"] for r in sel if _float(r[rank_by]) == x]) for x in xs]
-                ax.plot(xs, ys, "o-", label=f"{across}={av}")
+                ys = np.array([np.mean([r["fuel_l_per_100km"] for r in sel if _float(r[rank_by]) == x]) for x in xs])
+                ax.plot(xs, ys - ys.min(), "o-", label=f"{across}={av}")
             ax.set_xlabel(rank_by)
-            ax.set_ylabel("mean fuel [L/100 km]")
-            ax.set_title(f"ranking of {rank_by} across {across}")
+            ax.set_ylabel("mean fuel above the best [L/100 km]")
+            ax.set_title(f"ranking of {rank_by} for each {across}", fontsize=10)
             ax.legend(fontsize=7)
             continue
         for g in groups:
             sel = [i for i, r in enumerate(rows) if (r["cycle"], r["method"]) == g]
             x = np.array([_float(rows[i][name]) if name != "case" else rows[i]["case"] for i in sel])
-            ax.scatter(x, fuel[sel], s=8, alpha=0.5, label=f"{g[0]} {g[1]}")
+            ax.scatter(x, fuel[sel], s=8, alpha=0.35, label=f"{g[0]} {g[1]}")
+            ux = np.unique(x)
+            if name != "case" and len(ux) <= 50:
+                ax.plot(ux, [fuel[sel][x == u].mean() for u in ux], "k-", lw=1)
         ax.set_xlabel(name)
         ax.set_ylabel("fuel [L/100 km]")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
         if len(groups) > 1:
             ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    fig.suptitle(f"sweep: fuel vs swept parameters ({len(rows)} cases)")
+    fig.suptitle(f"sweep: fuel vs swept parameters ({len(rows)} cases; line: mean over the others)")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
