@@ -100,18 +100,25 @@ def test_resume_refuses_another_sweeps_file(tmp_path):
 
 
 def test_dask_local_cluster_gives_the_serial_rows(tmp_path):
-    """A LocalCluster of 2 worker processes; chunks of 2 so both workers get work."""
+    """A LocalCluster of 2 worker processes; chunks of 2 so both workers get work. Batch
+    cases (SP inverse on NEDC) and solo cases (FP inverse on a 60 s cycle) both."""
     from distributed import LocalCluster
 
-    cases = _cases()
-    serial = sweep.run_sweep(cases, tmp_path / "serial.csv", progress=False)
+    short = tmp_path / "short.csv"
+    short.write_text("time,speed\n0,0\n8,0\n20,30\n40,30\n52,0\n60,0\n")
+    sweeps = {"sp": _cases(),
+              "fp": sweep.grid_cases("FP", [str(short)], "inverse", [("driveshaft_damping", [60.0, 85.0, 120.0])])}
+    serial = {k: sweep.run_sweep(c, tmp_path / f"{k}_serial.csv", progress=False) for k, c in sweeps.items()}
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        dist = sweep.run_sweep(cases, tmp_path / "dask.csv", scheduler=cluster.scheduler_address, chunk_size=2,
-                               progress=False)
-    assert dist.computed == serial.computed == 6
-    _, a = sweep.read_rows(tmp_path / "serial.csv")
-    _, b = sweep.read_rows(tmp_path / "dask.csv")
-    assert _strip(a) == _strip(b)
+        dist = {k: sweep.run_sweep(c, tmp_path / f"{k}_dask.csv", scheduler=cluster.scheduler_address, chunk_size=2,
+                                   progress=False) for k, c in sweeps.items()}
+    for k in sweeps:
+        assert dist[k].computed == serial[k].computed == len(sweeps[k])
+        _, a = sweep.read_rows(tmp_path / f"{k}_serial.csv")
+        _, b = sweep.read_rows(tmp_path / f"{k}_dask.csv")
+        assert _strip(a) == _strip(b)
+        assert {r["engine"] for r in a} == ({"batch"} if k == "sp" else {"solo"})
+        assert all(r["status"] == "ok" for r in a)
 
 
 def test_consistency_and_report(tmp_path):
