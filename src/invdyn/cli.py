@@ -162,6 +162,8 @@ def _cmd_compare(args) -> int:
     cycle = load_cycle(args.cycle)
     runs = {}
     for method in ("inverse", "forward"):
+        if method == "forward":
+            print("forward (PID) simulation running: about 10-20 s on NEDC ...", file=sys.stderr, flush=True)
         runs[method] = _run_case(args.model, args.cycle, method, settings, args.dt)
         print(_summary(f"{args.model} {method:7s} {cycle.name}", runs[method][0], runs[method][3]))
     inv, fwd = runs["inverse"][0], runs["forward"][0]
@@ -195,6 +197,8 @@ def _sweep_cases(args):
 
 def _cmd_sweep(args) -> int:
     from .sweep import run_sweep, write_report
+    if args.workers < 1:
+        raise SweepError("--workers must be at least 1")
     cases = _sweep_cases(args)
     out = Path(args.out)
     print(f"sweep: {len(cases)} cases ({args.model} {args.method}) -> {out}"
@@ -227,8 +231,10 @@ def _cmd_report(args) -> int:
 def forward_input_signal(inverse) -> np.ndarray:
     """fmpy input signal for the forward FMU from the inverse FMU's recorded outputs."""
     signal = np.zeros(len(inverse), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
+    names = inverse.dtype.names
     for name in signal.dtype.names:
-        signal[name] = inverse[name]
+        # the step means where recorded: the forward FMU holds each input over its step
+        signal[name] = inverse[name + "_hold"] if name + "_hold" in names else inverse[name]
     return signal
 
 
@@ -366,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
     except (CycleError, SweepError, ValueError, FileNotFoundError, TypeError) as exc:
         print(f"invdyn: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:       # a simulation that failed (not bad input): still one line
+        print(f"invdyn: simulation failed: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
