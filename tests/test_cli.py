@@ -100,3 +100,21 @@ def test_sweep_report_and_resume(tmp_path, capsys):
     assert main(argv + ["--resume", "--no-report"]) == 0
     assert "computed 0 case(s), skipped 4" in capsys.readouterr().out
     assert main(["report", str(out), "--rank-by", "a", "--across", "wheel_radius"]) == 0
+
+
+def test_simulate_fp_short_cycle_and_parquet(tmp_path, capsys):
+    cycle = _short_cycle(tmp_path)
+    out = tmp_path / "fp.csv"
+    assert main(["simulate", "--model", "FP", "--cycle", str(cycle), "--set", "driveshaft_stiffness=5000",
+                 "--out", str(out)]) == 0
+    assert "FP inverse short" in capsys.readouterr().out and "theta_d" in out.read_text().splitlines()[0]
+    try:
+        import pyarrow  # noqa: F401
+        has_arrow = True
+    except ImportError:
+        has_arrow = False
+    rc = main(["simulate", "--cycle", str(cycle), "--out", str(tmp_path / "run.parquet")])
+    if has_arrow:
+        assert rc == 0 and (tmp_path / "run.parquet").stat().st_size > 0
+    else:
+        assert rc == 2 and "needs pyarrow" in capsys.readouterr().err
