@@ -100,6 +100,7 @@ class Instance:
         self.strings = []           # keeps the fmi2GetString results alive until the next call
         self.slave = self.vars = None
         self.state = INSTANTIATED
+        self.initialised = False
 
     # ------------------------------------------------------------------ logging
 
@@ -180,6 +181,7 @@ class Instance:
         return self._run("fmi2EnterInitializationMode", ALLOWED["fmi2EnterInitializationMode"], action)
 
     def exit_initialization_mode(self):
+        self.initialised = True  # from now on there may be results to collect at free
         def action():
             self.slave.exit_initialization_mode()
             self.state = STEP_COMPLETE
@@ -215,8 +217,10 @@ class Instance:
         self._release_slave()
         # A model's results may sit in reference cycles (big numpy arrays that the collector's
         # object counts do not see): collect now, so that memory does not grow with each
-        # instantiate/free cycle until some later collection.
-        gc.collect()
+        # instantiate/free cycle until some later collection. Only after an initialisation:
+        # a full collection costs ~10 ms with numpy and scipy loaded.
+        if self.initialised:
+            gc.collect()
 
     # ------------------------------------------------------------------ values
 

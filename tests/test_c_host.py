@@ -74,10 +74,24 @@ def test_c_host_matches_fmpy(host, comparison_jobs, tmp_path):
     print(f"C host vs fmpy: max relative difference {worst:g} over {len(reference)} FMUs")
 
 
-def _short_jobs(fmu_paths, build_fmus):
-    """Every FMU, two default steps: enough to import numpy and scipy and step each FMU."""
-    return [job_for(path, 2 * build_fmus.SPECS[m].default_experiment[2],
-                    build_fmus.SPECS[m].default_experiment[2]) for m, path in fmu_paths.items()]
+SHORT_CYCLE = "time,speed\n0,0\n8,0\n14,20\n20,20\n26,0\n34,0\n"
+"""A 34 s drive cycle [s, km/h] (rest, launch, cruise, stop) for the many short runs below:
+an inverse FMU solves its whole cycle at initialisation, which on NEDC would dominate them."""
+
+
+def _short_jobs(fmu_paths, build_fmus, folder: Path):
+    """Every FMU, two default steps (enough to import numpy and scipy and step each FMU); a
+    drive cycle parameter (String ``cycle``) gets SHORT_CYCLE."""
+    cycle = Path(folder) / "short_cycle.csv"
+    cycle.write_text(SHORT_CYCLE)
+    jobs = []
+    for model, path in fmu_paths.items():
+        step = build_fmus.SPECS[model].default_experiment[2]
+        job = job_for(path, 2 * step, step)
+        job.sets += [("string", v.valueReference, str(cycle)) for v in job.md.modelVariables
+                     if v.name == "cycle" and v.type == "String" and v.causality == "parameter"]
+        jobs.append(job)
+    return jobs
 
 
 def test_c_host_exits_cleanly_every_time(host, fmu_paths, build_fmus, tmp_path):
@@ -85,7 +99,7 @@ def test_c_host_exits_cleanly_every_time(host, fmu_paths, build_fmus, tmp_path):
     one step, terminate, free), all exit 0. pythonfmu's own library aborted at exit in 20 of
     20 runs once scipy was imported (DESIGN.md), so 50 runs make a 1-in-10 failure show up
     with probability 99.5%; they run on all cores."""
-    jobs = _short_jobs(fmu_paths, build_fmus)
+    jobs = _short_jobs(fmu_paths, build_fmus, tmp_path)
 
     def one(k):
         workdir = tmp_path / f"run{k}"
@@ -120,7 +134,7 @@ def test_no_memory_growth_over_instantiate_free_cycles(host, fmu_paths, build_fm
     """200 instantiate/setup/enter-initialisation/free cycles of every FMU, and 200 complete
     cycles (initialise, step, terminate) of the FMUs with inputs, whose initialisation is
     cheap (an inverse FMU solves its whole cycle at initialisation)."""
-    jobs = _short_jobs(fmu_paths, build_fmus)
+    jobs = _short_jobs(fmu_paths, build_fmus, tmp_path)
     proc = run_c_host(host, jobs, tmp_path, str(CYCLES), "noinit")
     assert proc.returncode == 0, proc.stderr[-3000:]
     with_inputs = [job for job in jobs if any(v.causality == "input" for v in job.md.modelVariables)]
@@ -387,10 +401,12 @@ def test_python_children_exit_cleanly(fmu_paths, build_fmus, tmp_path):
     import subprocess
     import sys
 
+    jobs = _short_jobs(fmu_paths, build_fmus, tmp_path)
     script = "\n".join([
         "from fmpy import simulate_fmu",
-        *(f"simulate_fmu({str(p)!r}, stop_time={2 * build_fmus.SPECS[m].default_experiment[2]!r}, "
-          f"step_size={build_fmus.SPECS[m].default_experiment[2]!r})" for m, p in fmu_paths.items()),
+        *(f"simulate_fmu({str(fmu_paths[job.model])!r}, stop_time={job.stop!r}, step_size={job.step!r}, "
+          f"start_values={ {'cycle': values for kind, _, values in job.sets if kind == 'string'}!r})"
+          for job in jobs),
         "print('DONE')",
     ])
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
