@@ -258,13 +258,14 @@ def integrate_forward(zd: ZeroDynamics, t: np.ndarray, Y, eta0, *, rtol=1e-8, bo
         except StableInversionError:
             return np.full_like(e, np.nan)
 
+    scale = np.where(eta0 != 0.0, np.abs(eta0), 1.0)
     events = []
     if bound is not None:
         def leave(tt, e):
-            return bound - np.max(np.abs(e - eta0) / np.abs(eta0))
+            return bound - np.max(np.abs(e - eta0) / scale)
         leave.terminal = True
         events.append(leave)
-    sol = solve_ivp(f, (t[0], t[-1]), eta0, method="LSODA", t_eval=t, rtol=rtol, atol=1e-9 * np.where(eta0 != 0.0, np.abs(eta0), 1.0),
+    sol = solve_ivp(f, (t[0], t[-1]), eta0, method="LSODA", t_eval=t, rtol=rtol, atol=1e-9 * scale,
                     events=events or None)
     if sol.status == 1:
         message = f"left the bound |d eta|/|eta| = {bound:g} at t = {sol.t_events[0][0]:.3f} s"
