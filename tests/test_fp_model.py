@@ -179,13 +179,19 @@ def test_generated_inverse_inverts_the_forward_rhs(mode):
 # ----------------------------------------------------------------------------- clutch rules
 def test_gear_change_rules():
     i1, i2, i3 = (float(sp.total_ratio(g, P)) for g in (1, 2, 3))
-    # locked upshift: theta_d' and T_s continuous
+    # locked upshift without a jerk: v', v'' (T_s and its rate) continuous, the engine close to
+    # the synchronous speed (within 10 %: the clutch's slip while it closes)
     x = {"v": 30 * KMH, "omega_e": 310.0, "theta_d": 0.05, "p_i": 5e4}
     y, clutch = fp.change_gear(x, "locked", i2, i3, P)
     assert clutch == "locked"
-    assert y["omega_e"] == pytest.approx(310.0 * i3 / i2)
-    assert fp.twist_rate_locked(y, i3, P) == pytest.approx(fp.twist_rate_locked(x, i2, P))
-    assert fp.shaft_torque(y, i3, "locked", P) == pytest.approx(fp.shaft_torque(x, i2, "locked", P))
+    assert y["omega_e"] == pytest.approx(310.0 * i3 / i2, rel=0.1)
+    assert fp.shaft_torque(y, i3, "locked", P) == pytest.approx(fp.shaft_torque(x, i2, "locked", P), rel=1e-12)
+    from invdyn.generated import fp_inverse
+
+    u = {"brake_force": 0.0}
+    before = fp_inverse.traction_xi(x, None, {**u, "drive_ratio": i2}, P)
+    after = fp_inverse.traction_xi(y, None, {**u, "drive_ratio": i3}, P)
+    np.testing.assert_allclose(after, before, rtol=1e-9, atol=1e-12)
     # to neutral: open, engine reset to idle
     y, clutch = fp.change_gear(x, "locked", i2, 0.0, P)
     assert clutch == "open" and y["omega_e"] == P.idle_speed

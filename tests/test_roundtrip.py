@@ -1,8 +1,8 @@
 """Round trip through the FMUs: the inverse FMU's inputs drive the forward FMU, open loop.
 
 fmpy simulates the inverse FMU over a whole cycle at a 0.1 s communication step; its
-``A_eff``, ``brake_force`` and ``gear`` become the forward FMU's input signal, which fmpy applies
-at the start of each step and holds over it. The forward speed must come back to the inverse
+``A_eff_hold``, ``brake_force_hold`` (the inputs' means over each step) and ``gear`` become the
+forward FMU's input signal, which fmpy applies at the start of each step and holds over it. The forward speed must come back to the inverse
 speed everywhere on the cycle.
 """
 from __future__ import annotations
@@ -32,7 +32,8 @@ def _inverse_fmu(fmu_paths, cycle):
     duration = load_cycle(cycle).duration
     return simulate_fmu(str(fmu_paths["StiffPowertrainInverse"]), start_time=0.0, stop_time=duration,
                         step_size=STEP, output_interval=STEP, start_values={"cycle": cycle},
-                        output=["v", "A_eff", "brake_force", "gear", "fuel_mass", "distance"])
+                        output=["v", "A_eff", "brake_force", "A_eff_hold", "brake_force_hold", "gear",
+                                "fuel_mass", "distance"])
 
 
 def _forward_fmu(fmu_paths, inverse):
@@ -59,7 +60,7 @@ def test_round_trip_fails_when_braking_is_dropped(fmu_paths):
     """The round trip can fail: without the brake input the forward car runs away."""
     inverse = _inverse_fmu(fmu_paths, "NEDC")
     inverse = inverse[inverse["time"] <= 200.0].copy()
-    inverse["brake_force"] = 0.0
+    inverse["brake_force"] = inverse["brake_force_hold"] = 0.0
     forward = _forward_fmu(fmu_paths, inverse)
     assert np.abs(forward["v"] - inverse["v"]).max() > 2.0 / 3.6
 

@@ -275,7 +275,10 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
 
     * to neutral (``ratio_new == 0``): clutch open, omega_e := idle (a documented reset: the
       idle controller is ideal);
-    * locked, g -> g' > 0: stay locked, omega_e := omega_e i'/i (theta_d' and T_s continuous);
+    * locked, g -> g' > 0: stay locked; the clutch re-engages without a jerk: T_s and dT_s/dt
+      stay continuous (so v, v' and v'' do), which sets omega_e near the synchronous
+      omega_e i'/i (the clutch's slip while it closes) and theta_d (the shaft unwinding while
+      it is open), see :func:`_locked_shift`;
     * open (neutral) -> g > 0: if i v / r >= idle, lock at once with
       omega_e := i (theta_d'_now + v / r), theta_d'_now the twist rate just before (open mode:
       (T_s - k theta_d) / c with T_s = 0), so T_s is continuous; else slip;
@@ -297,7 +300,7 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
     if clutch == "locked":
         if ratio_old == 0.0:
             raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
-        return {**x, "omega_e": x["omega_e"] * ratio_new / ratio_old}, "locked"
+        return _locked_shift(x, ratio_old, ratio_new, P), "locked"
     if clutch == "open" or ratio_old == 0.0:
         if ratio_new * x["v"] / P.wheel_radius >= idle:
             rate_now = float(twist_rate_slipping(x, ratio_old, P))
@@ -307,6 +310,39 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
     if omega_c >= idle:
         return {**x, "omega_e": omega_c}, "locked"
     return x, "slipping"
+
+def _locked_shift(x, ratio_old, ratio_new, P: FPParams) -> dict:
+    """State after a locked shift i -> i' that keeps T_s and dT_s/dt: v, v' and v'' go on.
+
+    dT_s/dt = k theta_d' + c theta_d'' with theta_d' = omega_e / i - v / r and
+    theta_d'' = omega_e' / i - v' / r, omega_e' = (T_e(omega_e, p_i) - T_s / (i eta)) / J_e.
+    With T_s and v' unchanged this is one equation in the new omega_e, quadratic through the
+    friction term and monotonic near the synchronous speed (k dominates); Newton from there.
+    Then theta_d follows from T_s. An instant resynchronisation instead (omega_e i'/i)
+    leaves a jump in v'' that the inverse could only absorb with a spike of throttle.
+    """
+    k, c, r, J, eta = (P.driveshaft_stiffness, P.driveshaft_damping, P.wheel_radius,
+                       P.engine_inertia, P.driveline_efficiency)
+    v, p = x["v"], x["p_i"]
+    T_s = float(shaft_torque_locked(x, ratio_old, P))
+    rates = rhs_locked(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio_old}, P)
+    accel = T_s / r / wheel_mass(P) - float(sp.road_load(v, P)[0]) / wheel_mass(P)   # brake: same before and after
+    dT_s = k * float(rates["theta_d"]) + c * (float(rates["omega_e"]) / ratio_old - accel / r)
+
+    def residual(w):
+        dw = (float(sp.engine_torque(w, p, P)) - T_s / (ratio_new * eta)) / J
+        return k * (w / ratio_new - v / r) + c * (dw / ratio_new - accel / r) - dT_s
+
+    w = x["omega_e"] * ratio_new / ratio_old
+    for _ in range(20):
+        h = 1e-6 * max(abs(w), 1.0)
+        slope = (residual(w + h) - residual(w - h)) / (2 * h)
+        step = residual(w) / slope
+        w -= step
+        if abs(step) < 1e-12 * max(abs(w), 1.0):
+            break
+    theta = (T_s - c * (w / ratio_new - v / r)) / k
+    return {**x, "omega_e": float(w), "theta_d": float(theta)}
 
 
 MODEL = ModelDefinition(

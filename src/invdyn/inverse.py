@@ -249,6 +249,8 @@ class _Walker:
         self.vd = self.vd_all[0]
         self.out = {name: np.zeros(n) for name in rules.outputs}
         self.out["gear"] = np.zeros(n, dtype=int)
+        # the inputs half a step after each grid point, for the step means (hold_inputs)
+        self.mid = {"A_eff": np.full(n, np.nan), "brake_force": np.full(n, np.nan)}
         self.phase_of = np.empty(n, dtype=object)
         self.blend: Blend | None = None
         self.saturations: list[Interval] = []
@@ -302,6 +304,11 @@ class _Walker:
         road, _ = sp.road_load(x["v"], P)
         o["F_wheel"][idx] = np.where(gear > 0, self.m0 * accel + road + Fb, 0.0)
         self.phase_of[idx] = phase
+
+    def mids_between(self, t_lo, t_hi):
+        """Indices i whose step midpoint t_i + dt/2 lies in [t_lo, t_hi)."""
+        mid = self.t + 0.5 * self.dt
+        return np.flatnonzero((mid >= t_lo - 1e-9 * self.dt) & (mid < t_hi - 1e-9 * self.dt))
 
     def grid_after(self, t):
         return int(np.searchsorted(self.t, t + 1e-9 * self.dt, side="right"))
@@ -406,8 +413,24 @@ class _Walker:
             hi = min(n, k + _CHUNK)
             Y = self.ref_grid(k, hi, mode.r)
             eta0 = x_start[mode.eta[0]] if mode.eta else None
-            x, A = self._throttle_path(mode, held, t_cur, eta0, self.t[k:hi], Y)
-            A = np.broadcast_to(A, Y[0].shape)
+            mids = self.mids_between(t_cur, self.t[hi - 1] + self.dt)
+            t_mid = self.t[mids] + 0.5 * self.dt
+            times = np.concatenate([self.t[k:hi], t_mid])
+            order = np.argsort(times, kind="stable")
+            Y_all = [np.concatenate([a, b]) for a, b in zip(Y, self.ref(t_mid, mode.r))]
+            x_all, A_all = self._throttle_path(mode, held, t_cur, eta0, times[order], [a[order] for a in Y_all])
+            back = np.empty_like(order)
+            back[order] = np.arange(len(order))
+            grid_pos, mid_pos = back[: hi - k], back[hi - k:]
+            x = {key: np.broadcast_to(val, times.shape)[grid_pos] for key, val in x_all.items()}
+            A = np.broadcast_to(A_all, times.shape)[grid_pos]
+            A_mid = np.broadcast_to(A_all, times.shape)[mid_pos]
+
+            def keep_mids(t_end):
+                use = t_mid < t_end - 1e-9 * self.dt
+                self.mid["A_eff"][mids[use]] = A_mid[use]
+                self.mid["brake_force"][mids[use]] = 0.0
+
             above = self._above_wide_open(x, A)
             bad = (A < P.throttle_area_min) | above
             margin = rules.lock_margin(x, held) if clutch == "slipping" else None
@@ -427,12 +450,14 @@ class _Walker:
                 return {key: float(np.broadcast_to(val, Y[0].shape)[jj]) for key, val in x.items()}
 
             if j_end == j_gear and j_gear < min(j_bad, j_lock):     # a gear change: decide it on arrival
+                keep_mids(self.t[j_gear])
                 return self.t[j_gear], j_gear, THROTTLE, gear, clutch, at(j_gear - k)
             if j_lock <= j_bad and j_lock < hi:                     # clutch lock-up
                 def margin_at(xt, At):
                     return float(rules.lock_margin(xt, held))
 
                 t_lock, xs = self._crossing(mode, held, t_cur, x_start, k, j_lock, at, margin_at)
+                keep_mids(t_lock)
                 xs, clutch = rules.lock_up(xs)                       # omega_e = idle = omega_c there
                 self.stats["lockup_times"].append(t_lock)
                 self.start_blend(t_lock, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
@@ -450,7 +475,9 @@ class _Walker:
                         return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
 
                     t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound)
+                keep_mids(t_sw)
                 return t_sw, j_bad, new_phase, gear, clutch, xs
+            keep_mids(self.t[hi - 1] if hi < n else np.inf)
             if hi == n:
                 return self.t[-1], n, THROTTLE, gear, clutch, at(hi - 1 - k)
             # the next chunk starts from the last grid point of this one (the scan covered the
@@ -513,13 +540,32 @@ class _Walker:
         z0 = [x0[name] for name in names]
         grid_eval = self.t[k:j_gear]
         grid_eval = grid_eval[grid_eval >= t_cur]
+        mids = self.mids_between(t_cur, t_stop)
+        t_mid = self.t[mids] + 0.5 * self.dt
+        t_eval = np.concatenate([grid_eval, t_mid])
+        is_grid = np.concatenate([np.ones(len(grid_eval), bool), np.zeros(len(t_mid), bool)])
+        order = np.argsort(t_eval, kind="stable")
+        t_eval, is_grid = t_eval[order], is_grid[order]
+        mid_of = np.concatenate([np.full(len(grid_eval), -1), mids])[order]
         ended = False
         t_end, z_end = t_cur, z0
         z_grid = np.zeros((len(names), 0))
         if t_stop > t_cur:
-            sol = self.ode(rates, t_cur, t_stop, z0, grid_eval, events=None if neutral else [released],
+            sol = self.ode(rates, t_cur, t_stop, z0, t_eval, events=None if neutral else [released],
                            atol=self._atol(names))
-            z_grid = np.atleast_2d(sol.y) if np.size(sol.y) else np.zeros((len(names), 0))
+            z_all = np.atleast_2d(sol.y) if np.size(sol.y) else np.zeros((len(names), 0))
+            done = z_all.shape[1]
+            z_grid = z_all[:, is_grid[:done]]
+            z_mid, i_mid = z_all[:, ~is_grid[:done]], mid_of[:done][~is_grid[:done]]
+            if len(i_mid):
+                Ym = [list(ref_at(tt)) for tt in self.t[i_mid] + 0.5 * self.dt]
+                Ym = [[np.array([a for a, _ in Ym]), np.array([b for _, b in Ym])]]
+                xm = mode.state(dict(zip(names, z_mid)), Ym, held)
+                Fm = np.asarray(mode.input(xm, Ym, held), dtype=float)
+                if neutral:
+                    Fm = np.where(Ym[0][0] <= 0.0, np.maximum(Fm, P.brake_hold_force), Fm)
+                self.mid["A_eff"][i_mid] = held["A_eff"]
+                self.mid["brake_force"][i_mid] = np.maximum(Fm, 0.0)
             ended = (not neutral) and len(sol.t_events[0]) > 0
             if ended:
                 t_end, z_end = float(sol.t_events[0][0]), list(sol.y_events[0][0])
@@ -577,6 +623,8 @@ class _Walker:
             t_cur, k = self.t[k], k + 1
         if k >= n:
             return self.t[-1], n, SATURATED, gear, clutch, x
+        for i in self.mids_between(t_cur, self.t[k]):
+            self.mid["A_eff"][i], self.mid["brake_force"][i] = P.throttle_area_max, 0.0
         sol = self.ode(rates, t_cur, self.t[k], [x[s] for s in names], None, atol=self._atol(names))
         x = dict(x)
         x.update({s: float(sol.y[i][-1]) for i, s in enumerate(names)})
@@ -638,6 +686,18 @@ class _Walker:
                 raise RuntimeError(f"inverse simulation made no progress at t = {t_cur:.3f} s in phase {phase}")
 
 
+def _step_means(values, mids):
+    """Mean of an input over each grid step [t_k, t_k + dt] by Simpson's rule from its values
+    at both ends and the midpoint: the value a host that holds its inputs over the step needs
+    (the zero-order hold of the instantaneous value lags by half a step). The last entry
+    keeps its value."""
+    out = values.astype(float).copy()
+    if len(values) > 1:
+        mid = np.where(np.isfinite(mids[:-1]), mids[:-1], 0.5 * (values[:-1] + values[1:]))
+        out[:-1] = (values[:-1] + 4.0 * mid + values[1:]) / 6.0
+    return out
+
+
 def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
                      rejoin_time: float | None = None, rtol: float = 1e-8) -> SimulationResult:
     """Inverse dynamic simulation of a power train over ``cycle``.
@@ -668,6 +728,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     walker = _Walker(driver, t, rules, rejoin_time, rtol)
     walker.run()
     o = walker.out
+    held = {name: _step_means(o[name], walker.mid[name]) for name in ("A_eff", "brake_force")}
     fuel = sp.fuel_rate(o["omega_e"], o["p_i"], P)
     fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel[1:] + fuel[:-1]) * dt)])
     distance = np.concatenate([[0.0], np.cumsum(0.5 * (o["v"][1:] + o["v"][:-1]) * dt)])
@@ -686,4 +747,5 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     return SimulationResult(t=t, v_ref=walker.vd, v=o["v"], A_eff=o["A_eff"], brake_force=o["brake_force"],
                             gear=o["gear"], omega_e=o["omega_e"], p_i=o["p_i"], F_wheel=o["F_wheel"],
                             fuel_rate=fuel, fuel_mass=fuel_mass, distance=distance, theta_d=o.get("theta_d"),
+                            A_eff_hold=held["A_eff"], brake_force_hold=held["brake_force"],
                             saturations=walker.saturations, notes=notes, stats=stats)

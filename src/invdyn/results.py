@@ -43,6 +43,8 @@ class SimulationResult:
     fuel_mass: np.ndarray      # cumulative [kg]
     distance: np.ndarray       # cumulative [m]
     theta_d: np.ndarray | None = None   # driveshaft twist, flexible power train only [rad]
+    A_eff_hold: np.ndarray | None = None        # mean of A_eff over [t, t + dt] (inverse) [m2]
+    brake_force_hold: np.ndarray | None = None  # mean of brake_force over [t, t + dt] (inverse) [N]
     saturations: list[Interval] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
@@ -65,6 +67,9 @@ INVERSE_OUTPUTS = (
     ("v", "m/s", "Speed achieved by the inverse solution (v_ref except during and after a saturation until it rejoins)"),
     ("A_eff", "m2", "Effective throttle area required to follow v"),
     ("brake_force", "N", "Brake force required to follow v (>= 0, opposing motion)"),
+    ("A_eff_hold", "m2", "Mean effective throttle area over the next grid step [t, t + dt]: the input to hold "
+                         "over that step (feed this to a forward model that holds its inputs)"),
+    ("brake_force_hold", "N", "Mean brake force over the next grid step [t, t + dt]: the input to hold over that step"),
     ("gear", "1", "Engaged gear; 0 = neutral, clutch open"),
     ("omega_e", "rad/s", "Engine speed"),
     ("p_i", "Pa", "Intake manifold pressure"),
@@ -77,6 +82,9 @@ INVERSE_OUTPUTS = (
 
 #: Outputs of an inverse simulation of the flexible power train (FP).
 FP_INVERSE_OUTPUTS = INVERSE_OUTPUTS + (("theta_d", "rad", "Driveshaft twist at the wheels (both shafts together)"),)
+
+
+_STEP_OUTPUTS = {"A_eff_hold", "brake_force_hold"}
 
 
 def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
@@ -94,6 +102,8 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
         arr = getattr(result, name)
         if name == "gear":
             out[name] = int(arr[k])
+        elif name in _STEP_OUTPUTS:   # a mean over the step that starts at grid point k
+            out[name] = float(arr[k])
         else:
             out[name] = float(np.interp(t, result.t, arr))
     return out
