@@ -92,7 +92,8 @@ _SCALARS = ("vehicle_mass", "wheel_radius", "drag_coefficient", "frontal_area", 
 _IDX = {name: i for i, name in enumerate(_SCALARS)}
 # derived per-case constants appended after the scalars
 _DERIVED = ("p_idle", "A_idle", "crit", "psi_crit", "psi_lin", "c1", "pc", "gain", "kflow", "cq",
-            "drag", "roll", "grade", "inv_vs")
+            "drag", "roll", "grade", "inv_vs", "inv_r", "base_mass", "jeta_r", "eta_r", "inv_c1", "inv_gain",
+            "inv_kflow", "inv_pa")
 for _j, _name in enumerate(_DERIVED):
     _IDX[_name] = len(_SCALARS) + _j
 _NCOL = len(_SCALARS) + len(_DERIVED)
@@ -117,11 +118,12 @@ def _psi(pr, g, crit, psi_crit, lin, psi_lin):
 @_njit(cache=True, fastmath=True)
 def _engine(v, ratio, pp):
     """Engine speed and its first two v-derivatives (sp.engine_speed_at)."""
-    rr = ratio / pp[1]
+    rr = ratio * pp[_INVR]
     d = rr * v - pp[16]
     w = pp[13]
     root = math.sqrt(d * d + w * w)
-    return 0.5 * (rr * v + pp[16] + root), 0.5 * (1.0 + d / root) * rr, 0.5 * w * w / root**3 * rr * rr
+    ir = 1.0 / root
+    return 0.5 * (rr * v + pp[16] + root), 0.5 * (1.0 + d * ir) * rr, 0.5 * w * w * ir * ir * ir * rr * rr
 
 
 @_njit(cache=True, fastmath=True)
@@ -142,9 +144,8 @@ def _road(v, pp):
 @_njit(cache=True, fastmath=True)
 def _meff(v, ratio, pp, d1, d2):
     """Effective mass and its v-derivative (sp.effective_mass_at) from the engine-speed slopes."""
-    base = pp[0] + pp[9] / (pp[1] * pp[1])
-    coupling = pp[15] * pp[11] * ratio / pp[1]
-    return base + coupling * d1, coupling * d2
+    coupling = pp[_JETAR] * ratio
+    return pp[_BASE] + coupling * d1, coupling * d2
 
 
 @_njit(cache=True, fastmath=True)
@@ -169,6 +170,14 @@ _DRAG = _IDX["drag"]
 _ROLL = _IDX["roll"]
 _GRADE = _IDX["grade"]
 _INVVS = _IDX["inv_vs"]
+_INVR = _IDX["inv_r"]
+_BASE = _IDX["base_mass"]
+_JETAR = _IDX["jeta_r"]
+_ETAR = _IDX["eta_r"]
+_INVC1 = _IDX["inv_c1"]
+_INVGAIN = _IDX["inv_gain"]
+_INVKF = _IDX["inv_kflow"]
+_INVPA = _IDX["inv_pa"]
 
 
 @_njit(cache=True, fastmath=True)
@@ -182,12 +191,12 @@ def _traction(y0, y1, y2, ratio, pp):
     m, dm = _meff(y0, ratio, pp, d1, d2)
     road, droad = _road(y0, pp)
     c0, dc0 = _torque_c0(omega, pp)
-    k = ratio / pp[1] * pp[11]                  # wheel force per engine torque
-    c1 = pp[_C1]
-    p = ((m * y1 + road) / k - c0) / c1
-    dp = ((dm * y1 * y1 + m * y2 + droad * y1) / k - dc0 * d1 * y1) / c1
-    psi, _ = _psi(p / pp[19], pp[23], pp[_CRIT], pp[_PSIC], pp[33], pp[_PSIL])
-    area = (dp / pp[_GAIN] + pp[_CQ] * omega * p) / (pp[_KFLOW] * psi)
+    ik = 1.0 / (ratio * pp[_ETAR])             # engine torque per wheel force
+    ic1 = pp[_INVC1]
+    p = ((m * y1 + road) * ik - c0) * ic1
+    dp = ((dm * y1 * y1 + m * y2 + droad * y1) * ik - dc0 * d1 * y1) * ic1
+    psi, _ = _psi(p * pp[_INVPA], pp[23], pp[_CRIT], pp[_PSIC], pp[33], pp[_PSIL])
+    area = (dp * pp[_INVGAIN] + pp[_CQ] * omega * p) * pp[_INVKF] / psi
     return p, area, omega
 
 
@@ -198,7 +207,7 @@ def _accel_implied(v, p, ratio, pp):
     m, _ = _meff(v, ratio, pp, d1, d2)
     road, _ = _road(v, pp)
     c0, _ = _torque_c0(omega, pp)
-    return ((pp[_C1] * p + c0) * ratio / pp[1] * pp[11] - road) / m
+    return ((pp[_C1] * p + c0) * ratio * pp[_ETAR] - road) / m
 
 
 @_njit(cache=True, fastmath=True)
@@ -208,7 +217,7 @@ def _brake_force(v, a, p, ratio, pp):
     m, _ = _meff(v, ratio, pp, d1, d2)
     road, _ = _road(v, pp)
     c0, _ = _torque_c0(omega, pp)
-    return (pp[_C1] * p + c0) * ratio / pp[1] * pp[11] - road - m * a
+    return (pp[_C1] * p + c0) * ratio * pp[_ETAR] - road - m * a
 
 
 @_njit(cache=True, fastmath=True)
@@ -589,7 +598,13 @@ def case_table(params: list) -> tuple:
                "drag": 0.5 * ns.air_density * ns.drag_coefficient * ns.frontal_area,
                "roll": ns.rolling_coefficient * ns.vehicle_mass * ns.gravity * np.cos(ns.road_grade),
                "grade": ns.vehicle_mass * ns.gravity * np.sin(ns.road_grade),
-               "inv_vs": 1.0 / ns.rolling_speed_scale}
+               "inv_vs": 1.0 / ns.rolling_speed_scale, "inv_r": 1.0 / ns.wheel_radius,
+               "base_mass": ns.vehicle_mass + ns.wheel_inertia / ns.wheel_radius**2,
+               "jeta_r": ns.engine_inertia * ns.driveline_efficiency / ns.wheel_radius,
+               "eta_r": ns.driveline_efficiency / ns.wheel_radius, "inv_c1": 1.0 / c1,
+               "inv_gain": ns.intake_manifold_volume / (ns.gas_constant * ns.intake_temperature),
+               "inv_kflow": np.sqrt(ns.gas_constant * ns.ambient_temperature) / ns.ambient_pressure,
+               "inv_pa": 1.0 / ns.ambient_pressure}
     for name, value in derived.items():
         pp[:, _IDX[name]] = value
     ng = np.array([P.n_gears for P in params], dtype=np.int64)
