@@ -142,3 +142,14 @@ def test_consistency_and_report(tmp_path):
     assert ranked[0]["rank"] == "1" and float(ranked[0]["fuel_l_per_100km"]) == 7.293
     with pytest.raises(SweepError):
         sweep.consistency(rows, h, "vehicle_mass", "a")
+
+
+def test_cases_times_cycles(tmp_path):
+    """Every case on every cycle: one batch group per cycle, rows in case order."""
+    cases = sweep.grid_cases("SP", ["NEDC", "HWFET"], "inverse", [("vehicle_mass", [1200.0, 1500.0])])
+    rows = sweep.run_sweep(cases, tmp_path / "two.csv", progress=False).rows
+    assert [(r["cycle"], r["vehicle_mass"]) for r in rows] == [("NEDC", 1200.0), ("NEDC", 1500.0),
+                                                              ("HWFET", 1200.0), ("HWFET", 1500.0)]
+    assert all(r["engine"] == "batch" and r["status"] == "ok" for r in rows)
+    nedc, hwfet = rows[0]["fuel_l_per_100km"], rows[2]["fuel_l_per_100km"]
+    assert 4.0 < hwfet < nedc < 10.0          # steady highway driving burns less per km than NEDC
