@@ -1,21 +1,21 @@
 """The FMUs in libcosim (OSP, through libcosimpy), a C++ host independent of fmpy: each FMU
 on its own, and each inverse/forward pair as the SSP 1.0 system that build_fmus.py writes
-(the inverse FMU's outputs wired to the forward FMU's inputs of the same name)."""
+(the inverse FMU's outputs wired to the forward FMU's inputs of the same name). libcosim runs
+in a child process (``_libcosim_run.py``): it aborts its process when an FMU call fails in
+one of its worker threads, which must fail a test, not end the test session."""
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
-from fmpy import read_model_description
 from fmpy.ssp.ssd import read_ssd
 
 from _hosts import fmpy_rows, job_for, output_names
-
-from libcosimpy.CosimExecution import CosimExecution
-from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-from libcosimpy.CosimObserver import CosimObserver
-from libcosimpy.CosimSlave import CosimLocalSlave
 
 SIM_TIME = 60.0
 """Simulated time in libcosim [s]: the first minute of the default experiment (launch,
@@ -23,49 +23,30 @@ gear changes, a stop on NEDC) in a few seconds..."""
 MAX_STEPS = 600
 """... and at most this many steps, for an FMU with a finer default step."""
 
-NS = 1_000_000_000  # libcosim counts time in integer nanoseconds
+RUNNER = Path(__file__).resolve().parent / "_libcosim_run.py"
+
+
+def _libcosim(fmus: dict, step: float, steps: int, ssp=None) -> dict[str, np.ndarray]:
+    """Every output after each step, per instance, from libcosim in a child process."""
+    spec = {"ssp": str(ssp) if ssp else None, "fmus": {k: str(v) for k, v in fmus.items()},
+            "step": step, "steps": steps}
+    proc = subprocess.run([sys.executable, str(RUNNER), json.dumps(spec)], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-3000:])
+    return {name: np.array(rows, dtype=float) for name, rows in json.loads(proc.stdout).items()}
 
 
 def _close(got: np.ndarray, ref: np.ndarray, what: str) -> float:
     """libcosim passes time as integer nanoseconds, so its communication points differ from
     fmpy's k*h in the last bits and the results by round-off, amplified by the integration:
     1e-9 relative, with a floor of 1e-9 of each output's largest magnitude for values that
-    cross zero (measured here: below 1e-12 of the largest magnitude)."""
+    cross zero (measured here: below 1e-10 of the largest magnitude)."""
+    assert got.shape == ref.shape, (what, got.shape, ref.shape)
     scale = np.max(np.abs(ref), axis=0)
     error = np.abs(got - ref)
     bad = error > 1e-9 * np.abs(ref) + 1e-9 * scale
     assert not bad.any(), f"{what}: {bad.sum()} values differ, worst {error.max():g}"
     return float(np.max(error / np.maximum(scale, 1e-300)))
-
-
-class _Recorder:
-    """Steps a libcosim execution and records every output of the given slaves."""
-
-    def __init__(self, execution: CosimExecution):
-        self.execution = execution
-        self.observer = CosimObserver.create_last_value()
-        execution.add_observer(observer=self.observer)
-
-    def run(self, slaves: dict[str, tuple[int, object]], n_steps: int) -> dict[str, np.ndarray]:
-        """slaves: model -> (slave index, model description); rows after each step."""
-        outputs = {m: [(v.type, v.valueReference) for v in md.modelVariables
-                       if v.causality == "output" and v.type in ("Real", "Integer")]
-                   for m, (_, md) in slaves.items()}
-        rows = {m: [] for m in slaves}
-        for _ in range(n_steps):
-            assert self.execution.step(), "libcosim step failed"
-            for model, (index, _) in slaves.items():
-                real = [vr for t, vr in outputs[model] if t == "Real"]
-                integer = [vr for t, vr in outputs[model] if t == "Integer"]
-                r = dict(zip(real, self.observer.last_real_values(index, real))) if real else {}
-                i = dict(zip(integer, self.observer.last_integer_values(index, integer))) if integer else {}
-                rows[model].append([r[vr] if t == "Real" else i[vr] for t, vr in outputs[model]])
-        return {m: np.array(v, dtype=float) for m, v in rows.items()}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def quiet_libcosim():
-    log_output_level(CosimLogLevel.ERROR)
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +60,7 @@ def test_each_fmu_runs_in_libcosim(fmu_paths, build_fmus):
     for model, path in fmu_paths.items():
         step = build_fmus.SPECS[model].default_experiment[2]
         n = min(int(round(SIM_TIME / step)), MAX_STEPS)
-        execution = CosimExecution.from_step_size(step_size=round(step * NS))
-        index = execution.add_local_slave(CosimLocalSlave(fmu_path=str(path), instance_name=model))
-        got = _Recorder(execution).run({model: (index, read_model_description(str(path)))}, n)[model]
+        got = _libcosim({model: path}, step, n)[model]
         ref = fmpy_rows(job_for(path, n * step, step))[1:, 1:]
         assert np.abs(ref).max() > 0, f"{model}: every output is 0"
         worst = max(worst, _close(got, ref, model))
@@ -108,11 +87,8 @@ def test_ssp_runs_in_libcosim(fmu_paths, build_fmus, ssp_paths):
     for inverse, forward in build_fmus.fmu_pairs(fmu_paths):
         step = build_fmus.SPECS[inverse].default_experiment[2]
         n = min(int(round(SIM_TIME / step)), MAX_STEPS)
-        execution = CosimExecution.from_ssp_file(str(ssp_paths[inverse[: -len("Inverse")]]),
-                                                 step_size=round(step * NS))
-        slaves = {m: (execution.slave_index_from_instance_name(m), read_model_description(str(fmu_paths[m])))
-                  for m in (inverse, forward)}
-        got = _Recorder(execution).run(slaves, n)
+        got = _libcosim({m: fmu_paths[m] for m in (inverse, forward)}, step, n,
+                        ssp=ssp_paths[inverse[: -len("Inverse")]])
 
         inv_job = job_for(fmu_paths[inverse], n * step, step)
         inv_rows = fmpy_rows(inv_job)
