@@ -637,6 +637,13 @@ class BatchGrid:
         self.S0, self.S1, self.S2 = (np.ascontiguousarray(x) for x in _blend_tables(dt, rejoin_time))
 
 
+def set_threads(n: int | None):
+    """Threads of the batch kernel (numba's thread pool; None: all it has)."""
+    if HAVE_NUMBA:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None
+                              else max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+
+
 def run_kernel(grid: BatchGrid, params: list, substeps: int = 2, trace: bool = False):
     """Run the compiled kernel on SPParams ``params``; raw per-case arrays.
 

@@ -334,11 +334,8 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
 
 
 def _set_threads(threads):
-    try:
-        import numba
-        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-    except ImportError:      # pragma: no cover
-        pass
+    from .batch import set_threads
+    set_threads(threads)
 
 
 # ----------------------------------------------------------------------------- the output file
