@@ -153,3 +153,16 @@ def test_cases_times_cycles(tmp_path):
     assert all(r["engine"] == "batch" and r["status"] == "ok" for r in rows)
     nedc, hwfet = rows[0]["fuel_l_per_100km"], rows[2]["fuel_l_per_100km"]
     assert 4.0 < hwfet < nedc < 10.0          # steady highway driving burns less per km than NEDC
+
+
+def test_solo_cases_on_local_processes_equal_one_process(tmp_path):
+    """Without Dask, solo cases (here FP) run on local processes: same rows as one process."""
+    short = tmp_path / "short.csv"
+    short.write_text("time,speed\n0,0\n8,0\n20,30\n40,30\n52,0\n60,0\n")
+    cases = sweep.grid_cases("FP", [str(short)], "inverse", [("driveshaft_stiffness", [3000.0, 3600.0, 5000.0])])
+    one = sweep.run_sweep(cases, tmp_path / "one.csv", workers=1, progress=False)
+    two = sweep.run_sweep(cases, tmp_path / "two.csv", workers=2, progress=False)
+    assert one.computed == two.computed == 3
+    _, a = sweep.read_rows(tmp_path / "one.csv")
+    _, b = sweep.read_rows(tmp_path / "two.csv")
+    assert _strip(a) == _strip(b) and {r["engine"] for r in a} == {"solo"}

@@ -202,7 +202,8 @@ def _cmd_sweep(args) -> int:
     cases = _sweep_cases(args)
     out = Path(args.out)
     print(f"sweep: {len(cases)} cases ({args.model} {args.method}) -> {out}"
-          + (f" on Dask at {args.scheduler}" if args.scheduler else " in this process"))
+          + (f" on Dask at {args.scheduler}" if args.scheduler else
+             f" on this machine (batch cases in this process, solo cases on {args.workers} local processes)"))
     try:
         summary = run_sweep(cases, out, resume=args.resume, overwrite=args.overwrite, scheduler=args.scheduler,
                             workers=args.workers, chunk_size=args.chunk_size, engine=args.engine,
@@ -330,9 +331,12 @@ def main(argv: list[str] | None = None) -> int:
     swp.add_argument("--out", default="sweep.csv", help="results CSV (default sweep.csv)")
     swp.add_argument("--resume", action="store_true", help="continue the sweep in --out: finished cases are skipped")
     swp.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    swp.add_argument("--scheduler", metavar="ADDRESS",
-                     help="run on Dask: a scheduler address (tcp://host:8786) or 'local' for a LocalCluster started here")
-    swp.add_argument("--workers", type=int, default=2, help="worker processes of --scheduler local (default 2)")
+    swp.add_argument("--scheduler", metavar="ADDRESS", nargs="?", const="local",
+                     help="run on Dask: a scheduler address (tcp://host:8786), or 'local' (also --scheduler alone) "
+                          "for a LocalCluster of --workers processes started here. Without it: this machine, "
+                          "batch cases in this process, solo cases on --workers local processes")
+    swp.add_argument("--workers", type=int, default=2,
+                     help="local worker processes: the LocalCluster's, or the solo cases' without Dask (default 2)")
     swp.add_argument("--chunk-size", type=int, default=250, help="batch cases per unit of work (default 250)")
     swp.add_argument("--engine", choices=("auto", "batch", "solo"), default="auto",
                      help="auto/batch: SP inverse cases on the batch path (default); solo: every case on its own")

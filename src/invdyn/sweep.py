@@ -414,14 +414,40 @@ class SweepSummary:
         return self.computed / self.wall_time * 60.0 if self.wall_time > 0 else float("nan")
 
 
-def _chunks(cases, chunk_size, solo_chunk):
+def _batchable(case, engine) -> bool:
+    return engine != "solo" and case.model == "SP" and case.method == "inverse"
+
+
+def _chunks(cases, chunk_size, solo_chunk, engine="auto"):
     """Chunks that keep batchable groups together: batch cases in chunks of ``chunk_size``,
     solo cases in chunks of ``solo_chunk``."""
-    batch = [c for c in cases if c.model == "SP" and c.method == "inverse"]
-    solo = [c for c in cases if not (c.model == "SP" and c.method == "inverse")]
+    batch = [c for c in cases if _batchable(c, engine)]
+    solo = [c for c in cases if not _batchable(c, engine)]
     out = [batch[i:i + chunk_size] for i in range(0, len(batch), chunk_size)]
     out += [solo[i:i + solo_chunk] for i in range(0, len(solo), solo_chunk)]
     return out
+
+
+def _local_rows(chunks, engine, workers):
+    """Rows of each chunk in this machine: batch chunks in this process (the kernel uses every
+    core), solo chunks on ``workers`` local processes when there are several of them."""
+    solo = [c for c in chunks if c and not _batchable(c[0], engine)]
+    batch = [c for c in chunks if c and _batchable(c[0], engine)]
+    if workers <= 1 or len(solo) <= 1:
+        for chunk in batch + solo:
+            yield run_chunk(chunk, engine)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = [pool.submit(run_chunk, chunk, engine) for chunk in solo]
+        for chunk in batch:
+            yield run_chunk(chunk, engine)
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def run_sweep(cases: list, out, *, resume: bool = False, overwrite: bool = False, scheduler: str | None = None,
@@ -433,9 +459,11 @@ def run_sweep(cases: list, out, *, resume: bool = False, overwrite: bool = False
     ----------
     resume : continue a sweep in ``out``: cases whose id is already there are skipped.
     overwrite : replace an existing ``out`` (else an existing file is an error without ``resume``).
-    scheduler : None: in this process. ``"local"``: a Dask LocalCluster of ``workers``
-        processes started here. Else the address of a Dask scheduler (``tcp://host:8786``).
-    chunk_size : cases per unit of work (batch path); solo cases go one per unit on Dask.
+    scheduler : None: this machine without Dask (batch cases in this process, solo cases on
+        ``workers`` local processes). ``"local"``: a Dask LocalCluster of ``workers`` processes
+        started here. Else the address of a Dask scheduler (``tcp://host:8786``).
+    workers : local processes (solo cases without Dask, or the LocalCluster).
+    chunk_size : cases per unit of work (batch path); solo cases go one per unit.
     engine : ``auto`` (batch where possible), ``batch`` (same), ``solo`` (never batch).
     on_chunk : called with the number of rows written after each chunk (tests use it to
         interrupt a sweep).
@@ -462,23 +490,15 @@ def run_sweep(cases: list, out, *, resume: bool = False, overwrite: bool = False
     bar = _progress(len(todo), progress)
     written = []
     try:
-        solo_chunk = 1 if scheduler else 4
-        chunks = _chunks(todo, chunk_size, solo_chunk)
-        if scheduler is None:
-            for chunk in chunks:
-                rows = run_chunk(chunk, engine)
-                writer.write(rows)
-                written.extend(rows)
-                bar.update(len(rows))
-                if on_chunk:
-                    on_chunk(len(written))
-        else:
-            for rows in _dask_rows(chunks, scheduler, workers, engine):
-                writer.write(rows)
-                written.extend(rows)
-                bar.update(len(rows))
-                if on_chunk:
-                    on_chunk(len(written))
+        chunks = _chunks(todo, chunk_size, 1, engine)
+        source = (_local_rows(chunks, engine, workers) if scheduler is None
+                  else _dask_rows(chunks, scheduler, workers, engine))
+        for rows in source:
+            writer.write(rows)
+            written.extend(rows)
+            bar.update(len(rows))
+            if on_chunk:
+                on_chunk(len(written))
     finally:
         writer.close()
         bar.close()
