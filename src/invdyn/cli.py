@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
                                      "finish; then a PNG of fuel vs the swept parameters and a ranking table. SP inverse "
                                      "cases run on the compiled batch path, the rest solo. Example: invdyn sweep --grid "
                                      "a=4,5 wheel_radius=0.28:0.36:5 --out sweep.csv",
-                         formatter_class=argparse.RawDescriptionHelpFormatter)
+                         )
     swp.add_argument("--model", choices=("SP", "FP"), default="SP", help="SP stiff (default) or FP flexible power train")
     swp.add_argument("--method", choices=("inverse", "forward"), default="inverse", help="inverse (default) or forward (PID)")
     swp.add_argument("--cycle", action="append", metavar="CYCLE",
