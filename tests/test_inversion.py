@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from invdyn import codegen, fp, sp
+from invdyn import codegen, de, fp, sp
 from invdyn.inversion import InversionError, analyse
 from invdyn.modeldef import Mode, ModelDefinition, Signal, param_field
 
@@ -96,7 +96,7 @@ def test_relative_degrees_of_the_power_trains():
     assert jac == pytest.approx(-P.driveshaft_stiffness / P.driveshaft_damping, rel=1e-12)
 
 
-@pytest.mark.parametrize("model", [sp.MODEL, fp.MODEL], ids=lambda m: m.name)
+@pytest.mark.parametrize("model", [sp.MODEL, fp.MODEL, de.MODEL], ids=lambda m: m.name)
 def test_committed_generated_code_is_current(model):
     # the FMUs and the runtime import these files; a model edit without
     # `python -m invdyn.codegen` would leave them stale

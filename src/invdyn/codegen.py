@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 import sympy as sp
+from sympy.matrices.utilities import dotprodsimp
 from sympy.printing.numpy import NumPyPrinter
 
 from .inversion import ModeAnalysis, analyse
@@ -95,7 +96,11 @@ def generate_source(model: ModelDefinition) -> str:
             parts.append(_function(f"{m}_eta_rate", f"Rates of eta = {a.eta} in mode {m} (eq. 16).",
                                    a.eta_rate, a) + "\n")
         parts.append(_function(f"{m}_xi", f"Output derivatives xi that a state implies in mode {m}.", a.xi, a) + "\n")
-        parts.append(_function(f"{m}_beta_det", f"det beta of mode {m}.", [a.beta.det()], a) + "\n")
+        # sympy's intermediate simplification (dotprodsimp) blows a 2x2 determinant of DE up
+        # a thousandfold; the plain product is what we want
+        with dotprodsimp(False):
+            det = a.beta.det()
+        parts.append(_function(f"{m}_beta_det", f"det beta of mode {m}.", [det], a) + "\n")
         if a.zero_dynamics_jacobian is not None and a.eta:
             parts.append(_function(f"{m}_zd_jacobian", f"ds/deta of mode {m}, row by row.",
                                    list(a.zero_dynamics_jacobian), a) + "\n")
