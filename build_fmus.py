@@ -26,6 +26,7 @@ script) and can be overridden on the target machine with ``INVDYN_FMU_PYTHON`` a
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -172,6 +173,7 @@ print(json.dumps({"python": sys.executable, "libpython": found[0] if found else 
 """
 
 
+@functools.lru_cache(maxsize=None)  # one probe per build, not one per FMU
 def python_runtime(python: str | Path | None = None) -> dict:
     """What an FMU built now records about the Python it starts in a host without Python.
 
@@ -254,8 +256,10 @@ def compile_export_layer(model_identifier: str, guid: str, slave_module: str, ru
                    str(EXPORT_LAYER / "fmi2_export.c"), "-o", str(out),
                    "-Wl,-z,nodelete", "-Wl,--no-undefined", "-ldl", "-lpthread"]
         proc = subprocess.run(command, capture_output=True, text=True)
-        if proc.returncode != 0 or proc.stderr.strip():
+        if proc.returncode != 0:
             raise RuntimeError(f"compiling the FMI export layer failed:\n{' '.join(command)}\n{proc.stderr}")
+        if proc.stderr.strip():  # it compiles without warnings with gcc 12: show any other
+            print(f"{model_identifier}: compiler warnings:\n{proc.stderr}", file=sys.stderr)
     return out
 
 
