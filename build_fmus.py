@@ -388,6 +388,10 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict) -> 
     ET.indent(root)
     entries[MODEL_DESCRIPTION] = ET.tostring(root, encoding="UTF-8", xml_declaration=True)
     if platform.system() == "Linux":  # elsewhere pythonfmu's binaries stay (Python hosts only)
+        # pythonfmu's Windows binary would run the slaves without the export layer's error
+        # handling (it releases a failed slave twice): an FMU built here is a linux64 FMU
+        for name in [n for n in entries if n.startswith("binaries/") and not n.startswith("binaries/linux64/")]:
+            del entries[name]
         binary = f"binaries/linux64/{spec.model_identifier}.so"
         with tempfile.TemporaryDirectory(prefix="invdyn_so_") as stage:
             so = compile_export_layer(spec.model_identifier, root.get("guid"), slave_module, runtime,
