@@ -66,6 +66,32 @@ def support_files(src_dir: Path = FMU_SRC) -> list[Path]:
     return sorted(p for p in Path(src_dir).glob("_*.py") if p.name != "__init__.py")
 
 
+def _shipped_support(src_dir: Path) -> list[Path]:
+    """The support files of `src_dir`, and for a folder of your own also ``fmu_src/``'s
+    (the generic slaves and their plumbing) where `src_dir` has no file of that name."""
+    own = support_files(src_dir)
+    if Path(src_dir).resolve() == FMU_SRC.resolve():
+        return own
+    names = {p.name for p in own}
+    return own + [p for p in support_files(FMU_SRC) if p.name not in names]
+
+
+def _register_slave_spec(script: Path, model_identifier: str) -> FmuSpec:
+    """A slave outside ``invdyn.fmu_spec.SPECS`` (a model of your own) carries its spec as the
+    class attribute ``spec``; it is added to SPECS for the rest of this build (SSP, reports)."""
+    import importlib.util
+
+    module_spec = importlib.util.spec_from_file_location(f"_slave_{model_identifier}", script)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    spec = getattr(getattr(module, model_identifier, None), "spec", None)
+    if not isinstance(spec, FmuSpec):
+        raise KeyError(f"{script.name}: no variable table for model {model_identifier!r}: neither in "
+                       f"invdyn.fmu_spec.SPECS nor a `spec` attribute of the slave class")
+    SPECS[model_identifier] = spec
+    return spec
+
+
 # --------------------------------------------------------------------------- building
 
 @contextmanager
@@ -79,11 +105,11 @@ def _restored_imports(src_dir: Path, package_parent: Path):
     ``sys.path`` (so a later in-process load of the FMU would use them instead of the files
     in the FMU's ``resources/``). Those modules are forgotten before and after the build.
     """
-    stems = [path.stem for path in Path(src_dir).glob("*.py")]
+    stems = [path.stem for path in (*Path(src_dir).glob("*.py"), *FMU_SRC.glob("_*.py"))]
     saved_path = list(sys.path)
     for stem in stems:
         sys.modules.pop(stem, None)
-    sys.path[:0] = [str(src_dir), str(package_parent)]
+    sys.path[:0] = [str(src_dir), str(FMU_SRC), str(package_parent)]   # fmu_src/: the generic slaves
     try:
         yield
     finally:
@@ -128,12 +154,10 @@ def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = 
             raise FileNotFoundError(f"no drive cycles (*.csv) in {cycles_dir}")
         for data in [*csvs, *Path(cycles_dir).glob("README.md")]:  # with their provenance
             shutil.copy2(data, cycles)
-        project_files = [Path(package_dir).resolve(), cycles, *support_files(script.parent)]
+        project_files = [Path(package_dir).resolve(), cycles, *_shipped_support(script.parent)]
         with _restored_imports(script.parent, Path(package_dir).resolve().parent):
             fmu = Path(FmuBuilder.build_FMU(script, dest=out_dir, project_files=project_files))
-    spec = SPECS.get(fmu.stem)
-    if spec is None:
-        raise KeyError(f"{script.name}: no variable table for model {fmu.stem!r} in invdyn.fmu_spec.SPECS")
+            spec = SPECS.get(fmu.stem) or _register_slave_spec(script, fmu.stem)
     _rewrite_fmu(fmu, spec, script.stem, python_runtime(python))
     return fmu
 
@@ -621,6 +645,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"destination folder (default: {DEFAULT_OUT.relative_to(ROOT)})")
     parser.add_argument("--python", default=None,
                         help="Python the FMUs start in hosts without Python (default: this one)")
+    parser.add_argument("--src", type=Path, default=FMU_SRC,
+                        help="folder of slave scripts (default: fmu_src/; a folder of your own model: "
+                             "its _*.py files travel with its FMUs)")
     parser.add_argument("--ssp", type=Path, default=None, metavar="DIR",
                         help="also write one SSP file per inverse/forward pair into DIR")
     parser.add_argument("--cross-check", type=Path, default=None, metavar="DIR",
@@ -630,7 +657,7 @@ def main(argv: list[str] | None = None) -> int:
     from fmpy.validation import validate_fmu
 
     failed = False
-    built = build_all(args.out, python=args.python)
+    built = build_all(args.out, src_dir=args.src, python=args.python)
     for model, fmu in built.items():
         problems = validate_fmu(str(fmu))
         spec = SPECS[model]

@@ -4,7 +4,7 @@
 (``src/invdyn/generated/``); ``python -m invdyn.codegen package.module:MODEL path.py`` does
 it for a model of your own. The tests check that the committed modules are up to date.
 
-Every generated function has the signature ``fn(x, Y, held, P)``: ``x`` maps state names to
+Every generated function takes ``(x, Y, held, P)``, positionally: ``x`` maps state names to
 values, ``Y[i][k]`` is the k-th time derivative of output i, ``held`` maps the mode's held
 inputs and held states to values, ``P`` is the parameter dataclass. Values may be floats or
 numpy arrays (everything is elementwise). Per mode ``<m>`` the module defines
@@ -49,19 +49,20 @@ def _function(name: str, doc: str, exprs: list, analysis: ModeAnalysis) -> str:
     model = analysis.model
     params = set(analysis_param_names(model))
     held = set(analysis.held_inputs) | set(analysis.mode.held_states)
-    lines = [f"def {name}(x, Y, held, P):", f'    """{doc}"""']
+    # the arguments are underscored so that no model symbol (a state called x) can shadow them
+    lines = [f"def {name}(_x, _Y, _held, _P):", f'    """{doc}"""']
     for s in sorted(used):
         if s.startswith("_c"):
             continue
         if s in model.state_names and s not in held:
-            lines.append(f"    {s} = x[{s!r}]")
+            lines.append(f"    {s} = _x[{s!r}]")
         elif s in held:
-            lines.append(f"    {s} = held[{s!r}]")
+            lines.append(f"    {s} = _held[{s!r}]")
         elif s.startswith("y") and "_" in s and s[1:].split("_")[0].isdigit():
             i, k = s[1:].split("_")
-            lines.append(f"    {s} = Y[{int(i)}][{int(k)}]")
+            lines.append(f"    {s} = _Y[{int(i)}][{int(k)}]")
         elif s in params:
-            lines.append(f"    {s} = P.{s}")
+            lines.append(f"    {s} = _P.{s}")
         else:
             raise ValueError(f"{model.name}: unknown symbol {s} in {name}")
     printer = _Printer({"fully_qualified_modules": True, "allow_unknown_functions": False})

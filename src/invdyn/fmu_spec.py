@@ -55,6 +55,8 @@ SI_UNITS: dict[str, dict[str, int]] = {
     "Pa.s/rad": {"kg": 1, "m": -1, "s": -1, "rad": -1},
     "Pa.s2/rad2": {"kg": 1, "m": -1, "rad": -2},
     "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
+    "N/m": {"kg": 1, "s": -2},
+    "N.s/m": {"kg": 1, "s": -1},
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
 }
 """Unit name -> exponents of the SI base units (``factor`` 1, ``offset`` 0)."""
@@ -397,3 +399,55 @@ SPECS: dict[str, FmuSpec] = {spec.model_identifier: spec for spec in (INVERSE, F
 
 from .de_spec import DE_SPECS  # noqa: E402
 SPECS.update(DE_SPECS)
+
+
+# --------------------------------------------------------------------------- a model of your own
+
+def model_specs(model, inverse_id: str, forward_id: str, trajectory: str, duration: float,
+                mode: str | None = None) -> tuple[FmuSpec, FmuSpec]:
+    """Inverse and forward FMU specs of a single-mode :class:`~invdyn.modeldef.ModelDefinition`
+    (see :mod:`invdyn.generic`): the inverse takes a desired-output table, the forward the
+    mode's free inputs; every parameter of the model's dataclass is an FMU parameter."""
+    m = model.mode(mode) if mode else model.modes[0]
+    units = {s.name: s for s in (*model.states, *model.inputs, *model.outputs)}
+    x_nom, u_nom = model.nominal(model.params())
+    params = sp_parameter_vars(params_type=model.params)
+    extra_outputs = [s for s in model.outputs if s.name not in model.state_names]
+    inverse = FmuSpec(
+        model_identifier=inverse_id,
+        description=f"{model.name} ({model.description}) driven along a desired-output table by inversion",
+        variables=(
+            Var("trajectory", "parameter", "fixed", "String", None,
+                "Desired outputs: CSV path with columns time [s] and " + ", ".join(model.output_names),
+                start=trajectory),
+            Var("a", "parameter", "fixed", "Real", "s", "Tracking time constant of the implicit driver",
+                start=1.0, min=1e-3, max=60.0),
+            Var("dt", "parameter", "fixed", "Real", "s", "Internal grid of the inverse simulation",
+                start=0.01, min=1e-4, max=1.0),
+            *params,
+            *(Var(f"{s.name}_ref", "output", "continuous", "Real", s.unit, f"Smoothed desired {s.description}")
+              for s in model.outputs),
+            *(Var(s.name, "output", "continuous", "Real", s.unit, s.description) for s in model.states),
+            *(Var(n, "output", "continuous", "Real", units[n].unit, f"Required {units[n].description}")
+              for n in m.free),
+            *(Var(f"{n}_hold", "output", "continuous", "Real", units[n].unit,
+                  f"Mean of the required {units[n].description} over the next grid step: the input to hold")
+              for n in m.free),
+        ),
+        default_experiment=(0.0, duration, 0.01),
+    )
+    forward = FmuSpec(
+        model_identifier=forward_id,
+        description=f"{model.name} ({model.description}) stepped forward from its inputs",
+        variables=(
+            *(Var(n, "input", "continuous", "Real", units[n].unit, units[n].description, start=float(u_nom[n]))
+              for n in m.free),
+            *params,
+            *(Var(f"{s.name}_start", "parameter", "fixed", "Real", s.unit, f"Initial {s.description}",
+                  start=float(x_nom[s.name])) for s in model.states),
+            *(Var(s.name, "output", "continuous", "Real", s.unit, s.description)
+              for s in (*model.states, *extra_outputs)),
+        ),
+        default_experiment=(0.0, duration, 0.01),
+    )
+    return inverse, forward

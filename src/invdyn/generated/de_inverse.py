@@ -6,35 +6,35 @@ import numpy
 
 MODES = {}
 
-def gas_flow_inputs(x, Y, held, P):
+def gas_flow_inputs(_x, _Y, _held, _P):
     """Required inputs ('u_egr', 'A_vgt') of mode gas_flow (eq. 14)."""
-    A_egr = x['A_egr']
-    air_heat_capacity_ratio = P.air_heat_capacity_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    compressor_efficiency = P.compressor_efficiency
-    compressor_flow_coefficient = P.compressor_flow_coefficient
-    egr_psi_linear_ratio = P.egr_psi_linear_ratio
-    egr_time_constant = P.egr_time_constant
-    engine_displacement = P.engine_displacement
-    engine_speed = P.engine_speed
-    exhaust_heat_capacity_ratio = P.exhaust_heat_capacity_ratio
-    exhaust_manifold_volume = P.exhaust_manifold_volume
-    exhaust_temperature = P.exhaust_temperature
-    fuel_flow = P.fuel_flow
-    gas_constant = P.gas_constant
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    omega_t = x['omega_t']
-    p_e = x['p_e']
-    p_i = x['p_i']
-    stoichiometric_afr = P.stoichiometric_afr
-    turbine_efficiency = P.turbine_efficiency
-    turbine_flow_exponent = P.turbine_flow_exponent
-    turbo_inertia = P.turbo_inertia
-    volumetric_efficiency = P.volumetric_efficiency
-    y0_1 = Y[0][1]
-    y1_1 = Y[1][1]
+    A_egr = _x['A_egr']
+    air_heat_capacity_ratio = _P.air_heat_capacity_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    compressor_efficiency = _P.compressor_efficiency
+    compressor_flow_coefficient = _P.compressor_flow_coefficient
+    egr_psi_linear_ratio = _P.egr_psi_linear_ratio
+    egr_time_constant = _P.egr_time_constant
+    engine_displacement = _P.engine_displacement
+    engine_speed = _P.engine_speed
+    exhaust_heat_capacity_ratio = _P.exhaust_heat_capacity_ratio
+    exhaust_manifold_volume = _P.exhaust_manifold_volume
+    exhaust_temperature = _P.exhaust_temperature
+    fuel_flow = _P.fuel_flow
+    gas_constant = _P.gas_constant
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    omega_t = _x['omega_t']
+    p_e = _x['p_e']
+    p_i = _x['p_i']
+    stoichiometric_afr = _P.stoichiometric_afr
+    turbine_efficiency = _P.turbine_efficiency
+    turbine_flow_exponent = _P.turbine_flow_exponent
+    turbo_inertia = _P.turbo_inertia
+    volumetric_efficiency = _P.volumetric_efficiency
+    y0_1 = _Y[0][1]
+    y1_1 = _Y[1][1]
     with numpy.errstate(all='ignore'):
         _c0 = p_e**(-1.0)
         _c1 = compressor_flow_coefficient*omega_t
@@ -112,32 +112,32 @@ def gas_flow_inputs(x, Y, held, P):
         _c73 = _c3*_c45*_c71*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia*(_c49/(fuel_flow*stoichiometric_afr) + y0_1)/(_c72*compressor_flow_coefficient*turbine_efficiency)
         return (_c0*_c40*egr_time_constant*(A_egr*_c43*_c69*(-_c39 + _c58 + fuel_flow)*(-_c36*_c46*_c68 + _c37 + _c4*p_e*numpy.select([_c27,True], [-_c65*(2*_c24 + _c25),_c66], default=numpy.nan)) + A_egr*_c54*_c73*(-_c16*_c47*_c52*_c54*_c72*compressor_flow_coefficient*p_e*turbine_efficiency/omega_t + _c4*_c69*(_c4*_c67 + _c53 - _c57*_c68)) + _c39*_c49/_c40**2 - _c55*gas_constant*intake_temperature*(-_c4 + _c57)*(_c40 - _c58)*numpy.select([_c27,True], [_c0*_c59,_c64*(numpy.select([_c60,True], [0,_c61*_c62], default=numpy.nan) - numpy.select([_c60,True], [0,_c61*_c63], default=numpy.nan))], default=numpy.nan)/intake_manifold_volume + _c55*(-_c53 + _c56*numpy.select([_c27,True], [_c41*_c51**2,_c42], default=numpy.nan))/egr_time_constant - y1_1)/(-_c37 + _c46*numpy.select([_c27,True], [_c26**2*_c41,_c42], default=numpy.nan)), -_c0*_c73/numpy.sqrt(1.0 - _c70**turbine_flow_exponent))
 
-def gas_flow_eta_rate(x, Y, held, P):
+def gas_flow_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('p_i', 'p_e') in mode gas_flow (eq. 16)."""
-    A_egr = x['A_egr']
-    air_heat_capacity_ratio = P.air_heat_capacity_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    compressor_efficiency = P.compressor_efficiency
-    compressor_flow_coefficient = P.compressor_flow_coefficient
-    egr_psi_linear_ratio = P.egr_psi_linear_ratio
-    engine_displacement = P.engine_displacement
-    engine_speed = P.engine_speed
-    exhaust_heat_capacity_ratio = P.exhaust_heat_capacity_ratio
-    exhaust_manifold_volume = P.exhaust_manifold_volume
-    exhaust_temperature = P.exhaust_temperature
-    fuel_flow = P.fuel_flow
-    gas_constant = P.gas_constant
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    omega_t = x['omega_t']
-    p_e = x['p_e']
-    p_i = x['p_i']
-    stoichiometric_afr = P.stoichiometric_afr
-    turbine_efficiency = P.turbine_efficiency
-    turbo_inertia = P.turbo_inertia
-    volumetric_efficiency = P.volumetric_efficiency
-    y0_1 = Y[0][1]
+    A_egr = _x['A_egr']
+    air_heat_capacity_ratio = _P.air_heat_capacity_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    compressor_efficiency = _P.compressor_efficiency
+    compressor_flow_coefficient = _P.compressor_flow_coefficient
+    egr_psi_linear_ratio = _P.egr_psi_linear_ratio
+    engine_displacement = _P.engine_displacement
+    engine_speed = _P.engine_speed
+    exhaust_heat_capacity_ratio = _P.exhaust_heat_capacity_ratio
+    exhaust_manifold_volume = _P.exhaust_manifold_volume
+    exhaust_temperature = _P.exhaust_temperature
+    fuel_flow = _P.fuel_flow
+    gas_constant = _P.gas_constant
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    omega_t = _x['omega_t']
+    p_e = _x['p_e']
+    p_i = _x['p_i']
+    stoichiometric_afr = _P.stoichiometric_afr
+    turbine_efficiency = _P.turbine_efficiency
+    turbo_inertia = _P.turbo_inertia
+    volumetric_efficiency = _P.volumetric_efficiency
+    y0_1 = _Y[0][1]
     with numpy.errstate(all='ignore'):
         _c0 = gas_constant**(-1.0)
         _c1 = 0.25*_c0*engine_displacement*engine_speed*p_i*volumetric_efficiency/(numpy.pi*intake_temperature)
@@ -170,19 +170,19 @@ def gas_flow_eta_rate(x, Y, held, P):
         _c28 = air_heat_capacity_ratio - 1.0
         return (gas_constant*intake_temperature*(A_egr*_c26*_c3*p_e - _c1 + compressor_flow_coefficient*omega_t)/intake_manifold_volume, -_c2*(A_egr*_c26*_c3*p_e - _c0*_c27*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia*(y0_1 + air_heat_capacity_ratio*ambient_temperature*compressor_flow_coefficient**2*gas_constant*((p_i/ambient_pressure)**(_c28/air_heat_capacity_ratio) - 1.0)/(_c28*compressor_efficiency*fuel_flow*stoichiometric_afr*turbo_inertia))/(compressor_flow_coefficient*exhaust_temperature*turbine_efficiency*((_c4*ambient_pressure)**_c27 - 1.0)) - _c1 - fuel_flow)/exhaust_manifold_volume)
 
-def gas_flow_xi(x, Y, held, P):
+def gas_flow_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode gas_flow."""
-    A_egr = x['A_egr']
-    compressor_flow_coefficient = P.compressor_flow_coefficient
-    egr_psi_linear_ratio = P.egr_psi_linear_ratio
-    exhaust_heat_capacity_ratio = P.exhaust_heat_capacity_ratio
-    exhaust_temperature = P.exhaust_temperature
-    fuel_flow = P.fuel_flow
-    gas_constant = P.gas_constant
-    omega_t = x['omega_t']
-    p_e = x['p_e']
-    p_i = x['p_i']
-    stoichiometric_afr = P.stoichiometric_afr
+    A_egr = _x['A_egr']
+    compressor_flow_coefficient = _P.compressor_flow_coefficient
+    egr_psi_linear_ratio = _P.egr_psi_linear_ratio
+    exhaust_heat_capacity_ratio = _P.exhaust_heat_capacity_ratio
+    exhaust_temperature = _P.exhaust_temperature
+    fuel_flow = _P.fuel_flow
+    gas_constant = _P.gas_constant
+    omega_t = _x['omega_t']
+    p_e = _x['p_e']
+    p_i = _x['p_i']
+    stoichiometric_afr = _P.stoichiometric_afr
     with numpy.errstate(all='ignore'):
         _c0 = compressor_flow_coefficient*omega_t
         _c1 = p_i/p_e
@@ -208,24 +208,24 @@ def gas_flow_xi(x, Y, held, P):
         _c21 = A_egr*p_e*numpy.select([_c18,True], [-_c2*(_c14*(1.41421356237309*_c4 - 0.707106781186547*_c6) - (2.82842712474619*_c13 + 1.41421356237309*_c17)/_c16 + _c2*(1.4142135623731*_c13 + 0.707106781186547*_c17)/_c15**2),1.4142135623731*numpy.sqrt(_c12*(-numpy.select([_c20,_c18,True], [_c19**_c10,_c11,_c1**_c10], default=numpy.nan) + numpy.select([_c20,_c18,True], [_c19**_c8,_c9,_c1**_c8], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(exhaust_temperature*gas_constant)
         return (_c0/(fuel_flow*stoichiometric_afr), _c21/(_c0 + _c21))
 
-def gas_flow_beta_det(x, Y, held, P):
+def gas_flow_beta_det(_x, _Y, _held, _P):
     """det beta of mode gas_flow."""
-    A_egr = x['A_egr']
-    ambient_pressure = P.ambient_pressure
-    compressor_flow_coefficient = P.compressor_flow_coefficient
-    egr_psi_linear_ratio = P.egr_psi_linear_ratio
-    egr_time_constant = P.egr_time_constant
-    exhaust_heat_capacity_ratio = P.exhaust_heat_capacity_ratio
-    exhaust_temperature = P.exhaust_temperature
-    fuel_flow = P.fuel_flow
-    gas_constant = P.gas_constant
-    omega_t = x['omega_t']
-    p_e = x['p_e']
-    p_i = x['p_i']
-    stoichiometric_afr = P.stoichiometric_afr
-    turbine_efficiency = P.turbine_efficiency
-    turbine_flow_exponent = P.turbine_flow_exponent
-    turbo_inertia = P.turbo_inertia
+    A_egr = _x['A_egr']
+    ambient_pressure = _P.ambient_pressure
+    compressor_flow_coefficient = _P.compressor_flow_coefficient
+    egr_psi_linear_ratio = _P.egr_psi_linear_ratio
+    egr_time_constant = _P.egr_time_constant
+    exhaust_heat_capacity_ratio = _P.exhaust_heat_capacity_ratio
+    exhaust_temperature = _P.exhaust_temperature
+    fuel_flow = _P.fuel_flow
+    gas_constant = _P.gas_constant
+    omega_t = _x['omega_t']
+    p_e = _x['p_e']
+    p_i = _x['p_i']
+    stoichiometric_afr = _P.stoichiometric_afr
+    turbine_efficiency = _P.turbine_efficiency
+    turbine_flow_exponent = _P.turbine_flow_exponent
+    turbo_inertia = _P.turbo_inertia
     with numpy.errstate(all='ignore'):
         _c0 = exhaust_temperature*gas_constant
         _c1 = 1/numpy.sqrt(_c0)

@@ -6,39 +6,39 @@ import numpy
 
 MODES = {}
 
-def traction_state(x, Y, held, P):
+def traction_state(_x, _Y, _held, _P):
     """psi^-1 of mode traction: states ('v', 'theta_d', 'p_i') from eta and Y."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    omega_e = x['omega_e']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_0 = Y[0][0]
-    y0_1 = Y[0][1]
-    y0_2 = Y[0][2]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    omega_e = _x['omega_e']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_0 = _Y[0][0]
+    y0_1 = _Y[0][1]
+    y0_2 = _Y[0][2]
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = _c0*wheel_inertia + vehicle_mass
@@ -59,45 +59,45 @@ def traction_state(x, Y, held, P):
         _c16 = _c14*(-_c2*(-_c13 + _c15*_c3*driveshaft_damping) + y0_1) + _c15*driveshaft_damping
         return (y0_0, _c14*(_c2*(_c13 + _c6*driveshaft_damping) + y0_1)/driveshaft_stiffness, -4.0*numpy.pi*_c14*drive_ratio*engine_inertia*(-_c2*_c3*_c4*driveshaft_damping*(_c16*_c4/driveline_efficiency + 0.25*engine_displacement*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2)/numpy.pi)/engine_inertia - _c2*_c6*driveshaft_stiffness - y0_2 + (_c13 - _c16*_c3)*(_c0*driveshaft_damping + _c10*_c8*(1 - _c9**2) + _c11*y0_0*numpy.sign(y0_0) + _c12)/_c1**2)/(driveshaft_damping*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
 
-def traction_inputs(x, Y, held, P):
+def traction_inputs(_x, _Y, _held, _P):
     """Required inputs ('A_eff',) of mode traction (eq. 14)."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    heat_capacity_ratio = P.heat_capacity_ratio
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    omega_e = x['omega_e']
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    theta_d = x['theta_d']
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_3 = Y[0][3]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    omega_e = _x['omega_e']
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    theta_d = _x['theta_d']
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_3 = _Y[0][3]
     with numpy.errstate(all='ignore'):
         _c0 = ambient_pressure**(-1.0)
         _c1 = 1/(gas_constant*intake_temperature)
@@ -143,67 +143,67 @@ def traction_inputs(x, Y, held, P):
         _c41 = numpy.less(_c31, _c40)
         return (-4.0*numpy.pi*_c0*_c1*_c4*drive_ratio*engine_inertia*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(-0.0625*_c10*_c11*_c5*_c7*engine_displacement**2*omega_e*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) - _c10*_c5*_c6*(-_c11*_c27 + _c13*_c28*_c5 + _c27*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2))*(-_c26*driveshaft_damping - _c7*(_c15 + _c27*(friction_mep_1 + 2*friction_mep_2*omega_e)) + driveshaft_stiffness) + _c12*_c8*_c9*driveshaft_stiffness*(_c15*_c6 + _c26) - _c30*(_c14*_c3*_c6*driveshaft_damping**2 + _c25**2*_c8 - _c3*driveshaft_stiffness + _c30*_c8*(1.0*_c16*_c19 - 2*_c22*_c29/rolling_speed_scale**2))/_c4**2 - y0_3)*numpy.select([_c39,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c38*(_c34 - _c37))*(1.0 - _c31)),0.707106781186547/numpy.sqrt(_c38*(numpy.select([_c41,_c39,True], [_c40**_c33,_c34,_c31**_c33], default=numpy.nan) - numpy.select([_c41,_c39,True], [_c40**_c36,_c37,_c31**_c36], default=numpy.nan)))], default=numpy.nan)/(_c2*driveshaft_damping*engine_displacement),)
 
-def traction_eta_rate(x, Y, held, P):
+def traction_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('omega_e',) in mode traction (eq. 16)."""
-    air_fuel_ratio = P.air_fuel_ratio
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    omega_e = x['omega_e']
-    p_i = x['p_i']
-    theta_d = x['theta_d']
-    v = x['v']
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_radius = P.wheel_radius
+    air_fuel_ratio = _P.air_fuel_ratio
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    omega_e = _x['omega_e']
+    p_i = _x['p_i']
+    theta_d = _x['theta_d']
+    v = _x['v']
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = 0.25*engine_displacement/numpy.pi
         _c1 = drive_ratio**(-1.0)
         return (-(-_c0*p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)) + _c0*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) + _c1*(-driveshaft_damping*(-_c1*omega_e + v/wheel_radius) + driveshaft_stiffness*theta_d)/driveline_efficiency)/engine_inertia,)
 
-def traction_xi(x, Y, held, P):
+def traction_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode traction."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    omega_e = x['omega_e']
-    p_i = x['p_i']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    theta_d = x['theta_d']
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    omega_e = _x['omega_e']
+    p_i = _x['p_i']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    theta_d = _x['theta_d']
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = (_c0*wheel_inertia + vehicle_mass)**(-1.0)
@@ -221,27 +221,27 @@ def traction_xi(x, Y, held, P):
         _c13 = -_c4*driveshaft_damping + driveshaft_stiffness*theta_d
         return (v, -_c1*(_c11 - _c2*(-_c4*driveshaft_damping + driveshaft_stiffness*theta_d)), _c1*(_c1*(_c11 - _c13*_c2)*(_c0*driveshaft_damping + _c10 + _c6*_c8*(1 - _c7**2) + _c9*v*numpy.sign(v)) - _c2*_c3*driveshaft_damping*(-_c12*p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)) + _c12*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) + _c13*_c3/driveline_efficiency)/engine_inertia - _c2*_c4*driveshaft_stiffness))
 
-def traction_beta_det(x, Y, held, P):
+def traction_beta_det(_x, _Y, _held, _P):
     """det beta of mode traction."""
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveshaft_damping = P.driveshaft_damping
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveshaft_damping = _P.driveshaft_damping
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = p_i/ambient_pressure
         _c1 = heat_capacity_ratio**(-1.0)
@@ -256,75 +256,75 @@ def traction_beta_det(x, Y, held, P):
         _c10 = numpy.less(_c0, _c9)
         return (0.25*ambient_pressure*driveshaft_damping*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c8,True], [-1.4142135623731*numpy.sqrt(_c7*(_c3 - _c6))*(1.0 - _c0)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c7*(numpy.select([_c10,_c8,True], [_c9**_c2,_c3,_c0**_c2], default=numpy.nan) - numpy.select([_c10,_c8,True], [_c9**_c5,_c6,_c0**_c5], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*drive_ratio*engine_inertia*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(vehicle_mass + wheel_inertia/wheel_radius**2)),)
 
-def traction_zd_jacobian(x, Y, held, P):
+def traction_zd_jacobian(_x, _Y, _held, _P):
     """ds/deta of mode traction, row by row."""
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
     with numpy.errstate(all='ignore'):
         return (-1.0*driveshaft_stiffness/driveshaft_damping,)
 
 MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v', 'theta_d', 'p_i')}
 
-def braking_state(x, Y, held, P):
+def braking_state(_x, _Y, _held, _P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
-    y0_0 = Y[0][0]
+    y0_0 = _Y[0][0]
     with numpy.errstate(all='ignore'):
         return (y0_0,)
 
-def braking_inputs(x, Y, held, P):
+def braking_inputs(_x, _Y, _held, _P):
     """Required inputs ('brake_force',) of mode braking (eq. 14)."""
-    air_density = P.air_density
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    frontal_area = P.frontal_area
-    gravity = P.gravity
-    omega_e = x['omega_e']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    theta_d = x['theta_d']
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_1 = Y[0][1]
+    air_density = _P.air_density
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    frontal_area = _P.frontal_area
+    gravity = _P.gravity
+    omega_e = _x['omega_e']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    theta_d = _x['theta_d']
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_1 = _Y[0][1]
     with numpy.errstate(all='ignore'):
         _c0 = vehicle_mass + wheel_inertia/wheel_radius**2
         _c1 = gravity*vehicle_mass
         _c2 = wheel_radius**(-1.0)
         return (-_c0*(y0_1 + (_c1*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c1*numpy.sin(road_grade) - _c2*(-driveshaft_damping*(_c2*v - omega_e/drive_ratio) + driveshaft_stiffness*theta_d) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v))/_c0),)
 
-def braking_eta_rate(x, Y, held, P):
+def braking_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('omega_e', 'theta_d', 'p_i') in mode braking (eq. 16)."""
-    A_eff = held['A_eff']
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    omega_e = x['omega_e']
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    theta_d = x['theta_d']
-    v = x['v']
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_radius = P.wheel_radius
+    A_eff = _held['A_eff']
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    omega_e = _x['omega_e']
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    theta_d = _x['theta_d']
+    v = _x['v']
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = 0.25*engine_displacement/numpy.pi
         _c1 = volumetric_efficiency/(gas_constant*intake_temperature)
@@ -344,44 +344,44 @@ def braking_eta_rate(x, Y, held, P):
         _c15 = numpy.less(_c5, _c14)
         return (-(_c0*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) - _c2*(_c1*fuel_heating_value*indicated_efficiency/air_fuel_ratio + 1.0) + _c3*(-_c4*driveshaft_damping + driveshaft_stiffness*theta_d)/driveline_efficiency)/engine_inertia, -_c4, gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c13,True], [-1.4142135623731*numpy.sqrt(_c12*(-_c11 + _c8))*(1.0 - _c5)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c12*(-numpy.select([_c15,_c13,True], [_c14**_c10,_c11,_c5**_c10], default=numpy.nan) + numpy.select([_c15,_c13,True], [_c14**_c7,_c8,_c5**_c7], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - _c1*_c2*omega_e)/intake_manifold_volume)
 
-def braking_xi(x, Y, held, P):
+def braking_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode braking."""
-    v = x['v']
+    v = _x['v']
     with numpy.errstate(all='ignore'):
         return (v,)
 
-def braking_beta_det(x, Y, held, P):
+def braking_beta_det(_x, _Y, _held, _P):
     """det beta of mode braking."""
-    vehicle_mass = P.vehicle_mass
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    vehicle_mass = _P.vehicle_mass
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         return (-1/(vehicle_mass + wheel_inertia/wheel_radius**2),)
 
-def braking_zd_jacobian(x, Y, held, P):
+def braking_zd_jacobian(_x, _Y, _held, _P):
     """ds/deta of mode braking, row by row."""
-    A_eff = held['A_eff']
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    omega_e = x['omega_e']
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    volumetric_efficiency = P.volumetric_efficiency
+    A_eff = _held['A_eff']
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    omega_e = _x['omega_e']
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    volumetric_efficiency = _P.volumetric_efficiency
     with numpy.errstate(all='ignore'):
         _c0 = numpy.pi**(-1.0)
         _c1 = drive_ratio**2
@@ -412,75 +412,75 @@ def braking_zd_jacobian(x, Y, held, P):
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('omega_e', 'theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v',)}
 
-def launch_state(x, Y, held, P):
+def launch_state(_x, _Y, _held, _P):
     """psi^-1 of mode launch: states ('v', 'p_i') from eta and Y."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_0 = Y[0][0]
-    y0_1 = Y[0][1]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_0 = _Y[0][0]
+    y0_1 = _Y[0][1]
     with numpy.errstate(all='ignore'):
         _c0 = vehicle_mass + wheel_inertia/wheel_radius**2
         _c1 = gravity*vehicle_mass
         return (y0_0, 4.0*numpy.pi*_c0*wheel_radius*(y0_1 + (_c1*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(y0_0/rolling_speed_scale) + _c1*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*y0_0*abs(y0_0) + brake_force + 0.25*drive_ratio*driveline_efficiency*engine_displacement*(exhaust_pressure + friction_mep_0 + friction_mep_1*idle_speed + friction_mep_2*idle_speed**2)/(numpy.pi*wheel_radius))/_c0)/(drive_ratio*driveline_efficiency*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
 
-def launch_inputs(x, Y, held, P):
+def launch_inputs(_x, _Y, _held, _P):
     """Required inputs ('A_eff',) of mode launch (eq. 14)."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_2 = Y[0][2]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_2 = _Y[0][2]
     with numpy.errstate(all='ignore'):
         _c0 = ambient_pressure**(-1.0)
         _c1 = 1/(gas_constant*intake_temperature)
@@ -506,82 +506,82 @@ def launch_inputs(x, Y, held, P):
         _c21 = numpy.less(_c11, _c20)
         return (4.0*numpy.pi*_c0*_c1*_c3*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.0625*_c2*_c4*engine_displacement**2*idle_speed*p_i*volumetric_efficiency/(numpy.pi**2*_c3*intake_manifold_volume) + y0_2 - (-_c10*_c7*(_c8**2 - 1) + _c5*v*numpy.sign(v) + _c6)*(_c10*_c8 - 0.25*_c4*engine_displacement*(_c2*p_i - exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2)/numpy.pi + _c6*v + _c9*numpy.sin(road_grade) + brake_force)/_c3**2)*numpy.select([_c19,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c18*(_c14 - _c17))*(1.0 - _c11)),0.707106781186547/numpy.sqrt(_c18*(numpy.select([_c21,_c19,True], [_c20**_c13,_c14,_c11**_c13], default=numpy.nan) - numpy.select([_c21,_c19,True], [_c20**_c16,_c17,_c11**_c16], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
 
-def launch_eta_rate(x, Y, held, P):
+def launch_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('theta_d',) in mode launch (eq. 16)."""
-    air_fuel_ratio = P.air_fuel_ratio
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    theta_d = x['theta_d']
-    volumetric_efficiency = P.volumetric_efficiency
+    air_fuel_ratio = _P.air_fuel_ratio
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    theta_d = _x['theta_d']
+    volumetric_efficiency = _P.volumetric_efficiency
     with numpy.errstate(all='ignore'):
         return ((0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi - driveshaft_stiffness*theta_d)/driveshaft_damping,)
 
-def launch_xi(x, Y, held, P):
+def launch_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode launch."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = gravity*vehicle_mass
         return (v, -(_c0*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c0*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force - 0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/(numpy.pi*wheel_radius))/(vehicle_mass + wheel_inertia/wheel_radius**2))
 
-def launch_beta_det(x, Y, held, P):
+def launch_beta_det(_x, _Y, _held, _P):
     """det beta of mode launch."""
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = p_i/ambient_pressure
         _c1 = heat_capacity_ratio**(-1.0)
@@ -596,81 +596,81 @@ def launch_beta_det(x, Y, held, P):
         _c10 = numpy.less(_c0, _c9)
         return (0.25*ambient_pressure*drive_ratio*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c8,True], [-1.4142135623731*numpy.sqrt(_c7*(_c3 - _c6))*(1.0 - _c0)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c7*(numpy.select([_c10,_c8,True], [_c9**_c2,_c3,_c0**_c2], default=numpy.nan) - numpy.select([_c10,_c8,True], [_c9**_c5,_c6,_c0**_c5], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(vehicle_mass + wheel_inertia/wheel_radius**2)),)
 
-def launch_zd_jacobian(x, Y, held, P):
+def launch_zd_jacobian(_x, _Y, _held, _P):
     """ds/deta of mode launch, row by row."""
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
     with numpy.errstate(all='ignore'):
         return (-driveshaft_stiffness/driveshaft_damping,)
 
 MODES['launch'] = {'relative_degree': (2,), 'eta': ('theta_d',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': ('omega_e',), 'states': ('v', 'theta_d', 'p_i'), 'solved': ('v', 'p_i')}
 
-def coast_state(x, Y, held, P):
+def coast_state(_x, _Y, _held, _P):
     """psi^-1 of mode coast: states ('v',) from eta and Y."""
-    y0_0 = Y[0][0]
+    y0_0 = _Y[0][0]
     with numpy.errstate(all='ignore'):
         return (y0_0,)
 
-def coast_inputs(x, Y, held, P):
+def coast_inputs(_x, _Y, _held, _P):
     """Required inputs ('brake_force',) of mode coast (eq. 14)."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_1 = Y[0][1]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_1 = _Y[0][1]
     with numpy.errstate(all='ignore'):
         _c0 = vehicle_mass + wheel_inertia/wheel_radius**2
         _c1 = gravity*vehicle_mass
         return (-_c0*(y0_1 + (_c1*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c1*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) - 0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/(numpy.pi*wheel_radius))/_c0),)
 
-def coast_eta_rate(x, Y, held, P):
+def coast_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('theta_d', 'p_i') in mode coast (eq. 16)."""
-    A_eff = held['A_eff']
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    theta_d = x['theta_d']
-    volumetric_efficiency = P.volumetric_efficiency
+    A_eff = _held['A_eff']
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    theta_d = _x['theta_d']
+    volumetric_efficiency = _P.volumetric_efficiency
     with numpy.errstate(all='ignore'):
         _c0 = volumetric_efficiency/(gas_constant*intake_temperature)
         _c1 = 0.25*engine_displacement/numpy.pi
@@ -687,41 +687,41 @@ def coast_eta_rate(x, Y, held, P):
         _c12 = numpy.less(_c2, _c11)
         return ((_c1*drive_ratio*driveline_efficiency*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(_c0*fuel_heating_value*indicated_efficiency/air_fuel_ratio + 1.0)) - driveshaft_stiffness*theta_d)/driveshaft_damping, gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c10,True], [-1.4142135623731*numpy.sqrt(_c9*(_c5 - _c8))*(1.0 - _c2)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c9*(numpy.select([_c12,_c10,True], [_c11**_c4,_c5,_c2**_c4], default=numpy.nan) - numpy.select([_c12,_c10,True], [_c11**_c7,_c8,_c2**_c7], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - _c0*_c1*idle_speed*p_i)/intake_manifold_volume)
 
-def coast_xi(x, Y, held, P):
+def coast_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode coast."""
-    v = x['v']
+    v = _x['v']
     with numpy.errstate(all='ignore'):
         return (v,)
 
-def coast_beta_det(x, Y, held, P):
+def coast_beta_det(_x, _Y, _held, _P):
     """det beta of mode coast."""
-    vehicle_mass = P.vehicle_mass
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    vehicle_mass = _P.vehicle_mass
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         return (-1/(vehicle_mass + wheel_inertia/wheel_radius**2),)
 
-def coast_zd_jacobian(x, Y, held, P):
+def coast_zd_jacobian(_x, _Y, _held, _P):
     """ds/deta of mode coast, row by row."""
-    A_eff = held['A_eff']
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    driveshaft_damping = P.driveshaft_damping
-    driveshaft_stiffness = P.driveshaft_stiffness
-    engine_displacement = P.engine_displacement
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    volumetric_efficiency = P.volumetric_efficiency
+    A_eff = _held['A_eff']
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    driveshaft_damping = _P.driveshaft_damping
+    driveshaft_stiffness = _P.driveshaft_stiffness
+    engine_displacement = _P.engine_displacement
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    volumetric_efficiency = _P.volumetric_efficiency
     with numpy.errstate(all='ignore'):
         _c0 = driveshaft_damping**(-1.0)
         _c1 = numpy.pi**(-1.0)

@@ -6,37 +6,37 @@ import numpy
 
 MODES = {}
 
-def traction_state(x, Y, held, P):
+def traction_state(_x, _Y, _held, _P):
     """psi^-1 of mode traction: states ('v', 'p_i') from eta and Y."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_0 = Y[0][0]
-    y0_1 = Y[0][1]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_0 = _Y[0][0]
+    y0_1 = _Y[0][1]
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = drive_ratio/wheel_radius
@@ -48,43 +48,43 @@ def traction_state(x, Y, held, P):
         _c7 = _c2 + _c4 + idle_speed
         return (y0_0, 4.0*numpy.pi*_c5*wheel_radius*(y0_1 + (0.25*_c1*driveline_efficiency*engine_displacement*(0.25*_c7**2*friction_mep_2 + 0.5*_c7*friction_mep_1 + exhaust_pressure + friction_mep_0)/numpy.pi + _c6*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(y0_0/rolling_speed_scale) + _c6*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*y0_0*abs(y0_0) + brake_force)/_c5)/(drive_ratio*driveline_efficiency*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
 
-def traction_inputs(x, Y, held, P):
+def traction_inputs(_x, _Y, _held, _P):
     """Required inputs ('A_eff',) of mode traction (eq. 14)."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_2 = Y[0][2]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_2 = _Y[0][2]
     with numpy.errstate(all='ignore'):
         _c0 = ambient_pressure**(-1.0)
         _c1 = 1/(gas_constant*intake_temperature)
@@ -124,37 +124,37 @@ def traction_inputs(x, Y, held, P):
         _c35 = numpy.less(_c25, _c34)
         return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c15*_c16*_c2*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) + y0_2 - _c24*(-_c11*_c15*_c24*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c23*driveline_efficiency*(_c14*friction_mep_2 + friction_mep_1) + _c18*v*numpy.sign(v) + _c19 + _c20*_c22*(1 - _c21**2))/_c13**2)*numpy.select([_c33,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c32*(_c28 - _c31))*(1.0 - _c25)),0.707106781186547/numpy.sqrt(_c32*(numpy.select([_c35,_c33,True], [_c34**_c27,_c28,_c25**_c27], default=numpy.nan) - numpy.select([_c35,_c33,True], [_c34**_c30,_c31,_c25**_c30], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
 
-def traction_xi(x, Y, held, P):
+def traction_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode traction."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    brake_force = held['brake_force']
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    p_i = x['p_i']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    brake_force = _held['brake_force']
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    p_i = _x['p_i']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = drive_ratio/wheel_radius
@@ -165,30 +165,30 @@ def traction_xi(x, Y, held, P):
         _c6 = _c2 + _c4 + idle_speed
         return (v, -(-0.25*_c1*driveline_efficiency*engine_displacement*(-0.25*_c6**2*friction_mep_2 - 0.5*_c6*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi + _c5*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c5*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass))
 
-def traction_beta_det(x, Y, held, P):
+def traction_beta_det(_x, _Y, _held, _P):
     """det beta of mode traction."""
-    air_fuel_ratio = P.air_fuel_ratio
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    air_fuel_ratio = _P.air_fuel_ratio
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = drive_ratio/wheel_radius
@@ -208,43 +208,43 @@ def traction_beta_det(x, Y, held, P):
 
 MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'eta_affine': False, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
 
-def braking_state(x, Y, held, P):
+def braking_state(_x, _Y, _held, _P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
-    y0_0 = Y[0][0]
+    y0_0 = _Y[0][0]
     with numpy.errstate(all='ignore'):
         return (y0_0,)
 
-def braking_inputs(x, Y, held, P):
+def braking_inputs(_x, _Y, _held, _P):
     """Required inputs ('brake_force',) of mode braking (eq. 14)."""
-    air_density = P.air_density
-    air_fuel_ratio = P.air_fuel_ratio
-    drag_coefficient = P.drag_coefficient
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_displacement = P.engine_displacement
-    engine_inertia = P.engine_inertia
-    exhaust_pressure = P.exhaust_pressure
-    friction_mep_0 = P.friction_mep_0
-    friction_mep_1 = P.friction_mep_1
-    friction_mep_2 = P.friction_mep_2
-    frontal_area = P.frontal_area
-    fuel_heating_value = P.fuel_heating_value
-    gas_constant = P.gas_constant
-    gravity = P.gravity
-    idle_speed = P.idle_speed
-    indicated_efficiency = P.indicated_efficiency
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    p_i = x['p_i']
-    road_grade = P.road_grade
-    rolling_coefficient = P.rolling_coefficient
-    rolling_speed_scale = P.rolling_speed_scale
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
-    y0_1 = Y[0][1]
+    air_density = _P.air_density
+    air_fuel_ratio = _P.air_fuel_ratio
+    drag_coefficient = _P.drag_coefficient
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_displacement = _P.engine_displacement
+    engine_inertia = _P.engine_inertia
+    exhaust_pressure = _P.exhaust_pressure
+    friction_mep_0 = _P.friction_mep_0
+    friction_mep_1 = _P.friction_mep_1
+    friction_mep_2 = _P.friction_mep_2
+    frontal_area = _P.frontal_area
+    fuel_heating_value = _P.fuel_heating_value
+    gas_constant = _P.gas_constant
+    gravity = _P.gravity
+    idle_speed = _P.idle_speed
+    indicated_efficiency = _P.indicated_efficiency
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    p_i = _x['p_i']
+    road_grade = _P.road_grade
+    rolling_coefficient = _P.rolling_coefficient
+    rolling_speed_scale = _P.rolling_speed_scale
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
+    y0_1 = _Y[0][1]
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = drive_ratio/wheel_radius
@@ -256,24 +256,24 @@ def braking_inputs(x, Y, held, P):
         _c7 = _c2 + _c4 + idle_speed
         return (-_c5*(y0_1 + (-0.25*_c1*driveline_efficiency*engine_displacement*(-0.25*_c7**2*friction_mep_2 - 0.5*_c7*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/numpy.pi + _c6*rolling_coefficient*numpy.cos(road_grade)*numpy.tanh(v/rolling_speed_scale) + _c6*numpy.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v))/_c5),)
 
-def braking_eta_rate(x, Y, held, P):
+def braking_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('p_i',) in mode braking (eq. 16)."""
-    A_eff = held['A_eff']
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    engine_displacement = P.engine_displacement
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    v = x['v']
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_radius = P.wheel_radius
+    A_eff = _held['A_eff']
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    engine_displacement = _P.engine_displacement
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    v = _x['v']
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = drive_ratio*v/wheel_radius
         _c1 = p_i/ambient_pressure
@@ -289,46 +289,46 @@ def braking_eta_rate(x, Y, held, P):
         _c11 = numpy.less(_c1, _c10)
         return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c9,True], [-1.4142135623731*numpy.sqrt(_c8*(_c4 - _c7))*(1.0 - _c1)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c8*(numpy.select([_c11,_c9,True], [_c10**_c3,_c4,_c1**_c3], default=numpy.nan) - numpy.select([_c11,_c9,True], [_c10**_c6,_c7,_c1**_c6], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*p_i*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
 
-def braking_xi(x, Y, held, P):
+def braking_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode braking."""
-    v = x['v']
+    v = _x['v']
     with numpy.errstate(all='ignore'):
         return (v,)
 
-def braking_beta_det(x, Y, held, P):
+def braking_beta_det(_x, _Y, _held, _P):
     """det beta of mode braking."""
-    drive_ratio = held['drive_ratio']
-    driveline_efficiency = P.driveline_efficiency
-    engine_inertia = P.engine_inertia
-    idle_speed = P.idle_speed
-    launch_slip_width = P.launch_slip_width
-    v = x['v']
-    vehicle_mass = P.vehicle_mass
-    wheel_inertia = P.wheel_inertia
-    wheel_radius = P.wheel_radius
+    drive_ratio = _held['drive_ratio']
+    driveline_efficiency = _P.driveline_efficiency
+    engine_inertia = _P.engine_inertia
+    idle_speed = _P.idle_speed
+    launch_slip_width = _P.launch_slip_width
+    v = _x['v']
+    vehicle_mass = _P.vehicle_mass
+    wheel_inertia = _P.wheel_inertia
+    wheel_radius = _P.wheel_radius
     with numpy.errstate(all='ignore'):
         _c0 = wheel_radius**(-2.0)
         _c1 = drive_ratio*v/wheel_radius - idle_speed
         return (-1/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c1/numpy.sqrt(_c1**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass),)
 
-def braking_zd_jacobian(x, Y, held, P):
+def braking_zd_jacobian(_x, _Y, _held, _P):
     """ds/deta of mode braking, row by row."""
-    A_eff = held['A_eff']
-    ambient_pressure = P.ambient_pressure
-    ambient_temperature = P.ambient_temperature
-    drive_ratio = held['drive_ratio']
-    engine_displacement = P.engine_displacement
-    gas_constant = P.gas_constant
-    heat_capacity_ratio = P.heat_capacity_ratio
-    idle_speed = P.idle_speed
-    intake_manifold_volume = P.intake_manifold_volume
-    intake_temperature = P.intake_temperature
-    launch_slip_width = P.launch_slip_width
-    p_i = x['p_i']
-    psi_linear_ratio = P.psi_linear_ratio
-    volumetric_efficiency = P.volumetric_efficiency
-    wheel_radius = P.wheel_radius
-    y0_0 = Y[0][0]
+    A_eff = _held['A_eff']
+    ambient_pressure = _P.ambient_pressure
+    ambient_temperature = _P.ambient_temperature
+    drive_ratio = _held['drive_ratio']
+    engine_displacement = _P.engine_displacement
+    gas_constant = _P.gas_constant
+    heat_capacity_ratio = _P.heat_capacity_ratio
+    idle_speed = _P.idle_speed
+    intake_manifold_volume = _P.intake_manifold_volume
+    intake_temperature = _P.intake_temperature
+    launch_slip_width = _P.launch_slip_width
+    p_i = _x['p_i']
+    psi_linear_ratio = _P.psi_linear_ratio
+    volumetric_efficiency = _P.volumetric_efficiency
+    wheel_radius = _P.wheel_radius
+    y0_0 = _Y[0][0]
     with numpy.errstate(all='ignore'):
         _c0 = psi_linear_ratio - 1.0
         _c1 = heat_capacity_ratio**(-1.0)
