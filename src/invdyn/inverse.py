@@ -195,9 +195,9 @@ class _FPRules(_PowertrainRules):
     throttle_modes = {"locked": "traction", "slipping": "launch"}
     brake_modes = {"locked": "braking", "slipping": "coast", "open": "coast"}
     outputs = _PowertrainRules.outputs + ("theta_d",)
-    #: FP's mismatch after a shift is in v'' (the engine inertia meets the new ratio); the
-    #: blend's s^2 term grows with the rejoin time, so FP returns fast (NEDC: no saturation
-    #: at 0.5 s, 3 saturated samples at 1 s, 825 at 4 s)
+    #: FP's mismatch at a lock-up and where a brake phase ends is in v''; the blend's s^2
+    #: term grows with the rejoin time, so FP returns fast (measured on NEDC before shifts
+    #: became jerk-free: no saturation at 0.5 s, 3 saturated samples at 1 s, 825 at 4 s)
     rejoin_time = 0.5
 
     def __init__(self, model, P):
@@ -227,9 +227,10 @@ class _FPRules(_PowertrainRules):
 def _rules_for(params):
     """The model whose parameter type ``params`` is, with its hybrid rules."""
     for model in models.MODELS.values():
-        if type(params) is model.params:
-            return _RULES.get(model.name, _PowertrainRules)(model, params)
-    raise TypeError(f"no power-train model takes parameters of type {type(params).__name__}")
+        if type(params) is model.params and model.name in _RULES:
+            return _RULES[model.name](model, params)
+    raise TypeError(f"no power-train model takes parameters of type {type(params).__name__} "
+                    f"(DE: invdyn.de_simulation; a model of your own: invdyn.generic)")
 
 
 _RULES = {"SP": _PowertrainRules, "FP": _FPRules}
@@ -249,7 +250,7 @@ class _Walker:
         self.vd = self.vd_all[0]
         self.out = {name: np.zeros(n) for name in rules.outputs}
         self.out["gear"] = np.zeros(n, dtype=int)
-        # the inputs half a step after each grid point, for the step means (hold_inputs)
+        # the inputs half a step after each grid point, for the step means (_step_means)
         self.mid = {"A_eff": np.full(n, np.nan), "brake_force": np.full(n, np.nan)}
         self.phase_of = np.empty(n, dtype=object)
         self.blend: Blend | None = None
@@ -309,9 +310,6 @@ class _Walker:
         """Indices i whose step midpoint t_i + dt/2 lies in [t_lo, t_hi)."""
         mid = self.t + 0.5 * self.dt
         return np.flatnonzero((mid >= t_lo - 1e-9 * self.dt) & (mid < t_hi - 1e-9 * self.dt))
-
-    def grid_after(self, t):
-        return int(np.searchsorted(self.t, t + 1e-9 * self.dt, side="right"))
 
     def first_grid_at_or_after(self, t):
         return int(np.searchsorted(self.t, t - 1e-9 * self.dt, side="left"))
