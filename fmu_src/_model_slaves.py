@@ -21,6 +21,7 @@ bind_package("invdyn")  # before the package imports: see _slave_support
 
 from invdyn.fmu_spec import params_from_values  # noqa: E402
 from invdyn.generic import ForwardStepper, read_trajectory, simulate_inverse_table  # noqa: E402
+from invdyn.results import grid_index  # noqa: E402
 
 
 class ModelInverseSlave(SpecSlave):
@@ -31,7 +32,7 @@ class ModelInverseSlave(SpecSlave):
 
     def initialize(self, parameters):
         params = params_from_values(self.spec, parameters, self.model.params)
-        table = read_trajectory(parameters["trajectory"], self.model.output_names)
+        table = read_trajectory(parameters["trajectory"], self.model)
         self.result = simulate_inverse_table(self.model, params, table, a=parameters["a"], dt=parameters["dt"])
         self.set_outputs(self._at(self.start_time))
 
@@ -40,7 +41,7 @@ class ModelInverseSlave(SpecSlave):
 
     def _at(self, t):
         time = self.result["time"]
-        k = min(max(int(np.searchsorted(time, t + 1e-9 * (time[1] - time[0]), side="right")) - 1, 0), len(time) - 1)
+        k = grid_index(time, t)
         return {name: float(arr[k]) if name.endswith("_hold") else float(np.interp(t, time, arr))
                 for name, arr in self.result.items() if name != "time"}
 

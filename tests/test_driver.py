@@ -12,7 +12,7 @@ from scipy.integrate import cumulative_simpson, quad
 
 from invdyn import driver as drv
 from invdyn.cycles import load_cycle
-from invdyn.driver import ImplicitDriver, kernel, smooth_step_down
+from invdyn.driver import ImplicitDriver, SignalSmoother, kernel, smooth_step_down
 
 KMH = 1.0 / 3.6
 
@@ -273,3 +273,12 @@ def test_non_increasing_time_rejected(time):
 def test_cycle_not_starting_at_rest_rejected():
     with pytest.raises(ValueError, match="rest"):
         ImplicitDriver([0.0, 10.0], [1.0, 2.0], 2.0)
+
+
+def test_a_signal_without_breakpoints_smooths_to_itself():
+    # a set-point column that never changes: at rest throughout (no breakpoint to convolve)
+    t = np.array([0.0, 3.0, 12.0])
+    zero = ImplicitDriver([0.0, 10.0], [0.0, 0.0], a=1.0).derivatives(t, 2)
+    assert all(np.all(d == 0.0) for d in zero)
+    held = SignalSmoother([0.0, 10.0], [1.745, 1.745], a=1.0).derivatives(t, 1)
+    assert np.all(held[0] == 1.745) and np.all(held[1] == 0.0)

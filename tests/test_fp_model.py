@@ -292,7 +292,7 @@ def test_pid_simulation_short_cycle():
     assert r.stats["lockups"] == 1
     # the paper's PID lags a 2 km/h/s ramp by about 2 km/h (SP: the same); 3 km/h bounds it
     assert np.max(np.abs(r.v - r.v_ref)) < 3.0 * KMH
-    theta = r.theta_d if getattr(r, "theta_d", None) is not None else r.stats["theta_d"]
+    theta = r.theta_d
     assert theta.shape == r.t.shape and np.max(theta) > 0.0
     assert set(r.stats["clutch"]) <= set(fp.CLUTCH_STATES)
     assert np.all(r.v >= 0.0) and r.v[-1] < 0.05

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import time as _time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np

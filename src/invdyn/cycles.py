@@ -313,6 +313,69 @@ def _parse_value(at: str, column: str, text: str) -> float:
     return value
 
 
+def read_columns(path: str | os.PathLike, columns: dict, *, what: str, error: type = CycleError):
+    """Read named numeric columns of a CSV table in the cycle file format (``#`` comments and
+    blank lines anywhere, a header, UTF-8 BOM tolerated; column names case-insensitive, other
+    columns ignored; values finite; the first column strictly increasing; at least two rows).
+
+    Parameters
+    ----------
+    columns
+        Column name -> unit, in order; the first is the time column.
+    what
+        What the table is, for messages ("a set-point table").
+    error
+        Exception type raised; every message starts with ``<file>:<line>: `` when a line is
+        at fault.
+
+    Returns
+    -------
+    (where, lines, data): the absolute path as text, the file line of each data row, and
+    column name -> array.
+    """
+    path = Path(path).resolve()
+    where = str(path)
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as exc:
+        raise error(f"{where}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    lines = _content_lines(text)
+    try:
+        header_number, header = next(lines)
+    except StopIteration:
+        raise error(f"{where}:1: empty file: no header line and no data") from None
+    names = [f.lower() for f in _split(header)]
+    wanted = list(columns)
+    for column in wanted:
+        if names.count(column.lower()) != 1:
+            listing = ", ".join(f"{c} [{u}]" for c, u in columns.items())
+            raise error(f"{where}:{header_number}: header needs exactly one column {column!r} "
+                        f"(columns {listing}); found {header.strip()!r}")
+    idx = [names.index(c.lower()) for c in wanted]
+    rows, numbers = [], []
+    last = header_number
+    for number, line in lines:
+        at = f"{where}:{number}: "
+        fields_ = _split(line)
+        if len(fields_) != len(names):
+            raise error(f"{at}wrong number of fields: {len(fields_)}, the header has {len(names)}")
+        try:
+            row = [_parse_value(at, c, fields_[i]) for c, i in zip(wanted, idx)]
+        except CycleError as exc:
+            raise error(str(exc)) from None
+        if rows and row[0] <= rows[-1][0]:
+            raise error(f"{at}{wanted[0]} {fields_[idx[0]]} s does not increase (line {last}: {rows[-1][0]:g} s)")
+        rows.append(row)
+        numbers.append(number)
+        last = number
+    if len(rows) < 2:
+        raise error(f"{where}:{last}: {what} needs at least 2 data rows, found {len(rows)}")
+    data = np.array(rows)
+    return where, numbers, {c: data[:, j] for j, c in enumerate(wanted)}
+
+
 def read_cycle_csv(
     path: str | os.PathLike,
     *,

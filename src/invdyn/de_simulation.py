@@ -5,10 +5,9 @@ One set-point table goes from CSV to inputs like this:
 1. :func:`load_setpoints` reads a table of lambda and x_egr set-points (built-in by name, or any
    CSV by path): columns ``time`` [s], ``lambda`` [1], ``x_egr`` [1], linear between samples.
 2. :func:`desired_outputs` smooths each column with the implicit driver of the drive cycles
-   (:class:`invdyn.driver.ImplicitDriver`, half-width ``a``) and gives the desired outputs and
-   their exact first derivatives (the DE has vector relative degree (1, 1)). The driver sees a
-   signal at rest before its start, so each column is smoothed as (value - first value) and the
-   first value added back: the smoothed set-point holds its first value before the table starts.
+   (:class:`invdyn.driver.SignalSmoother`, half-width ``a``) and gives the desired outputs and
+   their exact first derivatives (the DE has vector relative degree (1, 1)); the smoothed
+   set-point holds its first value before the table starts.
 3. :func:`simulate_de_inverse` solves the unstable zero dynamics (p_i, p_e) by the
    Devasia-Chen-Paden iteration (:mod:`invdyn.stable_inversion`) over the whole table and
    computes the required EGR valve command and VGT area (eq. 56), and all four states.
@@ -30,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from . import de
-from .cycles import CycleError, _content_lines, _parse_value, _split
-from .driver import ImplicitDriver
+from .cycles import CycleError, read_columns
+from .driver import SignalSmoother
 from .stable_inversion import ZeroDynamics, integrate_forward, solve_stable_inversion
 
 SETPOINT_DIR = Path(__file__).resolve().parent / "setpoints"
@@ -106,48 +105,14 @@ def read_setpoint_csv(path: str | os.PathLike, *, name: str | None = None) -> Se
     SetpointError
         For any fault, with the file and line number when a line is at fault.
     """
-    path = Path(path).resolve()
-    where = str(path)
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except OSError as exc:
-        raise SetpointError(f"{where}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise SetpointError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    lines = _content_lines(text)
-    try:
-        header_number, header = next(lines)
-    except StopIteration:
-        raise SetpointError(f"{where}:1: empty file: no header line and no data") from None
-    names = [f.lower() for f in _split(header)]
-    for column in ("time", "lambda", "x_egr"):
-        if names.count(column) != 1:
-            raise SetpointError(f"{where}:{header_number}: header needs exactly one column {column!r} "
-                                f"(columns time [s], lambda [1], x_egr [1]); found {header.strip()!r}")
-    idx = [names.index(c) for c in ("time", "lambda", "x_egr")]
-    rows: list[tuple[float, float, float]] = []
-    last = header_number
-    for number, line in lines:
-        at = f"{where}:{number}: "
-        fields_ = _split(line)
-        if len(fields_) != len(names):
-            raise SetpointError(f"{at}wrong number of fields: {len(fields_)}, the header has {len(names)}")
-        try:
-            t, lam, x = (_parse_value(at, c, fields_[i]) for c, i in zip(("time", "lambda", "x_egr"), idx))
-        except CycleError as exc:
-            raise SetpointError(str(exc)) from None
-        if rows and t <= rows[-1][0]:
-            raise SetpointError(f"{at}time {fields_[idx[0]]} s does not increase (line {last}: {rows[-1][0]:g} s)")
+    where, lines, data = read_columns(path, {"time": "s", "lambda": "1", "x_egr": "1"},
+                                      what="a set-point table", error=SetpointError)
+    for number, lam, x in zip(lines, data["lambda"], data["x_egr"]):
         if lam <= 0.0:
-            raise SetpointError(f"{at}lambda must be > 0, got {fields_[idx[1]]}")
+            raise SetpointError(f"{where}:{number}: lambda must be > 0, got {lam:g}")
         if not 0.0 <= x < 1.0:
-            raise SetpointError(f"{at}x_egr must be in [0, 1), got {fields_[idx[2]]}")
-        rows.append((t, lam, x))
-        last = number
-    if len(rows) < 2:
-        raise SetpointError(f"{where}:{last}: a set-point table needs at least 2 data rows, found {len(rows)}")
-    data = np.array(rows)
-    return SetpointTable(name or path.stem, data[:, 0], data[:, 1], data[:, 2], where)
+            raise SetpointError(f"{where}:{number}: x_egr must be in [0, 1), got {x:g}")
+    return SetpointTable(name or Path(where).stem, data["time"], data["lambda"], data["x_egr"], where)
 
 
 def setpoint_names() -> list[str]:
@@ -168,17 +133,7 @@ def load_setpoints(name_or_path, *, builtin_dir: str | os.PathLike | None = None
 def desired_outputs(table: SetpointTable, t, a: float) -> list:
     """Smoothed set-points and their first derivatives: ``[[lambda, lambda'], [x_egr, x_egr']]``
     on the times ``t`` (the ``Y`` of :mod:`invdyn.stable_inversion`). [1], [1/s]"""
-    out = []
-    for values in (table.lambda_, table.x_egr):
-        first = float(values[0])
-        t = np.asarray(t, dtype=float)
-        if np.all(values == first):
-            # ImplicitDriver fails on a signal without breakpoints (IndexError in _cycle_slope)
-            out.append([np.full(t.shape, first), np.zeros(t.shape)])
-            continue
-        y, dy = ImplicitDriver(table.time, values - first, a).derivatives(t, 1)
-        out.append([y + first, dy])
-    return out
+    return [SignalSmoother(table.time, values, a).derivatives(t, 1) for values in (table.lambda_, table.x_egr)]
 
 
 # --------------------------------------------------------------------------- inverse

@@ -131,6 +131,8 @@ class ImplicitDriver:
         return np.interp(t, self.time, self.speed, left=0.0, right=self.speed[-1])
 
     def _cycle_slope(self, t) -> np.ndarray:
+        if len(self._tau) == 0:                                   # a signal at rest throughout
+            return np.zeros(np.shape(t))
         n_before = np.searchsorted(self._tau, t, side="left")   # breakpoints strictly before t
         return np.where(n_before > 0, self._slope_after[np.maximum(n_before - 1, 0)], 0.0)
 
@@ -177,3 +179,24 @@ def smooth_step_down(x: np.ndarray, order: int = 0) -> np.ndarray:
     if order == 0:
         return 1.0 - phi0(u)
     return -(2.0 ** order) * bump(u, order - 1) / norm
+
+
+class SignalSmoother:
+    """The implicit driver for any piecewise-linear signal, not only a cycle that starts at rest.
+
+    The signal is smoothed as (value - first value), which is at rest before the start as the
+    driver assumes, and the first value is added back: the smoothed signal holds its first
+    value before the table starts and its last after the end. Used for set-point and
+    desired-output tables.
+    """
+
+    def __init__(self, time, values, a: float):
+        values = np.asarray(values, dtype=float)
+        self.first = float(values[0])
+        self._driver = ImplicitDriver(time, values - self.first, a)
+
+    def derivatives(self, t, max_order: int = 1) -> list:
+        """[y, y', ..., y^(max_order)] at the times ``t``."""
+        out = self._driver.derivatives(t, max_order)
+        out[0] = out[0] + self.first
+        return out

@@ -21,7 +21,6 @@ Gear changes happen at the start of a step with the rules of :func:`invdyn.fp.ch
 """
 from __future__ import annotations
 
-import dataclasses
 import time as _time
 
 import numpy as np
@@ -243,8 +242,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
     ``dt`` [s]; gear changes follow :func:`invdyn.fp.change_gear` and the clutch locks inside
     a step by the lock-up event. ``lead_in`` [s] of rest are ensured at the start.
 
-    The driveshaft twist is ``result.theta_d`` when :class:`~invdyn.results.SimulationResult`
-    has that field, else ``result.stats["theta_d"]``; ``result.stats`` also holds the clutch
+    The driveshaft twist is ``result.theta_d``; ``result.stats`` also holds the clutch
     state (``"clutch"``, strings), the shaft torque (``"shaft_torque"`` [N m]) and the
     lock-up times (``"lockup_times"`` [s]).
     """
@@ -327,12 +325,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
              "clutch": clutches, "shaft_torque": out["shaft_torque"], "lockups": totals["lockups"],
              "lockup_times": totals["lockup_times"], "stops": totals["stops"], "model": "FP"}
     notes = ["tracking: " + tracking.summary()]
-    extra = {}
-    if "theta_d" in {f.name for f in dataclasses.fields(SimulationResult)}:
-        extra["theta_d"] = out["theta_d"]
-    else:
-        stats["theta_d"] = out["theta_d"]
     return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],
                             gear=gears, omega_e=out["omega_e"], p_i=out["p_i"], F_wheel=out["F_wheel"],
                             fuel_rate=fuel, fuel_mass=out["fuel_mass"], distance=out["distance"],
-                            notes=notes, stats=stats, **extra)
+                            theta_d=out["theta_d"], notes=notes, stats=stats)

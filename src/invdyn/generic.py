@@ -9,68 +9,35 @@ equilibrium at the start); unstable ones need :mod:`invdyn.stable_inversion`.
 """
 from __future__ import annotations
 
-import csv
 import importlib
-from pathlib import Path
 
 import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
-from .driver import ImplicitDriver
+from .cycles import read_columns
+from .driver import SignalSmoother
 from .modeldef import ModelDefinition
 from .ops import NUMERIC
+from .results import step_means
 
 
-def read_trajectory(path, outputs) -> dict:
-    """A desired-output table: a header with ``time`` [s] and one column per output name;
-    ``#`` comment lines allowed; time strictly increasing. Returns name -> array."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"trajectory file {path} not found")
-    with path.open(newline="", encoding="utf-8-sig") as fh:
-        rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
-    if not rows:
-        raise ValueError(f"{path}: no header line")
-    header = [h.strip() for h in rows[0]]
-    missing = [n for n in ("time", *outputs) if n not in header]
-    if missing:
-        raise ValueError(f"{path}: columns {missing} missing (header: {header})")
-    table = {n: [] for n in ("time", *outputs)}
-    for line, row in enumerate(rows[1:], start=2):
-        try:
-            for n in table:
-                table[n].append(float(row[header.index(n)]))
-        except (ValueError, IndexError):
-            raise ValueError(f"{path}: data row {line}: not a number in {row}") from None
-    out = {n: np.asarray(v) for n, v in table.items()}
-    if len(out["time"]) < 2 or np.any(np.diff(out["time"]) <= 0) or not np.all(np.isfinite(list(out.values()))):
-        raise ValueError(f"{path}: time must be strictly increasing over at least two rows, values finite")
-    return out
+def read_trajectory(path, model: ModelDefinition) -> dict:
+    """A desired-output table of ``model``: columns ``time`` [s] and one per output, in the
+    cycle file format (:func:`invdyn.cycles.read_columns`). Returns name -> array."""
+    columns = {"time": "s", **{s.name: s.unit for s in model.outputs}}
+    return read_columns(path, columns, what="a trajectory table", error=ValueError)[2]
 
 
 class _Desired:
-    """Smoothed desired outputs and their derivatives: the implicit driver on each column
-    (offset by its first value: the driver sees a signal at rest before the start)."""
+    """Smoothed desired outputs and their derivatives, one implicit driver per column."""
 
     def __init__(self, table, outputs, a):
-        self.drivers, self.offsets = [], []
-        for name in outputs:
-            values = table[name]
-            self.offsets.append(float(values[0]))
-            self.drivers.append(ImplicitDriver(table["time"], values - values[0], a)
-                                if np.any(values != values[0]) else None)
+        self.smoothers = [SignalSmoother(table["time"], table[name], a) for name in outputs]
 
     def __call__(self, t, orders):
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        Y = []
-        for drv, off, r in zip(self.drivers, self.offsets, orders):
-            if drv is None:
-                Y.append([np.full(t.shape, off)] + [np.zeros(t.shape) for _ in range(r)])
-            else:
-                d = drv.derivatives(t, r)
-                Y.append([d[0] + off, *d[1:]])
-        return Y
+        return [s.derivatives(t, r) for s, r in zip(self.smoothers, orders)]
 
 
 def simulate_inverse_table(model: ModelDefinition, params, table: dict, *, a: float = 1.0, dt: float = 0.01,
@@ -135,9 +102,7 @@ def simulate_inverse_table(model: ModelDefinition, params, table: dict, *, a: fl
     for name, vg, vm in zip(m.free, ug, um):
         vg, vm = np.broadcast_to(vg, t.shape).astype(float), np.broadcast_to(vm, tm.shape).astype(float)
         out[name] = vg
-        hold = vg.copy()
-        hold[:-1] = (vg[:-1] + 4.0 * vm + vg[1:]) / 6.0
-        out[f"{name}_hold"] = hold
+        out[f"{name}_hold"] = step_means(vg, vm)
     return out
 
 

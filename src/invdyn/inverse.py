@@ -28,7 +28,7 @@ from __future__ import annotations
 import importlib
 import math
 import time as _time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -42,7 +42,7 @@ from .cycles import Cycle, with_rest_lead_in
 from .driver import ImplicitDriver, smooth_step_down
 from .modeldef import ModelDefinition
 from .ops import NUMERIC
-from .results import SimulationResult, Interval
+from .results import SimulationResult, Interval, step_means
 from .tracking import check_tracking
 
 THROTTLE, BRAKE, SATURATED = "throttle", "brake", "saturated"
@@ -250,7 +250,7 @@ class _Walker:
         self.vd = self.vd_all[0]
         self.out = {name: np.zeros(n) for name in rules.outputs}
         self.out["gear"] = np.zeros(n, dtype=int)
-        # the inputs half a step after each grid point, for the step means (_step_means)
+        # the inputs half a step after each grid point, for the step means (results.step_means)
         self.mid = {"A_eff": np.full(n, np.nan), "brake_force": np.full(n, np.nan)}
         self.phase_of = np.empty(n, dtype=object)
         self.blend: Blend | None = None
@@ -684,18 +684,6 @@ class _Walker:
                 raise RuntimeError(f"inverse simulation made no progress at t = {t_cur:.3f} s in phase {phase}")
 
 
-def _step_means(values, mids):
-    """Mean of an input over each grid step [t_k, t_k + dt] by Simpson's rule from its values
-    at both ends and the midpoint: the value a host that holds its inputs over the step needs
-    (the zero-order hold of the instantaneous value lags by half a step). The last entry
-    keeps its value."""
-    out = values.astype(float).copy()
-    if len(values) > 1:
-        mid = np.where(np.isfinite(mids[:-1]), mids[:-1], 0.5 * (values[:-1] + values[1:]))
-        out[:-1] = (values[:-1] + 4.0 * mid + values[1:]) / 6.0
-    return out
-
-
 def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
                      rejoin_time: float | None = None, rtol: float = 1e-8) -> SimulationResult:
     """Inverse dynamic simulation of a power train over ``cycle``.
@@ -726,7 +714,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     walker = _Walker(driver, t, rules, rejoin_time, rtol)
     walker.run()
     o = walker.out
-    held = {name: _step_means(o[name], walker.mid[name]) for name in ("A_eff", "brake_force")}
+    held = {name: step_means(o[name], walker.mid[name]) for name in ("A_eff", "brake_force")}
     fuel = sp.fuel_rate(o["omega_e"], o["p_i"], P)
     fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel[1:] + fuel[:-1]) * dt)])
     distance = np.concatenate([[0.0], np.cumsum(0.5 * (o["v"][1:] + o["v"][:-1]) * dt)])

@@ -87,6 +87,27 @@ FP_INVERSE_OUTPUTS = INVERSE_OUTPUTS + (("theta_d", "rad", "Driveshaft twist at 
 _STEP_OUTPUTS = {"A_eff_hold", "brake_force_hold"}
 
 
+def step_means(values, mids):
+    """Mean of an input over each grid step [t_k, t_k + dt] by Simpson's rule from its values
+    at both ends and at the midpoint (``mids[k]``; NaN where unknown: the trapezoid then):
+    the value a host that holds its inputs over the step needs (a held instantaneous value
+    lags by half a step). The last entry keeps its value."""
+    values = np.asarray(values, dtype=float)
+    out = values.copy()
+    if len(values) > 1:
+        mid = np.asarray(mids[: len(values) - 1], dtype=float)
+        mid = np.where(np.isfinite(mid), mid, 0.5 * (values[:-1] + values[1:]))
+        out[:-1] = (values[:-1] + 4.0 * mid + values[1:]) / 6.0
+    return out
+
+
+def grid_index(t_grid, t: float) -> int:
+    """Index of the last grid point at or before ``t``, within the grid; a host's t may miss a
+    grid point by round-off, so it snaps within 1e-9 of a step."""
+    k = int(np.searchsorted(t_grid, t + 1e-9 * (t_grid[1] - t_grid[0]), side="right")) - 1
+    return min(max(k, 0), len(t_grid) - 1)
+
+
 def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
     """All outputs of ``result`` at time ``t`` [s].
 
@@ -94,9 +115,7 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
     last grid point at or before ``t`` (it changes only on the grid). Outside the grid the end
     values are held.
     """
-    # a host's t may miss a grid point by round-off: snap within 1e-9 of a step
-    k = int(np.searchsorted(result.t, t + 1e-9 * (result.t[1] - result.t[0]), side="right")) - 1
-    k = min(max(k, 0), len(result.t) - 1)
+    k = grid_index(result.t, t)
     out = {}
     for name, _, _ in outputs:
         arr = getattr(result, name)
