@@ -317,7 +317,8 @@ class DEForwardStepper:
 
 def simulate_de_forward(t, u_egr, A_vgt, params: de.DEParams | None = None, *, rtol: float = 1e-9):
     """Forward simulation with inputs linear between the samples ``t`` (solve_ivp, LSODA),
-    from the stationary state of the first inputs. Returns a dict of arrays on ``t``."""
+    from the stationary state of the first inputs. Returns a dict of arrays on ``t`` and
+    ``stats`` (solver, RHS evaluations, steps)."""
     from scipy.integrate import solve_ivp
 
     P = params or de.DEParams()
@@ -329,9 +330,10 @@ def simulate_de_forward(t, u_egr, A_vgt, params: de.DEParams | None = None, *, r
         return _rates(x, np.interp(tt, t, u_egr), np.interp(tt, t, A_vgt), P)
 
     sol = solve_ivp(f, (t[0], t[-1]), x0, method="LSODA", t_eval=t, rtol=rtol, atol=1e-10 * np.abs(x0),
-                    max_step=0.05)
+                    max_step=0.05, dense_output=True)
     if not sol.success:
         raise RuntimeError(f"DE forward simulation failed: {sol.message}")
     x = dict(zip(de.STATE_NAMES, sol.y))
     y = de.output(x, P)
-    return {"t": t, **x, "lambda": np.asarray(y["lambda"]), "x_egr": np.asarray(y["x_egr"])}
+    stats = {"solver": "LSODA", "ode_rhs_evaluations": int(sol.nfev), "ode_steps": len(sol.sol.ts) - 1}
+    return {"t": t, **x, "lambda": np.asarray(y["lambda"]), "x_egr": np.asarray(y["x_egr"]), "stats": stats}

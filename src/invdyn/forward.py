@@ -48,14 +48,14 @@ def integrate_with_stops(rhs, held_at_rest, x, t0, t1, rtol, atol):
 
     The brake is dry friction, so a stop is an event: once the car has come to rest it stays
     there (speed derivative 0) while ``held_at_rest(t, x)`` is true, and the solver never
-    chatters on the kink at v = 0. Returns (x at t1, RHS evaluations).
+    chatters on the kink at v = 0. Returns (x at t1, RHS evaluations, solver steps).
     """
     def stops(_, y, *args):
         return y[0]
 
     stops.terminal, stops.direction = True, -1.0
     x = np.array(x, dtype=float)
-    nfev = 0
+    nfev = steps = 0
     at_rest = x[0] <= 0.0 and held_at_rest(t0, x)
     while t0 < t1:
         sol = solve_ivp(rhs, (t0, t1), x, method="LSODA", rtol=rtol, atol=atol, args=(at_rest,),
@@ -63,6 +63,7 @@ def integrate_with_stops(rhs, held_at_rest, x, t0, t1, rtol, atol):
         if not sol.success:
             raise RuntimeError(f"forward model: solver failed at t = {t0:.3f} s: {sol.message}")
         nfev += sol.nfev
+        steps += len(sol.t) - 1                      # no t_eval: sol.t are the solver's steps
         x, t0 = sol.y[:, -1].copy(), sol.t[-1]
         if at_rest or sol.status == 0:
             break
@@ -71,7 +72,7 @@ def integrate_with_stops(rhs, held_at_rest, x, t0, t1, rtol, atol):
         if not at_rest:
             break
     x[0] = max(x[0], 0.0)
-    return x, nfev
+    return x, nfev, steps
 
 
 class SPForwardStepper:
@@ -106,7 +107,7 @@ class SPForwardStepper:
             def held(_, x):
                 return float(sp.acceleration(0.0, x[1], gear, brake_force, P)) == 0.0
 
-            self.x, nfev = integrate_with_stops(rhs, held, self.x, t, t + h, self.rtol, _ATOL)
+            self.x, nfev, _ = integrate_with_stops(rhs, held, self.x, t, t + h, self.rtol, _ATOL)
             self.rhs_evaluations += nfev
         self.t = t + h
 
@@ -199,7 +200,7 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     gear = 0
     out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "p_i", "omega_e", "F_wheel", "fuel_mass", "distance")}
     gears = np.zeros(n, dtype=int)
-    nfev = 0
+    nfev = steps = 0
     base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
     for k in range(n):
         v, p, integral = max(x[0], 0.0), x[1], x[2]
@@ -214,11 +215,12 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
         gears[k] = gear
         if k == n - 1:
             break
-        x, nfev_k = integrate_with_stops(rhs, held, x, t[k], t[k + 1], rtol, [1e-7, 1e-2, 1e-6, 1e-10, 1e-6])
+        x, nfev_k, steps_k = integrate_with_stops(rhs, held, x, t[k], t[k + 1], rtol, [1e-7, 1e-2, 1e-6, 1e-10, 1e-6])
         nfev += nfev_k
+        steps += steps_k
     fuel = sp.fuel_rate(out["omega_e"], out["p_i"], P)
     tracking = check_tracking(cyc, t, out["v"])
-    stats = {"wall_time": _time.perf_counter() - started, "ode_rhs_evaluations": nfev,
+    stats = {"wall_time": _time.perf_counter() - started, "ode_rhs_evaluations": nfev, "ode_steps": steps,
              "grid_points": n, "solver": "LSODA", "tracking": tracking}
     notes = ["tracking: " + tracking.summary()]
     return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],

@@ -1,0 +1,481 @@
+"""Benchmark suite: inverse vs forward dynamic simulation, the analogue of the paper's Table II.
+
+Fröberg & Nielsen (2008, Sec. V-D) time 26 combinations of power-train model, driver model
+and drive cycle. Ours: the stiff (SP) and flexible (FP) power trains, each for the default
+sedan and a light car with a small engine, x three driver tunings (an implicit-driver
+constant ``a`` for the inverse paired with PID gains for the forward method), x NEDC and
+FTP-75 = 24 combinations, plus the diesel gas-flow model (DE) on its set-point table in three
+set-ups (stable inversion against a forward replay of the inverse inputs) = 27.
+
+For every run: wall time (median of the repeats), integration steps, right-hand-side
+evaluations, the solver, fuel and tracking; for every combination the forward/inverse ratio
+of wall time and steps, measured in the same run (the machines are noisy: never compare with
+numbers from another run). Inverse and forward use the same relative tolerance (``--rtol``).
+Then the FMUs through fmpy, each in a fresh Python process (``FMU2Slave``; the clock runs
+from ``fmi2Instantiate`` through the last ``fmi2DoStep``, initialisation included, unzipping
+and loading the binary excluded): the first run in the process ("cold", the FMU imports the
+package) and the median of the later ones ("warm", what a host running many simulations sees).
+Last, the issue's performance targets, each with the measured value.
+
+Usage (from the project root; the FMUs from ``python build_fmus.py`` in dist/fmus)::
+
+    .venv/bin/python bench/benchmark.py            # everything, 3 repeats (~20 min on 2 cores)
+    .venv/bin/python bench/benchmark.py --quick    # 1 repeat, 5 combinations, SP FMU only (~1 min)
+
+Writes bench/results/benchmark.json (everything), benchmark.csv (one row per run) and
+benchmark.md (the tables; ``bench/make_results.py`` puts them into docs/results.md).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "bench" / "results"
+FMU_DIR = ROOT / "dist" / "fmus"
+FMU_STEP = 0.1          # [s] communication step of the SP/FP FMUs (the issue's NEDC at 0.1 s)
+DE_FMU_STEP = 0.01      # [s] DE: the set-point table lasts 20 s
+
+sys.path.insert(0, str(ROOT / "src"))
+
+
+# --------------------------------------------------------------------------- the grid
+
+@dataclass(frozen=True)
+class Tuning:
+    """A driver tuning: the implicit driver's ``a`` for the inverse, PID gains for the forward run."""
+    name: str
+    a: float        # [s]
+    kp: float       # [m2/(m/s)]
+    ki: float       # [m2/m]
+
+
+#: D1 is the paper's (a = 5 s; Kp = 8e-5, Ki = 1e-6, Kd = 0); D2 tracks tighter, D3 looser,
+#: with the PID gains scaled by the same factor 2 as the inverse 1/a roughly.
+TUNINGS = (Tuning("D1", 5.0, 8e-5, 1e-6), Tuning("D2", 3.0, 1.6e-4, 2e-6), Tuning("D3", 8.0, 4e-5, 5e-7))
+CYCLES = ("NEDC", "FTP75")
+LIGHT = {"engine_displacement": 1.6e-3, "vehicle_mass": 1100.0}   # the paper's 1.6 L / 1100 kg car
+
+
+def vehicles() -> dict:
+    """Vehicle label -> (model, parameters)."""
+    from invdyn.fp import FPParams
+    from invdyn.sp import SPParams
+    return {"SP sedan": ("SP", SPParams()), "SP light": ("SP", replace(SPParams(), **LIGHT)),
+            "FP sedan": ("FP", FPParams()), "FP light": ("FP", replace(FPParams(), **LIGHT))}
+
+
+#: DE set-ups on the DE_DEMO set-point table: (label, a [s], grid step [s]).
+DE_SETUPS = (("DE a=1.0 dt=5ms", 1.0, 0.005), ("DE a=0.5 dt=5ms", 0.5, 0.005), ("DE a=1.0 dt=2ms", 1.0, 0.002))
+
+
+# --------------------------------------------------------------------------- measuring
+
+def timed(fn, repeats: int):
+    """(wall times [s] of `repeats` calls, the last call's result)."""
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - start)
+    return times, result
+
+
+def _tracking(result, cycle) -> dict:
+    report = result.stats["tracking"]
+    return {"inside_band": bool(report.inside), "band_excess_kmh": float(report.max_excess) * 3.6,
+            "saturated_s": float(sum(s.end - s.start for s in result.saturations))}
+
+
+def _row(case: dict, method: str, times: list, steps: int, rhs: int, solver: str, extra: dict) -> dict:
+    return {**case, "method": method, "wall_s": statistics.median(times), "wall_all_s": times,
+            "steps": int(steps), "rhs_evaluations": int(rhs), "solver": solver, **extra}
+
+
+def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, repeats: int, rtol: float) -> list:
+    """The inverse (walker and, for SP, the compiled path) and forward PID runs of one combination."""
+    from invdyn.batch import simulate_inverse_compiled
+    from invdyn.cycles import load_cycle
+    from invdyn.forward import PIDDriver, simulate_forward_pid
+    from invdyn.fp_forward import simulate_forward_pid_fp
+    from invdyn.inverse import simulate_inverse
+
+    cycle = load_cycle(cycle_name)
+    case = {"combination": f"{label} / {tuning.name} / {cycle_name}", "model": model, "vehicle": label,
+            "tuning": tuning.name, "cycle": cycle_name, "simulated_s": cycle.duration}
+    rows = []
+
+    times, r = timed(lambda: simulate_inverse(cycle, P, a=tuning.a, rtol=rtol), repeats)
+    st = r.stats
+    rows.append(_row(case, "inverse", times, st["ode_steps"] + st["exponential_steps"], st["ode_rhs_evaluations"],
+                     "static on the grid + exponential (zero dynamics) + LSODA (brake, saturated phases)",
+                     {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
+                      "grid_points": st["grid_points"], **_tracking(r, cycle)}))
+    if model == "SP":
+        simulate_inverse_compiled(cycle, P, a=tuning.a)           # compile or load the numba cache
+        times, r = timed(lambda: simulate_inverse_compiled(cycle, P, a=tuning.a), max(repeats, 7))
+        st = r.stats
+        rows.append(_row(case, "inverse compiled", times, st["ode_steps"], st["ode_rhs_evaluations"], st["solver"],
+                         {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
+                          "grid_points": st["grid_points"], "engine": st["engine"], **_tracking(r, cycle)}))
+    driver = PIDDriver(kp=tuning.kp, ki=tuning.ki, kd=0.0)
+    forward = simulate_forward_pid if model == "SP" else simulate_forward_pid_fp
+    times, r = timed(lambda: forward(cycle, P, driver, rtol=rtol), repeats)
+    st = r.stats
+    rows.append(_row(case, "forward PID", times, st["ode_steps"], st["ode_rhs_evaluations"], st["solver"],
+                     {"driver": f"Kp = {tuning.kp:g}, Ki = {tuning.ki:g}, Kd = 0",
+                      "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density), "grid_points": st["grid_points"],
+                      **_tracking(r, cycle)}))
+    return rows
+
+
+def run_de(label: str, a: float, dt: float, repeats: int) -> list:
+    """DE stable inversion and the forward replay of its inputs (LSODA, rtol 1e-9)."""
+    from invdyn.de_simulation import load_setpoints, simulate_de_forward, simulate_de_inverse
+
+    table = load_setpoints("DE_DEMO")
+    case = {"combination": f"{label} / DE_DEMO", "model": "DE", "vehicle": "13 L diesel", "tuning": f"a = {a:g} s",
+            "cycle": "DE_DEMO", "simulated_s": table.duration}
+    times, inv = timed(lambda: simulate_de_inverse(table, a=a, dt=dt), repeats)
+    n = len(inv.t)
+    ranges = table.ranges
+    rows = [_row(case, "inverse", times,
+                 # the paper's count: the zero-dynamics sweeps plus the inputs' evaluation
+                 inv.iterations * (n - 1) + n, (inv.iterations + 1) * n,
+                 f"Devasia-Chen-Paden Picard iteration, exact modal steps on a {dt * 1e3:g} ms grid",
+                 {"driver": f"a = {a:g} s", "grid_points": n, "picard_iterations": inv.iterations,
+                  "residual": inv.residual})]
+    times, fwd = timed(lambda: simulate_de_forward(inv.t, inv.inputs["u_egr"], inv.inputs["A_vgt"]), repeats)
+    err = {name: float(np.max(np.abs(fwd[name] - inv.reference[name])) / ranges[name]) for name in ("lambda", "x_egr")}
+    rows.append(_row(case, "forward replay", times, fwd["stats"]["ode_steps"], fwd["stats"]["ode_rhs_evaluations"],
+                     fwd["stats"]["solver"] + ", rtol 1e-9", {"driver": "inverse inputs, open loop", "grid_points": n,
+                                                              "replay_error_of_range": err}))
+    return rows
+
+
+def combinations(rows: list) -> list:
+    """One entry per combination: forward/inverse ratios of wall time and steps."""
+    out = {}
+    for r in rows:
+        out.setdefault(r["combination"], {"combination": r["combination"], "model": r["model"]})[r["method"]] = r
+    table = []
+    for c in out.values():
+        fwd = c.get("forward PID") or c.get("forward replay")
+        entry = {"combination": c["combination"], "model": c["model"]}
+        for method in ("inverse", "inverse compiled"):
+            if method in c and fwd:
+                inv = c[method]
+                key = method.replace(" ", "_")
+                entry[f"{key}_wall_s"] = inv["wall_s"]
+                entry[f"forward_over_{key}_wall"] = fwd["wall_s"] / inv["wall_s"]
+                entry[f"forward_over_{key}_steps"] = fwd["steps"] / max(inv["steps"], 1)
+        entry["forward_wall_s"] = fwd["wall_s"]
+        table.append(entry)
+    return table
+
+
+# --------------------------------------------------------------------------- FMUs (in a child process)
+
+def fmu_plan(quick: bool) -> list:
+    """(inverse FMU, forward FMU, start values, stop time, step) of each FMU benchmark."""
+    plan = [("StiffPowertrainInverse", "StiffPowertrainForward", {"cycle": "NEDC"}, 1180.0, FMU_STEP)]
+    if not quick:
+        plan += [("FlexiblePowertrainInverse", "FlexiblePowertrainForward", {"cycle": "NEDC"}, 1180.0, FMU_STEP),
+                 ("DieselGasFlowInverse", "DieselGasFlowForward", {"setpoints": "DE_DEMO"}, 20.0, DE_FMU_STEP)]
+    return plan
+
+
+#: forward input <- inverse output (the step means where the inverse has them)
+_WIRING = {"A_eff": "A_eff_hold", "brake_force": "brake_force_hold", "gear": "gear", "u_egr": "u_egr", "A_vgt": "A_vgt"}
+
+
+def _fmu_worker(spec: dict) -> dict:
+    """Run in a fresh interpreter: time the inverse FMU, then the forward FMU on its outputs."""
+    import fmpy
+    from fmpy.fmi2 import FMU2Slave
+
+    def open_fmu(name, tmp):
+        path = Path(spec["fmu_dir"]) / f"{name}.fmu"
+        unzipped = fmpy.extract(str(path), unzipdir=os.path.join(tmp, name))
+        md = fmpy.read_model_description(unzipped)
+        return unzipped, md, {v.name: v for v in md.modelVariables}
+
+    def run(unzipped, md, variables, starts, stop, step, inputs=None, record=()):
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=unzipped, modelIdentifier=md.coSimulation.modelIdentifier,
+                          instanceName="bench")
+        n = int(round(stop / step))
+        real_out = [variables[name].valueReference for name in record if variables[name].type == "Real"]
+        int_out = [variables[name].valueReference for name in record if variables[name].type == "Integer"]
+        rows = np.empty((n + 1, len(real_out) + len(int_out)))
+
+        def read():
+            return list(slave.getReal(real_out)) + (list(slave.getInteger(int_out)) if int_out else [])
+        start = time.perf_counter()
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.0, stopTime=stop)
+        slave.enterInitializationMode()
+        for name, value in starts.items():
+            slave.setString([variables[name].valueReference], [value])
+        slave.exitInitializationMode()
+        for k in range(n + 1):
+            if inputs is not None:
+                for name, column in inputs.items():
+                    var = variables[name]
+                    if var.type == "Integer":
+                        slave.setInteger([var.valueReference], [int(column[k])])
+                    else:
+                        slave.setReal([var.valueReference], [float(column[k])])
+            if k == n:
+                break
+            if record:
+                rows[k] = read()
+            slave.doStep(currentCommunicationPoint=k * step, communicationStepSize=step)
+        if record:
+            rows[n] = read()
+        elapsed = time.perf_counter() - start
+        slave.terminate()
+        slave.freeInstance()
+        names = [n_ for n_ in record if variables[n_].type == "Real"] + [n_ for n_ in record if variables[n_].type == "Integer"]
+        return elapsed, {name: rows[:, j] for j, name in enumerate(names)}
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="bench_fmu_") as tmp:
+        for inverse_id, forward_id, starts, stop, step in spec["plan"]:
+            inv = open_fmu(inverse_id, tmp)
+            fwd = open_fmu(forward_id, tmp)
+            fwd_inputs = [name for name, v in fwd[2].items() if v.causality == "input"]
+            record = [_WIRING[name] for name in fwd_inputs] + [n for n in ("v", "lambda_ref") if n in inv[2]]
+            inv_times, fwd_times, outputs = [], [], None
+            for _ in range(spec["repeats"]):
+                seconds, outputs = run(*inv, starts, stop, step, record=record)
+                inv_times.append(seconds)
+            inputs = {name: outputs[_WIRING[name]] for name in fwd_inputs}
+            for _ in range(spec["repeats"]):
+                seconds, replay = run(*fwd, {}, stop, step, inputs=inputs,
+                                      record=[n for n in ("v", "lambda") if n in fwd[2]])
+                fwd_times.append(seconds)
+            check = ("v", "v") if "v" in replay else ("lambda", "lambda_ref")
+            out.append({"inverse_fmu": inverse_id, "forward_fmu": forward_id, "start_values": starts,
+                        "stop_time_s": stop, "step_s": step, "steps": int(round(stop / step)),
+                        "inverse_cold_s": inv_times[0], "inverse_warm_s": statistics.median(inv_times[1:] or inv_times),
+                        "inverse_all_s": inv_times, "forward_cold_s": fwd_times[0],
+                        "forward_warm_s": statistics.median(fwd_times[1:] or fwd_times), "forward_all_s": fwd_times,
+                        "round_trip": {"quantity": check[0], "max_abs_difference": float(
+                            np.max(np.abs(replay[check[0]] - outputs[check[1]])))}})
+    return {"runs": out}
+
+
+def run_fmus(plan: list, repeats: int) -> dict:
+    missing = [name for entry in plan for name in entry[:2] if not (FMU_DIR / f"{name}.fmu").is_file()]
+    if missing:
+        return {"skipped": f"not built: {', '.join(missing)} (run `python build_fmus.py` first)"}
+    spec = {"fmu_dir": str(FMU_DIR), "plan": plan, "repeats": max(repeats, 2)}
+    proc = subprocess.run([sys.executable, __file__, "--fmu-worker", json.dumps(spec)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=1800)
+    if proc.returncode != 0:
+        raise RuntimeError(f"FMU benchmark process failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# --------------------------------------------------------------------------- targets
+
+def targets(rows: list, combos: list, fmus: dict) -> list:
+    """The issue's performance targets against the measured values."""
+    def row(vehicle, cycle, method, tuning="D1"):
+        return next((r for r in rows if r["vehicle"] == vehicle and r["cycle"] == cycle and r["method"] == method
+                     and r["tuning"] == tuning), None)
+
+    def combo(name):
+        return next((c for c in combos if c["combination"] == name), None)
+
+    out = []
+
+    def add(target, measured, ok, how):
+        out.append({"target": target, "measured": measured, "met": ok, "how": how})
+
+    for model, need in (("SP", 100.0), ("FP", 30.0)):
+        c = combo(f"{model} sedan / D1 / NEDC")
+        if c:
+            for key, label in (("inverse", "walker"), ("inverse_compiled", "compiled")):
+                ratio = c.get(f"forward_over_{key}_wall")
+                if ratio is not None:
+                    add(f"{model} inverse vs forward PID wall time >= {need:g}x ({label})", f"{ratio:.1f}x",
+                        ratio >= need, f"NEDC, tuning D1, same rtol, median wall times of this run")
+    for vehicle, method, limit in (("SP sedan", "inverse compiled", 0.005), ("SP sedan", "inverse", 0.005),
+                                   ("FP sedan", "inverse", 0.030)):
+        r = row(vehicle, "NEDC", method)
+        if r:
+            add(f"{vehicle.split()[0]} inverse of NEDC at 10 Hz <= {limit * 1e3:g} ms ({method})",
+                f"{r['wall_s'] * 1e3:.1f} ms", r["wall_s"] <= limit, "in process, median, warm")
+    de = next((r for r in rows if r["model"] == "DE" and r["method"] == "inverse"), None)   # DE_SETUPS[0]: Fig. 10
+    if de:
+        add("DE inverse (Fig. 10 case) <= 0.5 s", f"{de['wall_s']:.3f} s", de["wall_s"] <= 0.5,
+            f"{de['combination']}, in process, median")
+    for run in fmus.get("runs", []):
+        if run["inverse_fmu"] != "DieselGasFlowInverse":
+            add(f"{run['inverse_fmu']} through fmpy, NEDC at {run['step_s']:g} s <= 0.5 s",
+                f"warm {run['inverse_warm_s']:.3f} s, cold {run['inverse_cold_s']:.3f} s",
+                run["inverse_warm_s"] <= 0.5, "fmi2Instantiate .. last fmi2DoStep, fresh process; cold = first run "
+                                              "(imports the package), warm = median of the later runs")
+    peer = RESULTS / "fastsim.json"
+    if peer.is_file():
+        data = json.loads(peer.read_text())
+        summary = data.get("summary") or {}
+        add("SP inverse per simulated second no slower than FASTSim on UDDS", summary.get("measured", "see fastsim.json"),
+            summary.get("met"), "bench/fastsim_peer.py (its own run; ratio measured there in one process)")
+    else:
+        add("SP inverse per simulated second no slower than FASTSim on UDDS", "not measured", None,
+            "run bench/fastsim_peer.py (optional dependency: pip install -e '.[bench]')")
+    return out
+
+
+# --------------------------------------------------------------------------- report
+
+def machine() -> dict:
+    import fmpy
+    import numba
+    import scipy
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    cpu = ""
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(), "load_average_1min": load,
+            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "numba": numba.__version__, "fmpy": fmpy.__version__,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1e3:.1f}" if seconds < 10 else f"{seconds * 1e3:.0f}"
+
+
+def markdown(data: dict) -> str:
+    m = data["machine"]
+    lines = [f"Machine: {m['cpu'] or m['platform']}, {m['cpu_count']} CPUs, load {m['load_average_1min']:.1f} at the start; "
+             f"Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}, fmpy {m['fmpy']}; "
+             f"{m['date']}. {data['repeats']} repeat(s), median; rtol {data['rtol']:g} for inverse and forward.",
+             "", "### Every run", "",
+             "| combination | method | driver | wall [ms] | steps | RHS evals | solver | fuel [L/100 km] | in band |",
+             "|---|---|---|---:|---:|---:|---|---:|---|"]
+    for r in data["rows"]:
+        fuel = f"{r['fuel_l_per_100km']:.3f}" if r.get("fuel_l_per_100km") is not None else "–"
+        band = "–" if "inside_band" not in r else ("yes" if r["inside_band"] else f"no (+{r['band_excess_kmh']:.2f} km/h)")
+        if r.get("saturated_s"):
+            band += f", wide open {r['saturated_s']:.0f} s"
+        lines.append(f"| {r['combination']} | {r['method']} | {r['driver']} | {_ms(r['wall_s'])} | {r['steps']} | "
+                     f"{r['rhs_evaluations']} | {r['solver']} | {fuel} | {band} |")
+    lines += ["", "### Forward / inverse, per combination (same run)", "",
+              "| combination | forward [ms] | inverse [ms] | wall ratio | steps ratio | compiled [ms] | wall ratio |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for c in data["combinations"]:
+        comp = (f"{_ms(c['inverse_compiled_wall_s'])} | {c['forward_over_inverse_compiled_wall']:.0f}x"
+                if "inverse_compiled_wall_s" in c else "– | –")
+        lines.append(f"| {c['combination']} | {_ms(c['forward_wall_s'])} | {_ms(c['inverse_wall_s'])} | "
+                     f"{c['forward_over_inverse_wall']:.1f}x | {c['forward_over_inverse_steps']:.1f}x | {comp} |")
+    fmus = data["fmus"]
+    lines += ["", "### Through the FMUs (fmpy FMU2Slave, fresh process)", ""]
+    if "skipped" in fmus:
+        lines.append(f"Skipped: {fmus['skipped']}.")
+    else:
+        lines += ["| inverse FMU | steps | inverse cold [s] | inverse warm [s] | forward FMU on its outputs, warm [s] | "
+                  "round trip max abs diff |", "|---|---:|---:|---:|---:|---|"]
+        for run in fmus["runs"]:
+            rt = run["round_trip"]
+            unit = " km/h" if rt["quantity"] == "v" else ""
+            value = rt["max_abs_difference"] * (3.6 if unit else 1.0)
+            lines.append(f"| {run['inverse_fmu']} ({', '.join(f'{k}={v}' for k, v in run['start_values'].items())}, "
+                         f"step {run['step_s']:g} s) | {run['steps']} | {run['inverse_cold_s']:.3f} | "
+                         f"{run['inverse_warm_s']:.3f} | {run['forward_warm_s']:.3f} | {rt['quantity']}: {value:.3g}{unit} |")
+    lines += ["", "### Performance targets", "", "| target | measured | met | how |", "|---|---|---|---|"]
+    for t in data["targets"]:
+        met = {True: "yes", False: "**no**", None: "–"}[t["met"]]
+        lines.append(f"| {t['target']} | {t['measured']} | {met} | {t['how']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(path: Path, rows: list):
+    keys = ["combination", "model", "vehicle", "tuning", "cycle", "method", "driver", "wall_s", "steps",
+            "rhs_evaluations", "solver", "fuel_l_per_100km", "grid_points", "inside_band", "band_excess_kmh",
+            "saturated_s", "simulated_s"]
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+# --------------------------------------------------------------------------- main
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="1 repeat, tuning D1, SP/FP sedan on NEDC and FTP-75, one DE "
+                                                         "set-up, the SP FMUs only")
+    ap.add_argument("--repeats", type=int, default=3, help="repeats per run; medians reported (default 3)")
+    ap.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of inverse and forward (default 1e-6)")
+    ap.add_argument("--no-fmu", action="store_true", help="skip the FMU part")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default bench/results)")
+    ap.add_argument("--fmu-worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.repeats = 1
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.fmu_worker:
+        print(json.dumps(_fmu_worker(json.loads(args.fmu_worker))))
+        return 0
+    started = time.perf_counter()
+    info = machine()
+    tunings = TUNINGS[:1] if args.quick else TUNINGS
+    chosen = {k: v for k, v in vehicles().items() if not args.quick or k.endswith("sedan")}
+    setups = DE_SETUPS[:1] if args.quick else DE_SETUPS
+    total = len(chosen) * len(tunings) * len(CYCLES) + len(setups)
+    rows, done = [], 0
+    for label, (model, P) in chosen.items():
+        for tuning in tunings:
+            for cycle_name in CYCLES:
+                done += 1
+                print(f"[{done}/{total}] {label} / {tuning.name} / {cycle_name} ...", flush=True)
+                rows += run_powertrain(label, model, P, tuning, cycle_name, args.repeats, args.rtol)
+    for label, a, dt in setups:
+        done += 1
+        print(f"[{done}/{total}] {label} ...", flush=True)
+        rows += run_de(label, a, dt, args.repeats)
+    combos = combinations(rows)
+    fmus = {"skipped": "--no-fmu"} if args.no_fmu else None
+    if fmus is None:
+        print("FMUs through fmpy (child process) ...", flush=True)
+        fmus = run_fmus(fmu_plan(args.quick), args.repeats)
+    data = {"machine": info, "quick": args.quick, "repeats": args.repeats, "rtol": args.rtol, "rows": rows,
+            "combinations": combos, "fmus": fmus, "targets": targets(rows, combos, fmus),
+            "benchmark_wall_s": time.perf_counter() - started}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "benchmark.json").write_text(json.dumps(data, indent=1, default=str) + "\n")
+    write_csv(args.out / "benchmark.csv", rows)
+    text = markdown(data)
+    (args.out / "benchmark.md").write_text(text)
+    print(text)
+    print(f"wrote {args.out / 'benchmark.json'}, benchmark.csv, benchmark.md in {data['benchmark_wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
