@@ -77,17 +77,53 @@ def kernel(s: np.ndarray, a: float, order: int = 0) -> np.ndarray:
     return bump(np.asarray(s) / a, order) / (norm * a ** (order + 1))
 
 
+@lru_cache(maxsize=1)
+def _table_arrays():
+    """The Hermite tables of Phi0 and Phi1 as one (interval, 8) array of power-basis
+    coefficients (Phi0's four, then Phi1's) and their breakpoints."""
+    _, phi0, phi1 = _integral_tables()
+    return np.ascontiguousarray(np.concatenate([phi0.c, phi1.c]).T), phi0.x
+
+
+def _tables_at(s: np.ndarray, a: float):
+    """u = s/a clipped to [-1, 1], Phi0(u) and Phi1(u): what scipy's PPoly gives, bit for bit.
+
+    The table's breakpoints are uniform, so the interval of each point is computed (and
+    corrected by one where round-off puts it next door) instead of searched, and each cubic
+    is evaluated in the power basis in the order PPoly uses (c3 + c2 h + c1 h^2 + c0 h^3).
+    """
+    coef, x = _table_arrays()
+    u = np.clip(np.asarray(s, dtype=float) / a, -1.0, 1.0)
+    last = len(x) - 2
+    i = ((u + 1.0) * (0.5 * (last + 1))).astype(np.intp)
+    np.clip(i, 0, last, out=i)
+    i -= x[i] > u
+    i += (x[i + 1] <= u) & (i < last)
+    h = u - x[i]
+    h2 = h * h
+    h3 = h2 * h
+    c = np.take(coef, i, axis=0)
+    return (u, c[:, 3] + c[:, 2] * h + c[:, 1] * h2 + c[:, 0] * h3,
+            c[:, 7] + c[:, 6] * h + c[:, 5] * h2 + c[:, 4] * h3)
+
+
 def _smooth_step(s: np.ndarray, a: float) -> np.ndarray:
     """K0(s) = int_{-inf}^{s} k: 0 below -a, 1 above a."""
-    u = np.clip(np.asarray(s) / a, -1.0, 1.0)
-    return _integral_tables()[1](u)
+    return _tables_at(s, a)[1]
 
 
 def _smooth_ramp(s: np.ndarray, a: float) -> np.ndarray:
     """R(s) = int k(sigma) max(s - sigma, 0) dsigma = s K0(s) - int_{-inf}^{s} sigma k."""
-    u = np.clip(np.asarray(s) / a, -1.0, 1.0)
-    _, phi0, phi1 = _integral_tables()
-    return a * (u * phi0(u) - phi1(u))
+    u, phi0, phi1 = _tables_at(s, a)
+    return a * (u * phi0 - phi1)
+
+
+def _search_sorted(tau: np.ndarray, x: np.ndarray, side: str) -> np.ndarray:
+    """``np.searchsorted(tau, x, side)`` for a non-decreasing ``x`` (a time grid), by counting:
+    each breakpoint is searched in ``x`` instead, and the counts are summed up. The same
+    comparisons, so the same integers; cheaper when ``x`` is much longer than ``tau``."""
+    first = np.searchsorted(x, tau, side="left" if side == "right" else "right")
+    return np.cumsum(np.bincount(first, minlength=len(x) + 1)[:-1])
 
 
 class ImplicitDriver:
@@ -130,10 +166,10 @@ class ImplicitDriver:
         """Raw cycle v_c(t): linear between samples, 0 before the start, held after the end. [m/s]"""
         return np.interp(t, self.time, self.speed, left=0.0, right=self.speed[-1])
 
-    def _cycle_slope(self, t) -> np.ndarray:
+    def _cycle_slope(self, t, search=np.searchsorted) -> np.ndarray:
         if len(self._tau) == 0:                                   # a signal at rest throughout
             return np.zeros(np.shape(t))
-        n_before = np.searchsorted(self._tau, t, side="left")   # breakpoints strictly before t
+        n_before = search(self._tau, t, side="left")            # breakpoints strictly before t
         return np.where(n_before > 0, self._slope_after[np.maximum(n_before - 1, 0)], 0.0)
 
     def derivatives(self, t, max_order: int = 2) -> list:
@@ -143,12 +179,12 @@ class ImplicitDriver:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         a, tau, ds = self.a, self._tau, self._ds
         # all (sample, breakpoint) pairs closer than a: compact support makes this linear in size
-        lo = np.searchsorted(tau, t - a, side="right")
-        hi = np.searchsorted(tau, t + a, side="left")
+        search = _search_sorted if len(t) > 64 and bool(np.all(t[1:] >= t[:-1])) else np.searchsorted
+        lo = search(tau, t - a, side="right")
+        hi = search(tau, t + a, side="left")
         counts = hi - lo
         rows = np.repeat(np.arange(len(t)), counts)
-        first = np.repeat(np.cumsum(counts) - counts, counts)
-        cols = lo[rows] + np.arange(len(rows)) - first
+        cols = np.arange(len(rows)) + np.repeat(lo - (np.cumsum(counts) - counts), counts)
         s = t[rows] - tau[cols]
         w = ds[cols]
 
@@ -157,7 +193,7 @@ class ImplicitDriver:
 
         out = [self.cycle_speed(t) + gather(_smooth_ramp(s, a) - np.maximum(s, 0.0))]
         if max_order >= 1:
-            out.append(self._cycle_slope(t) + gather(_smooth_step(s, a) - (s > 0.0)))
+            out.append(self._cycle_slope(t, search) + gather(_smooth_step(s, a) - (s > 0.0)))
         for r in range(2, max_order + 1):
             out.append(gather(kernel(s, a, r - 2)))
         return out

@@ -175,6 +175,16 @@ def check_tracking(cycle: Cycle, t: np.ndarray, v: np.ndarray) -> TrackingReport
     if not np.all(np.isfinite(v)):
         raise ValueError("v must be finite")
     lower, upper = tolerance_band(cycle, t)
+    return band_report(t, v, lower, upper)
+
+
+def band_report(t: np.ndarray, v: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> TrackingReport:
+    """The verdict of :func:`check_tracking` from band edges already computed at `t`.
+
+    For a caller that holds the band on its grid (:func:`tolerance_band` of the cycle at `t`);
+    `t`, `v`, `lower` and `upper` are 1-D float arrays of equal length and are not checked
+    again. [s, m/s]
+    """
     excess = np.maximum(np.maximum(lower - v, v - upper), 0.0)
     outside = excess > EXCESS_EPS
     if not np.any(outside):
