@@ -33,22 +33,28 @@ def bump(u: np.ndarray, order: int = 0) -> np.ndarray:
     (1 - u^2) is kept factored: expanding it loses the sign near |u| = 1 and turns
     0 * inf into NaN.
     """
+    if order not in (0, 1, 2, 3):
+        raise ValueError(f"bump derivatives are implemented up to order 3, not {order}")
+    return _bumps(u, order)[order]
+
+
+def _bumps(u: np.ndarray, max_order: int) -> list:
+    """[phi, phi', ..., phi^(max_order)] at u (max_order <= 3), sharing the exponential."""
     u = np.asarray(u, dtype=float)
     inside = np.abs(u) < 1.0
     w = np.where(inside, (1.0 - u) * (1.0 + u), 1.0)
     phi = np.where(inside, np.exp(-1.0 / w), 0.0)
-    if order == 0:
-        return phi
-    p = -2.0 * u / w**2                      # phi' = phi p
-    if order == 1:
-        return phi * p
-    dp = -2.0 * (w + 4.0 * u**2) / w**3
-    if order == 2:
-        return phi * (p**2 + dp)
-    ddp = -24.0 * u * (w + 2.0 * u**2) / w**4
-    if order == 3:
-        return phi * (p**3 + 3.0 * p * dp + ddp)
-    raise ValueError(f"bump derivatives are implemented up to order 3, not {order}")
+    out = [phi]
+    if max_order >= 1:
+        p = -2.0 * u / w**2                      # phi' = phi p
+        out.append(phi * p)
+    if max_order >= 2:
+        dp = -2.0 * (w + 4.0 * u**2) / w**3
+        out.append(phi * (p**2 + dp))
+    if max_order >= 3:
+        ddp = -24.0 * u * (w + 2.0 * u**2) / w**4
+        out.append(phi * (p**3 + 3.0 * p * dp + ddp))
+    return out
 
 
 @lru_cache(maxsize=1)
@@ -79,20 +85,21 @@ def kernel(s: np.ndarray, a: float, order: int = 0) -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _table_arrays():
-    """The Hermite tables of Phi0 and Phi1 as one (interval, 8) array of power-basis
-    coefficients (Phi0's four, then Phi1's) and their breakpoints."""
+    """The power-basis coefficients of the Hermite tables of Phi0 and Phi1, one contiguous
+    array per power (highest first, as PPoly.c), and their breakpoints."""
     _, phi0, phi1 = _integral_tables()
-    return np.ascontiguousarray(np.concatenate([phi0.c, phi1.c]).T), phi0.x
+    return ([np.ascontiguousarray(c) for c in phi0.c], [np.ascontiguousarray(c) for c in phi1.c], phi0.x)
 
 
-def _tables_at(s: np.ndarray, a: float):
-    """u = s/a clipped to [-1, 1], Phi0(u) and Phi1(u): what scipy's PPoly gives, bit for bit.
+def _tables_at(s: np.ndarray, a: float, ramp: bool = True):
+    """u = s/a clipped to [-1, 1], Phi0(u) and Phi1(u) (None unless ``ramp``): what scipy's
+    PPoly gives, bit for bit.
 
     The table's breakpoints are uniform, so the interval of each point is computed (and
     corrected by one where round-off puts it next door) instead of searched, and each cubic
     is evaluated in the power basis in the order PPoly uses (c3 + c2 h + c1 h^2 + c0 h^3).
     """
-    coef, x = _table_arrays()
+    phi0_c, phi1_c, x = _table_arrays()
     u = np.clip(np.asarray(s, dtype=float) / a, -1.0, 1.0)
     last = len(x) - 2
     i = ((u + 1.0) * (0.5 * (last + 1))).astype(np.intp)
@@ -102,14 +109,16 @@ def _tables_at(s: np.ndarray, a: float):
     h = u - x[i]
     h2 = h * h
     h3 = h2 * h
-    c = np.take(coef, i, axis=0)
-    return (u, c[:, 3] + c[:, 2] * h + c[:, 1] * h2 + c[:, 0] * h3,
-            c[:, 7] + c[:, 6] * h + c[:, 5] * h2 + c[:, 4] * h3)
+
+    def cubic(c):
+        return c[3].take(i) + c[2].take(i) * h + c[1].take(i) * h2 + c[0].take(i) * h3
+
+    return u, cubic(phi0_c), cubic(phi1_c) if ramp else None
 
 
 def _smooth_step(s: np.ndarray, a: float) -> np.ndarray:
     """K0(s) = int_{-inf}^{s} k: 0 below -a, 1 above a."""
-    return _tables_at(s, a)[1]
+    return _tables_at(s, a, ramp=False)[1]
 
 
 def _smooth_ramp(s: np.ndarray, a: float) -> np.ndarray:
@@ -194,8 +203,11 @@ class ImplicitDriver:
         out = [self.cycle_speed(t) + gather(_smooth_ramp(s, a) - np.maximum(s, 0.0))]
         if max_order >= 1:
             out.append(self._cycle_slope(t, search) + gather(_smooth_step(s, a) - (s > 0.0)))
-        for r in range(2, max_order + 1):
-            out.append(gather(kernel(s, a, r - 2)))
+        if max_order >= 2:      # kernel(s, a, r - 2), one exponential for all orders
+            norm = _integral_tables()[0]
+            phis = _bumps(np.asarray(s) / a, max_order - 2)
+            for r in range(2, max_order + 1):
+                out.append(gather(phis[r - 2] / (norm * a ** (r - 1))))
         return out
 
     def __call__(self, t, order: int = 0) -> np.ndarray:
