@@ -1,11 +1,11 @@
-"""Batch inverse simulation of the stiff power train (SP): many parameter sets, one cycle.
+"""Compiled inverse simulation of the stiff power train (SP): many parameter sets, or one.
 
 The solo walker (:func:`invdyn.inverse.simulate_inverse`) is hybrid and adaptive: it finds
 mode switches between grid points by root finding and integrates the brake and saturated
-phases with LSODA at ``rtol = 1e-8``. That costs 0.5-1 s per NEDC run, mostly Python
-overhead. For a sweep this module runs the *same phase logic on the same grid*, compiled with
-numba and parallel over the cases (one case per loop iteration, scalar code), with three
-simplifications that are the whole difference to the solo run:
+phases with LSODA at ``rtol = 1e-8``. That costs 0.5-1.5 s per NEDC run, mostly Python
+overhead. This module runs the *same phase logic on the same grid*, compiled with numba, one
+case per loop iteration (scalar code, parallel over the cases), with three simplifications
+that are the whole difference to the solo run:
 
 * **Switch times between grid points**: throttle -> brake where the required throttle area,
   interpolated linearly between the grid points, crosses the closed throttle; brake ->
@@ -27,24 +27,40 @@ outside saturation, the generated traction inverse written out in closed form (t
 against ``invdyn.generated.sp_inverse``), the sampled gear selector with its braking/neutral
 rules, the blend back onto v_d after each gear change and rejoin (the walker's Taylor
 polynomial times the driver's smooth step), the brake phases at closed throttle (idle area in
-neutral), the fuel integrand max(model flow, idle flow) and the trapezoidal sums. A blend that
-is still active at a brake release is continued from its value and slope there (the walker
-restarts it at the release time between grid points).
+neutral, the holding force at rest), the fuel integrand max(model flow, idle flow) and the
+trapezoidal sums. A blend that is still active at a brake release is continued from its value
+and slope there (the walker restarts it at the release time between grid points).
 
-Cases the kernel cannot finish (a non-finite state) come back flagged and
-:func:`simulate_inverse_batch` reruns them with the solo walker; cases whose closed throttle
-leaks more than idle needs are errors, as in the solo walker. FP is not batched (its traction
-zero dynamics, launch slip and clutch lock-up need the walker's FP rules); FP cases run solo.
+Two entry points share the kernel ``_march`` and the per-cycle :class:`BatchGrid` (the
+smoothed cycle and its derivatives on the grid, the tolerance band, the blend tables):
 
-Agreement with the solo walker (``tests/test_sweep_batch.py``; README *Design-space sweeps*):
-NEDC fuel within 1e-6 relative with and without saturation (tested at 1e-4); heavily
-saturated US06/WLTC cases within 7e-5, the worst found 1.6e-3 (a car that is at wide open for
-a third of US06, where a grazing brake release after a rejoin lands on another grid point).
+* :func:`simulate_inverse_batch`: per-case figures (fuel, distance, tracking) for a sweep.
+* :func:`simulate_inverse_compiled`: one case, the walker's whole :class:`SimulationResult`.
+  The kernel then also traces the inputs at the grid points and at each step's midpoint (the
+  smoothed cycle there by quintic Hermite from the grid; the brake-phase p_i there from the
+  sub-steps), from which the step means ``A_eff_hold`` / ``brake_force_hold`` follow by
+  Simpson as in the walker; engine speed, wheel force and fuel come from :mod:`invdyn.sp`'s
+  vectorised functions. The grid depends only on (cycle, a, dt) and is kept across calls
+  (:func:`shared_grid`; cycles are immutable). A single case runs on one thread.
+
+Cases the kernel cannot finish (a non-finite state) come back flagged; both entry points rerun
+them with the solo walker, and cases whose closed throttle leaks more than idle needs are
+errors, as in the solo walker. FP is not compiled (its traction zero dynamics, launch slip and
+clutch lock-up need the walker's FP rules); FP cases run solo.
+
+Agreement with the solo walker (``tests/test_sweep_batch.py``, ``tests/test_compiled_inverse.py``;
+README *Design-space sweeps*): NEDC fuel within 1e-6 relative with and without saturation
+(tested at 1e-4); heavily saturated US06/WLTC cases within 7e-5, the worst found 1.6e-3 (a car
+that is at wide open for a third of US06, where a grazing brake release after a rejoin lands
+on another grid point). Whole results on NEDC and FTP-75: v within 7e-6 m/s, A_eff within
+6e-10 m2, p_i within 29 Pa, brake force within 1 N, the step means of A_eff within 7.4e-7 m2
+(at the few steps that hold a throttle <-> brake switch; elsewhere round-off).
 """
 from __future__ import annotations
 
 import math
 import time as _time
+from collections import OrderedDict
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -53,8 +69,8 @@ import numpy as np
 from . import sp
 from .cycles import Cycle, with_rest_lead_in
 from .driver import ImplicitDriver, smooth_step_down
-from .results import fuel_per_100km
-from .tracking import tolerance_band
+from .results import Interval, SimulationResult, fuel_per_100km, step_means
+from .tracking import band_report, tolerance_band
 
 try:                                    # numba is a declared dependency; the pure-Python
     import numba                        # fallback keeps the module importable without it
@@ -88,7 +104,7 @@ _SCALARS = ("vehicle_mass", "wheel_radius", "drag_coefficient", "frontal_area", 
             "gas_constant", "heat_capacity_ratio", "volumetric_efficiency", "air_fuel_ratio",
             "fuel_heating_value", "indicated_efficiency", "friction_mep_0", "friction_mep_1",
             "friction_mep_2", "throttle_area_min", "throttle_area_max", "psi_linear_ratio",
-            "idle_fuel_rate")
+            "idle_fuel_rate", "brake_hold_force")
 _IDX = {name: i for i, name in enumerate(_SCALARS)}
 # derived per-case constants appended after the scalars
 _DERIVED = ("p_idle", "A_idle", "crit", "psi_crit", "psi_lin", "c1", "pc", "gain", "kflow", "cq",
@@ -178,6 +194,7 @@ _INVC1 = _IDX["inv_c1"]
 _INVGAIN = _IDX["inv_gain"]
 _INVKF = _IDX["inv_kflow"]
 _INVPA = _IDX["inv_pa"]
+_HOLD = _IDX["brake_hold_force"]
 
 
 @_njit(cache=True, fastmath=True)
@@ -292,28 +309,89 @@ def _blend_ref(k, j, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt):
 @_njit(cache=True, fastmath=True)
 def _can_rejoin(k, n, e0, e1, ratio, pp, vd0, vd1, vd2, S0, S1, S2, dt):
     """The solo walker's test at a saturated grid point: does the throttle path along a blend
-    from the present state stay below wide open for the whole rejoin time?"""
+    from the present state stay below wide open for the whole rejoin time? Returns the
+    verdict and the number of inversions it took."""
     hi = min(n, k + S0.shape[0])
     for kk in range(k, hi):
         y0, y1, y2 = _blend_ref(kk, kk - k, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
         p_tr, A, _ = _traction(y0, y1, y2, ratio, pp)
         if A > pp[32] or p_tr >= pp[19]:
-            return False
-    return True
+            return False, kk - k + 1
+    return True, hi - k
+
+
+@_njit(cache=True, fastmath=True)
+def _brake_steps(p, f0, nsub, dt, py0, py1, y0, y1, area, ratio, pp, want_mid):
+    """The manifold pressure over the fraction [f0, 1] of a grid step at the closed throttle
+    (or ``area``): ``nsub`` exponential Rosenbrock-Euler sub-steps, v on the reference's cubic
+    Hermite between the grid points. With ``want_mid`` also p at the step's midpoint (fraction
+    1/2): where a sub-step ends there, that value; else one extra part-step to it from the
+    sub-step that spans it (off the path); NaN where f0 > 1/2 or not wanted. Returns (p at the end, p at the midpoint,
+    extra part-steps)."""
+    h = (1.0 - f0) * dt / nsub
+    p_mid = np.nan
+    extra = 0
+    for q in range(nsub):
+        s_lo = f0 + (1.0 - f0) * q / nsub
+        s_hi = f0 + (1.0 - f0) * (q + 1) / nsub
+        if not want_mid:
+            pass
+        elif s_lo == 0.5:
+            p_mid = p
+        elif s_lo < 0.5 < s_hi:
+            vm = _hermite(0.5 * (s_lo + 0.5), dt, py0, py1, y0, y1)
+            p_mid = _manifold_step(p, (0.5 - s_lo) * dt, vm, area, ratio, pp)
+            extra += 1
+        sm = f0 + (1.0 - f0) * (q + 0.5) / nsub
+        vm = _hermite(sm, dt, py0, py1, y0, y1)
+        p = _manifold_step(p, h, vm, area, ratio, pp)
+    return p, p_mid, extra
+
+
+@_njit(cache=True, fastmath=True)
+def _held_brake_force(y0, y1, p, ratio, gear, pp):
+    """Brake force on the reference (y0, y1) at manifold pressure p, as the walker reports it:
+    at rest in neutral at least the holding force, never negative. [N]"""
+    F = _brake_force(y0, y1, p, ratio, pp)
+    if gear == 0 and y0 <= 0.0 and F < pp[_HOLD]:
+        F = pp[_HOLD]
+    return max(F, 0.0)
+
+
+@_njit(cache=True, fastmath=True)
+def _brake_force_mid(exact, m0, m1, py0, py1, py2, y0, y1, y2, dt, p, ratio, gear, pp):
+    """The brake force at a step's midpoint as the walker takes it: on the reference's cubic
+    Hermite between the grid points, on the exact reference (m0, m1) while a blend is active
+    (the hold at rest switches on the sign of v there, so the two must not be mixed). [N]"""
+    if exact:
+        return _held_brake_force(m0, m1, p, ratio, gear, pp)
+    return _held_brake_force(_hermite(0.5, dt, py0, py1, y0, y1), _hermite(0.5, dt, py1, py2, y1, y2), p,
+                             ratio, gear, pp)
+
+
+#: Rows of the kernel's per-case trace over the grid (``run_kernel(..., trace=True)``).
+TRACE_ROWS = ("v", "p_i", "gear", "phase", "A_eff", "brake_force", "accel", "A_eff_mid", "brake_force_mid")
+#: Columns of the kernel's per-case counters.
+COUNT_NAMES = ("exponential_steps", "wide_open_substeps", "rhs_evaluations", "inversions", "blends")
 
 
 @_njit(cache=True, parallel=True, fastmath=True)
-def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, S0, S1, S2, substeps,
-           fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out, sat_out, trace):
+def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc, lower, upper,
+           S0, S1, S2, Sm0, Sm1, Sm2, substeps,
+           fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out, sat_out, count_out, trace):
     """The solo walker's phase logic on the grid, one case per (parallel) loop iteration.
 
     Phases as in :mod:`invdyn.inverse`: THROTTLE (v = reference, static inverse), BRAKE
     (closed throttle, or the idle area in neutral; p integrated), SATURATED (wide open,
     (v, p) integrated forward, rejoin tested at each grid point as the walker does).
+    ``vm*`` and ``Sm*`` are the smoothed cycle and the blend tables at the step midpoints:
+    with ``trace`` the inputs there are recorded for the step means (rows ``TRACE_ROWS``).
     """
     ncase = pp.shape[0]
     n = vd0.shape[0]
     nS = S0.shape[0]
+    nSm = Sm0.shape[0]
+    want_mid = trace.shape[0] > 0       # the inputs at the step midpoints only for a trace
     for i in _prange(ncase):
         P = pp[i]
         ng = ngears[i]
@@ -340,6 +418,10 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         excess = 0.0
         nbrake = 0
         nsat = 0
+        n_exp = 0                       # exponential sub-steps of p in brake phases
+        n_wo = 0                        # wide-open sub-steps of (v, p)
+        n_inv = 0                       # evaluations of the static traction inverse
+        n_blend = 0
         prev_f = 0.0
         prev_v = 0.0
         py0 = 0.0
@@ -348,8 +430,19 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         pA = 0.0
         pp_tr = 0.0
         c_y0 = c_y1 = c_y2 = c_ratio = c_p = c_A = c_omega = np.nan      # traction cache
-        s_pin = s_y0 = s_y1 = s_py0 = s_py1 = s_area = s_ratio = s_pout = np.nan   # brake-step cache
+        s_pin = s_y0 = s_y1 = s_py0 = s_py1 = s_area = s_ratio = s_pout = s_pmid = np.nan   # brake-step cache
         for k in range(n):
+            # reference at the midpoint of (t_{k-1}, t_k) with the blend active over that step
+            m_0 = m_1 = m_2 = 0.0
+            m_blend = False
+            if k > 0 and want_mid:
+                m_0, m_1, m_2 = vm0[k - 1], vm1[k - 1], vm2[k - 1]
+                if b_on and 0 <= k - 1 - b_k0 < nSm:
+                    m_blend = True
+                    jm = k - 1 - b_k0
+                    pe = b_e0 + b_e1 * (jm + 0.5) * dt
+                    m_0, m_1, m_2 = (m_0 + pe * Sm0[jm], m_1 + b_e1 * Sm0[jm] + pe * Sm1[jm],
+                                     m_2 + 2.0 * b_e1 * Sm1[jm] + pe * Sm2[jm])
             # reference at k with the active blend
             y0, y1, y2 = vd0[k], vd1[k], vd2[k]
             if b_on:
@@ -360,10 +453,13 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                     b_on = False
             ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]
             check_rejoin = False
+            A_mid = F_mid = np.nan      # the inputs at the midpoint of (t_{k-1}, t_k)
             # (a) arrive at t_k in the current phase and gear
             if k > 0:
                 if sat:
                     v, p = _wide_open(v, p, dt, sat_sub, ratio, P)
+                    n_wo += sat_sub
+                    A_mid, F_mid = a_max, 0.0
                     check_rejoin = True
                 elif not braking:
                     # a constant reference (cruise: v_d = v_c exactly) gives the same inverse:
@@ -372,7 +468,15 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                         p_tr, A, omega = c_p, c_A, c_omega
                     else:
                         p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                        n_inv += 1
                         c_y0, c_y1, c_y2, c_ratio, c_p, c_A, c_omega = y0, y1, y2, ratio, p_tr, A, omega
+                    if not want_mid:
+                        pass
+                    elif m_0 == y0 and m_1 == y1 and m_2 == y2:
+                        A_mid, F_mid = A, 0.0
+                    else:
+                        A_mid, F_mid = _traction(m_0, m_1, m_2, ratio, P)[1], 0.0
+                        n_inv += 1
                     if A > a_max or p_tr >= pa:     # wide open inside (t_{k-1}, t_k]
                         # A grows steeply towards wide open: bisect for the switch time on the
                         # reference interpolated between the grid points (the walker root-finds)
@@ -387,18 +491,23 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                                 hi = mid
                             else:
                                 lo, v, p = mid, m0_, pm
+                        n_inv += 30
+                        if lo < 0.5:         # the midpoint is at wide open
+                            A_mid, F_mid = a_max, 0.0
                         v, p = _wide_open(v, p, (1.0 - lo) * dt, sat_sub, ratio, P)
+                        n_wo += sat_sub
                         sat = True
                         check_rejoin = True
                     elif A < a_min:           # the throttle closes inside (t_{k-1}, t_k]
                         frac = (pA - a_min) / (pA - A) if pA - A > 0.0 else 0.0
                         frac = min(max(frac, 0.0), 1.0)
                         p = pp_tr + frac * (p_tr - pp_tr)
-                        h = (1.0 - frac) * dt / substeps
-                        for q in range(substeps):
-                            sm = frac + (1.0 - frac) * (q + 0.5) / substeps
-                            vm = _hermite(sm, dt, py0, py1, y0, y1)
-                            p = _manifold_step(p, h, vm, a_min, ratio, P)
+                        p, p_half, extra = _brake_steps(p, frac, substeps, dt, py0, py1, y0, y1, a_min, ratio, P, want_mid)
+                        n_exp += substeps + extra
+                        if p_half == p_half:  # the midpoint is in the brake phase
+                            A_mid = a_min
+                            F_mid = _brake_force_mid(m_blend, m_0, m_1, py0, py1, py2, y0, y1, y2, dt, p_half,
+                                                     ratio, gear, P)
                         braking = True
                     else:
                         p, pA, pp_tr = p_tr, A, p_tr
@@ -407,15 +516,16 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                     # at rest or at a steady state the step repeats itself: reuse it (exact)
                     if p == s_pin and y0 == s_y0 and y1 == s_y1 and py0 == s_py0 and py1 == s_py1 \
                             and area == s_area and ratio == s_ratio:
-                        p = s_pout
+                        p, p_half = s_pout, s_pmid
                     else:
                         s_pin, s_y0, s_y1, s_py0, s_py1, s_area, s_ratio = p, y0, y1, py0, py1, area, ratio
-                        h = dt / substeps
-                        for q in range(substeps):
-                            sm = (q + 0.5) / substeps
-                            vm = _hermite(sm, dt, py0, py1, y0, y1)
-                            p = _manifold_step(p, h, vm, area, ratio, P)
-                        s_pout = p
+                        p, p_half, extra = _brake_steps(p, 0.0, substeps, dt, py0, py1, y0, y1, area, ratio, P, want_mid)
+                        n_exp += substeps + extra
+                        s_pout, s_pmid = p, p_half
+                    if want_mid:
+                        A_mid = area
+                        F_mid = _brake_force_mid(m_blend, m_0, m_1, py0, py1, py2, y0, y1, y2, dt, p_half,
+                                                 ratio, gear, P)
                     if gear != 0 and _brake_force(y0, y1, p, ratio, P) < -_RELEASE:
                         # released inside (t_{k-1}, t_k]: the state is continuous, throttle from here
                         if b_on:        # a blend still active continues from its value now
@@ -427,6 +537,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                             y2 = vd2[k]
                         braking = False
                         p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                        n_inv += 1
                         if A > a_max or p_tr >= pa:
                             sat = True
                             v = y0
@@ -466,8 +577,10 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                         y0, y1, y2 = vd0[k], vd1[k], vd2[k]
                     else:
                         b_on, b_k0, b_e0, b_e1 = True, k, e0, e1
+                        n_blend += 1
                         y0, y1, y2 = _blend_ref(k, 0, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
                     p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    n_inv += 1
                     if A > a_max or p_tr >= pa:     # decided at the grid point: wide open from here
                         sat = True
                         v = y0
@@ -483,11 +596,16 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                 tiny = abs(e0) < _TINY * (1.0 + abs(vd0[k])) and abs(e1) < _TINY * (1.0 + abs(vd1[k]))
                 if tiny:
                     e0 = e1 = 0.0
-                if _can_rejoin(k, n, e0, e1, ratio, P, vd0, vd1, vd2, S0, S1, S2, dt):
+                ok, tried = _can_rejoin(k, n, e0, e1, ratio, P, vd0, vd1, vd2, S0, S1, S2, dt)
+                n_inv += tried
+                if ok:
                     sat = False
                     b_on, b_k0, b_e0, b_e1 = (not tiny), k, e0, e1
+                    if not tiny:
+                        n_blend += 1
                     y0, y1, y2 = _blend_ref(k, 0, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
                     p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    n_inv += 1
                     if A < a_min:
                         braking = True
                     else:
@@ -509,15 +627,28 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
                 fuel += 0.5 * (f + prev_f) * dt
                 dist += 0.5 * (v + prev_v) * dt
             prev_f, prev_v = f, v
+            if sat:
+                py0, py1, py2 = v, _accel_implied(v, p, ratio, P), 0.0
+            else:
+                py0, py1, py2 = y0, y1, y2
             if trace.shape[0]:
                 trace[i, 0, k] = v
                 trace[i, 1, k] = p
                 trace[i, 2, k] = gear
                 trace[i, 3, k] = 2 if sat else (1 if braking else 0)
-            if sat:
-                py0, py1, py2 = v, _accel_implied(v, p, ratio, P), 0.0
-            else:
-                py0, py1, py2 = y0, y1, y2
+                if sat:
+                    trace[i, 4, k], trace[i, 5, k] = a_max, 0.0
+                elif braking:
+                    trace[i, 4, k] = P[_AIDLE] if gear == 0 else a_min
+                    trace[i, 5, k] = _held_brake_force(y0, y1, p, ratio, gear, P)
+                else:
+                    trace[i, 4, k], trace[i, 5, k] = pA, 0.0
+                trace[i, 6, k] = py1
+                if k > 0:
+                    trace[i, 7, k - 1] = A_mid
+                    trace[i, 8, k - 1] = F_mid
+                trace[i, 7, k] = np.nan
+                trace[i, 8, k] = np.nan
             d = abs(v - vc[k])
             if d > dev:
                 dev = d
@@ -531,6 +662,11 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vc, lower, upper, 
         flag_out[i] = flag
         brake_out[i] = nbrake
         sat_out[i] = nsat
+        count_out[i, 0] = n_exp
+        count_out[i, 1] = n_wo
+        count_out[i, 2] = n_exp + 2 * n_wo
+        count_out[i, 3] = n_inv
+        count_out[i, 4] = n_blend
 
 
 # ----------------------------------------------------------------------------- Python side
@@ -567,10 +703,11 @@ class BatchResult:
     case_time: np.ndarray
 
 
-def _blend_tables(dt: float, T: float):
-    """S(x), S'(x)/T, S''(x)/T^2 at x = j dt / T for j = 0, 1, ... while x <= 1."""
-    m = int(np.floor(T / dt + 1e-9)) + 1
-    x = np.arange(m) * dt / T
+def _blend_tables(dt: float, T: float, offset: float = 0.0):
+    """S(x), S'(x)/T, S''(x)/T^2 at x = (j + offset) dt / T for j = 0, 1, ... while x <= 1
+    (offset 0: the grid points after a blend's start; 1/2: the step midpoints)."""
+    m = max(int(np.floor(T / dt - offset + 1e-9)) + 1, 0)
+    x = (np.arange(m) + offset) * dt / T
     return (smooth_step_down(x, 0), smooth_step_down(x, 1) / T, smooth_step_down(x, 2) / T**2)
 
 
@@ -619,22 +756,63 @@ def case_table(params: list) -> tuple:
     return pp, ratios, ups, downs, ng
 
 
+def _midpoints(f, f1, f2, h):
+    """Quintic Hermite interpolant at the midpoint of each grid step from f, f' and f'' at both
+    ends (exact for polynomials of degree 5)."""
+    return (0.5 * (f[:-1] + f[1:]) + (5.0 / 32.0) * h * (f1[:-1] - f1[1:])
+            + (h * h / 64.0) * (f2[:-1] + f2[1:]))
+
+
 class BatchGrid:
-    """The shared part of a batch on one cycle: grid, smoothed cycle, band, blend tables."""
+    """The shared part of a batch on one cycle: grid, smoothed cycle (at the grid points and at
+    the step midpoints, where the walker takes the inputs for the step means), band, blend tables.
+
+    It depends on (cycle, a, dt) only; :func:`shared_grid` keeps recent ones. Its arrays are
+    read by the kernel and shared between calls: do not modify them.
+    """
 
     def __init__(self, cycle: Cycle, a: float = 5.0, dt: float = 0.1, rejoin_time: float = _SP_REJOIN):
         if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
             raise ValueError(f"dt must be in (0, 1] s, got {dt}")
-        self.cycle, self.a, self.dt = cycle, a, dt
+        self.cycle, self.a, self.dt, self.rejoin_time = cycle, a, dt, rejoin_time
         cyc = with_rest_lead_in(cycle, a)
         self.lead_cycle = cyc
         driver = ImplicitDriver(cyc.time, cyc.speed, a)
         n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
         self.t = np.arange(n) * dt
-        self.vd0, self.vd1, self.vd2 = (np.ascontiguousarray(x) for x in driver.derivatives(self.t, 2))
+        Y = driver.derivatives(self.t, 4)
+        self.vd0, self.vd1, self.vd2 = (np.ascontiguousarray(x) for x in Y[:3])
+        # at the midpoints t_k + dt/2: quintic Hermite from the grid (each derivative from itself
+        # and the next two; error about dt^6 |v_d^(r+6)| / 46080, round-off at dt = 0.1 s), at a
+        # tenth of the cost of evaluating the driver there (which the walker does)
+        self.vm0, self.vm1, self.vm2 = (_midpoints(Y[r], Y[r + 1], Y[r + 2], dt) for r in range(3))
         self.vc = np.ascontiguousarray(cyc.speed_at(self.t))
         self.lower, self.upper = (np.ascontiguousarray(x) for x in tolerance_band(cyc, self.t))
         self.S0, self.S1, self.S2 = (np.ascontiguousarray(x) for x in _blend_tables(dt, rejoin_time))
+        self.Sm0, self.Sm1, self.Sm2 = (np.ascontiguousarray(x) for x in _blend_tables(dt, rejoin_time, 0.5))
+
+
+_GRIDS: OrderedDict = OrderedDict()     # (id(cycle), a, dt) -> BatchGrid, most recent last
+_GRIDS_KEPT = 8
+
+
+def shared_grid(cycle: Cycle, a: float = 5.0, dt: float = 0.1) -> BatchGrid:
+    """The :class:`BatchGrid` of (cycle, a, dt), built on first use and kept for the next calls.
+
+    A cycle is immutable (a frozen dataclass with read-only arrays), so its grid depends only
+    on the cycle object, a and dt. The grid holds the cycle, so the id in the key cannot be
+    reused while the entry lives; the last few grids are kept.
+    """
+    key = (id(cycle), float(a), float(dt))
+    grid = _GRIDS.get(key)
+    if grid is None or grid.cycle is not cycle:
+        grid = BatchGrid(cycle, a, dt)
+        _GRIDS[key] = grid
+        while len(_GRIDS) > _GRIDS_KEPT:
+            _GRIDS.popitem(last=False)
+    else:
+        _GRIDS.move_to_end(key)
+    return grid
 
 
 def set_threads(n: int | None):
@@ -647,19 +825,39 @@ def set_threads(n: int | None):
 def run_kernel(grid: BatchGrid, params: list, substeps: int = 2, trace: bool = False):
     """Run the compiled kernel on SPParams ``params``; raw per-case arrays.
 
-    With ``trace`` the last item is an array (cases, 4, grid) of v [m/s], p_i [Pa], gear and
-    phase (0 throttle, 1 brake, 2 saturated) on the grid; else an empty array.
+    Returns fuel [kg], distance [m], max |v - v_c| [m/s], band excess [m/s], flags, brake and
+    saturated grid points, the trace and the counters (cases, ``COUNT_NAMES``): the brake
+    phases' exponential sub-steps, the wide-open sub-steps, the right-hand-side evaluations of
+    both (one of dp/dt per exponential step, two of (dv/dt, dp/dt) per wide-open sub-step),
+    the evaluations of the traction inverse and the blends started. With ``trace`` the trace is
+    an array (cases, ``len(TRACE_ROWS)``, grid) of v [m/s], p_i [Pa], gear, phase (0 throttle,
+    1 brake, 2 saturated), A_eff [m2], brake force [N] and the reference acceleration (the
+    model's at wide open) [m/s2] at the grid points, and A_eff and the brake force at the
+    midpoint of the step that starts there (NaN at the last point); else an empty array.
     """
     pp, ratios, ups, downs, ng = case_table(params)
     n = len(params)
     out = [np.zeros(n) for _ in range(4)] + [np.zeros(n, dtype=np.int64) for _ in range(3)]
+    counts = np.zeros((n, len(COUNT_NAMES)), dtype=np.int64)
     invalid = ~(pp[:, _IDX["A_idle"]] > pp[:, _IDX["throttle_area_min"]])
-    tr = np.zeros((n, 4, len(grid.t)) if trace else (0, 4, 0))
-    if n:
-        _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vc, grid.lower, grid.upper,
-               grid.S0, grid.S1, grid.S2, int(substeps), *out, tr)
+    rows = len(TRACE_ROWS)
+    tr = np.zeros((n, rows, len(grid.t)) if trace else (0, rows, 0))
+    if n == 1 and HAVE_NUMBA and numba.get_num_threads() > 1:
+        # one case runs on one thread: waking the pool only adds latency (ms on a busy machine)
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vm0, grid.vm1, grid.vm2,
+                   grid.vc, grid.lower, grid.upper, grid.S0, grid.S1, grid.S2, grid.Sm0, grid.Sm1, grid.Sm2,
+                   int(substeps), *out, counts, tr)
+        finally:
+            numba.set_num_threads(threads)
+    elif n:
+        _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vm0, grid.vm1, grid.vm2,
+               grid.vc, grid.lower, grid.upper, grid.S0, grid.S1, grid.S2, grid.Sm0, grid.Sm1, grid.Sm2,
+               int(substeps), *out, counts, tr)
     out[4][invalid] = INVALID
-    return out + [tr]
+    return out + [tr, counts]
 
 
 def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: float = 0.1, substeps: int = 2,
@@ -682,7 +880,7 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
             raise TypeError(f"the batch path takes SPParams only, got {type(P).__name__}")
     started = _time.perf_counter()
     grid = grid or BatchGrid(cycle, a, dt)
-    fuel, dist, dev, excess, flags, nbrake, nsat, _ = run_kernel(grid, params, substeps)
+    fuel, dist, dev, excess, flags, nbrake, nsat = run_kernel(grid, params, substeps)[:7]
     n = len(params)
     density = np.array([P.fuel_density for P in params])
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -725,3 +923,93 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
     return BatchResult(fuel_mass=fuel, distance=dist, fuel_l_per_100km=l100, max_deviation=dev, band_excess=excess,
                        saturation_time=sat, engine=engine, flags=flag_names, errors=errors, brake_points=nbrake,
                        wall_time=_time.perf_counter() - started, case_time=case_time)
+
+
+# ----------------------------------------------------------------------------- one case, whole result
+def _saturation_intervals(t, deviation, saturated) -> list:
+    """The walker's saturation records: runs of consecutive saturated grid points, each with
+    its largest |v - v_d|."""
+    idx = np.flatnonzero(saturated)
+    if not len(idx):
+        return []
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    return [Interval(float(t[r[0]]), float(t[r[-1]]), float(deviation[r].max())) for r in runs]
+
+
+def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
+                              grid: BatchGrid | None = None, substeps: int = 2) -> SimulationResult:
+    """Inverse simulation of SP over ``cycle`` through the compiled kernel: the result of
+    :func:`invdyn.inverse.simulate_inverse`, with its fields, notes and statistics.
+
+    The kernel walks the walker's phases on the same grid with the fixed-step schemes of this
+    module (module docstring: the differences are the switch times inside a grid step and the
+    fixed-step brake and wide-open phases). A case it cannot finish (a non-finite state) or
+    whose idle is invalid is rerun by the walker; ``stats["engine"]`` says which ran
+    (``"compiled"`` or ``"walker (fallback)"``).
+
+    Parameters
+    ----------
+    cycle : the drive cycle.
+    params : :class:`invdyn.sp.SPParams` (default: the stiff sedan); other models: TypeError.
+    a : tracking time constant of the implicit driver. [s]
+    dt : grid step. [s]
+    grid : a prepared :class:`BatchGrid` of this cycle, a and dt; default :func:`shared_grid`.
+    substeps : exponential sub-steps of the manifold pressure per grid step in brake phases
+        (wide open: 8 times as many).
+    """
+    P = sp.SPParams() if params is None else params
+    if type(P) is not sp.SPParams:
+        raise TypeError(f"the compiled inverse takes SPParams only, got {type(P).__name__} "
+                        f"(other power trains: invdyn.inverse.simulate_inverse)")
+    started = _time.perf_counter()
+    if grid is None:
+        grid = shared_grid(cycle, a, dt)
+    elif grid.cycle is not cycle or grid.a != a or grid.dt != dt or grid.rejoin_time != _SP_REJOIN:
+        raise ValueError("grid was prepared for another cycle, a or dt")
+    out = run_kernel(grid, [P], substeps, trace=True)
+    flag, trace, counts = int(out[4][0]), out[7][0], out[8][0]
+    if flag != OK:
+        from .inverse import simulate_inverse
+        r = simulate_inverse(cycle, P, a=a, dt=dt)
+        r.stats.update(engine="walker (fallback)", fallback_reason=FLAG_NAMES[flag],
+                       solver="adaptive walker: root-found switches, LSODA brake and saturated phases",
+                       wall_time=_time.perf_counter() - started)
+        return r
+    v, p_i, gear, phase, A_eff, brake_force, accel, A_mid, F_mid = trace
+    gear = gear.astype(int)
+    t = grid.t
+    omega_e = sp.engine_speed_at(v, sp.total_ratio(gear, P), P)[0]
+    base_mass = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+    F_wheel = np.where(gear > 0, base_mass * accel + sp.road_load(v, P)[0] + brake_force, 0.0)
+    fuel = sp.fuel_rate(omega_e, p_i, P)
+    fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel[1:] + fuel[:-1]) * dt)])
+    distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+    saturations = _saturation_intervals(t, np.abs(v - grid.vd0), phase == 2)
+    notes = []
+    if grid.lead_cycle.idle_prepended > 0.0:
+        notes.append(f"{grid.lead_cycle.idle_prepended:.1f} s of idle prepended so that the cycle is at rest "
+                     f"for a = {a} s at its start")
+    tracking = band_report(t, v, grid.lower, grid.upper)
+    notes.append("tracking: " + tracking.summary())
+    if saturations:
+        worst = max(s.max_deviation for s in saturations)
+        notes.append(f"throttle saturated at wide open in {len(saturations)} interval(s), "
+                     f"largest speed deviation {worst * 3.6:.2f} km/h")
+    n_exp, n_wo, n_rhs, n_inv, n_blend = (int(c) for c in counts)
+    modes = np.bincount(phase.astype(np.intp), minlength=3)
+    stats = {"engine": "compiled",
+             "solver": (f"fixed-step exponential Rosenbrock-Euler, {substeps} substeps per grid step (brake); "
+                        f"explicit midpoint in v with exponential Rosenbrock-Euler in p_i, {8 * substeps} "
+                        f"substeps (wide open); static inverse elsewhere"),
+             "ode_steps": n_exp + n_wo, "ode_rhs_evaluations": n_rhs, "ode_solves": 0,
+             "exponential_steps": n_exp, "wide_open_substeps": n_wo, "inversions": n_inv,
+             "blends": n_blend, "lockup_times": [], "grid_points": len(t), "model": "SP",
+             "modes": {"throttle": int(modes[0]), "brake": int(modes[1]), "saturated": int(modes[2])},
+             "tracking": tracking}
+    result = SimulationResult(t=t.copy(), v_ref=grid.vd0.copy(), v=v, A_eff=A_eff, brake_force=brake_force, gear=gear,
+                              omega_e=omega_e, p_i=p_i, F_wheel=F_wheel, fuel_rate=fuel, fuel_mass=fuel_mass,
+                              distance=distance, A_eff_hold=step_means(A_eff, A_mid),
+                              brake_force_hold=step_means(brake_force, F_mid), saturations=saturations,
+                              notes=notes, stats=stats)
+    stats["wall_time"] = _time.perf_counter() - started
+    return result
