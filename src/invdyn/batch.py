@@ -975,9 +975,14 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
                        solver="adaptive walker: root-found switches, LSODA brake and saturated phases",
                        wall_time=_time.perf_counter() - started)
         return r
+    return _result_from_trace(grid, P, trace, counts, substeps, started)
+
+
+def _result_from_trace(grid: BatchGrid, P: sp.SPParams, trace, counts, substeps: int, started: float):
+    """The walker's :class:`SimulationResult` from one case's kernel trace and counters."""
     v, p_i, gear, phase, A_eff, brake_force, accel, A_mid, F_mid = trace
     gear = gear.astype(int)
-    t = grid.t
+    t, dt, a = grid.t, grid.dt, grid.a
     omega_e = sp.engine_speed_at(v, sp.total_ratio(gear, P), P)[0]
     base_mass = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
     F_wheel = np.where(gear > 0, base_mass * accel + sp.road_load(v, P)[0] + brake_force, 0.0)
