@@ -34,9 +34,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-from invdyn import batch, sp  # noqa: E402
-from invdyn.cycles import load_cycle  # noqa: E402
-from invdyn.inverse import simulate_inverse  # noqa: E402
+from invdyn import batch, sp
+from invdyn.cycles import load_cycle
+from invdyn.inverse import simulate_inverse
 
 
 def timed(fn, repeats: int) -> list:
@@ -52,6 +52,38 @@ def fmt(times: list) -> str:
     return f"{statistics.median(times) * 1e3:9.2f} ms  [{min(times) * 1e3:8.2f}]"
 
 
+def bench_cycle(name: str, P, a: float, dt: float, repeats: int, walker_repeats: int) -> None:
+    """Print the figures of one cycle."""
+    cycle = load_cycle(name)
+    t0 = time.perf_counter()
+    r = batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt)
+    first = time.perf_counter() - t0
+    grid = batch.shared_grid(cycle, a, dt)
+    kept = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt), repeats)
+    built = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt,
+                                                          grid=batch.BatchGrid(cycle, a, dt)), repeats)
+    setup = timed(lambda: batch.BatchGrid(cycle, a, dt), repeats)
+    kernel = timed(lambda: batch.run_kernel(grid, [P], 2, trace=True), repeats)
+    out = batch.run_kernel(grid, [P], 2, trace=True)
+    assembly = timed(lambda: batch._result_from_trace(grid, P, out[7][0], out[8][0], 2, 0.0), repeats)
+    walker = timed(lambda: simulate_inverse(cycle, P, a=a, dt=dt), walker_repeats)
+    w = simulate_inverse(cycle, P, a=a, dt=dt)
+    wm = statistics.median(walker)
+    print(f"\n{name}: {r.stats['grid_points']} grid points, engine {r.stats['engine']}, "
+          f"fuel {r.fuel_l_per_100km(P.fuel_density):.4f} L/100 km (walker {w.fuel_l_per_100km(P.fuel_density):.4f})")
+    print(f"  first call             {first * 1e3:9.2f} ms")
+    print(f"  compiled, grid kept    {fmt(kept)}   walker / this {wm / statistics.median(kept):7.0f}x")
+    print(f"  compiled, grid built   {fmt(built)}   walker / this {wm / statistics.median(built):7.0f}x")
+    print(f"    grid set-up          {fmt(setup)}")
+    print(f"    kernel (with trace)  {fmt(kernel)}")
+    print(f"    assembly             {fmt(assembly)}")
+    print(f"  walker                 {fmt(walker)}")
+    st = r.stats
+    print(f"  compiled: {st['ode_steps']} fixed steps, {st['ode_rhs_evaluations']} RHS evaluations, "
+          f"{st['inversions']} static inversions; walker: {w.stats['ode_steps']} LSODA steps, "
+          f"{w.stats['ode_rhs_evaluations']} RHS evaluations in {w.stats['ode_solves']} solves")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", nargs="+", default=["NEDC", "FTP75"])
@@ -65,34 +97,7 @@ def main(argv=None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; a = {args.a} s, dt = {args.dt} s; "
           f"median [min] of {repeats} (walker {args.walker_repeats})")
     for name in args.cycles:
-        cycle = load_cycle(name)
-        t0 = time.perf_counter()
-        r = batch.simulate_inverse_compiled(cycle, P, a=args.a, dt=args.dt)
-        first = time.perf_counter() - t0
-        grid = batch.shared_grid(cycle, args.a, args.dt)
-        kept = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=args.a, dt=args.dt), repeats)
-        built = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=args.a, dt=args.dt,
-                                                              grid=batch.BatchGrid(cycle, args.a, args.dt)), repeats)
-        setup = timed(lambda: batch.BatchGrid(cycle, args.a, args.dt), repeats)
-        kernel = timed(lambda: batch.run_kernel(grid, [P], 2, trace=True), repeats)
-        out = batch.run_kernel(grid, [P], 2, trace=True)
-        assembly = timed(lambda: batch._result_from_trace(grid, P, out[7][0], out[8][0], 2, 0.0), repeats)
-        walker = timed(lambda: simulate_inverse(cycle, P, a=args.a, dt=args.dt), args.walker_repeats)
-        w = simulate_inverse(cycle, P, a=args.a, dt=args.dt)
-        wm = statistics.median(walker)
-        print(f"\n{name}: {r.stats['grid_points']} grid points, engine {r.stats['engine']}, "
-              f"fuel {r.fuel_l_per_100km(P.fuel_density):.4f} L/100 km (walker {w.fuel_l_per_100km(P.fuel_density):.4f})")
-        print(f"  first call             {first * 1e3:9.2f} ms")
-        print(f"  compiled, grid kept    {fmt(kept)}   walker / this {wm / statistics.median(kept):7.0f}x")
-        print(f"  compiled, grid built   {fmt(built)}   walker / this {wm / statistics.median(built):7.0f}x")
-        print(f"    grid set-up          {fmt(setup)}")
-        print(f"    kernel (with trace)  {fmt(kernel)}")
-        print(f"    assembly             {fmt(assembly)}")
-        print(f"  walker                 {fmt(walker)}")
-        st = r.stats
-        print(f"  compiled: {st['ode_steps']} fixed steps, {st['ode_rhs_evaluations']} RHS evaluations, "
-              f"{st['inversions']} static inversions; walker: {w.stats['ode_steps']} LSODA steps, "
-              f"{w.stats['ode_rhs_evaluations']} RHS evaluations in {w.stats['ode_solves']} solves")
+        bench_cycle(name, P, args.a, args.dt, repeats, args.walker_repeats)
     return 0
 
 

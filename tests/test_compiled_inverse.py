@@ -29,7 +29,7 @@ def pair(request):
 
 
 def test_same_fields_notes_and_modes(pair):
-    cycle, P, c, w = pair
+    _, _, c, w = pair
     assert c.stats["engine"] == "compiled" and "Rosenbrock" in c.stats["solver"]
     for name in FIELDS:
         assert getattr(c, name).shape == getattr(w, name).shape, name
@@ -47,7 +47,7 @@ def test_same_fields_notes_and_modes(pair):
 
 
 def test_states_and_inputs_agree_with_the_walker(pair):
-    cycle, P, c, w = pair
+    _, _, c, w = pair
     # v is the reference (smoothed cycle plus blends) in both; a blend after a gear change starts
     # from the manifold pressure that the brake phase before it left, fixed-step vs LSODA.
     # Measured 3.4e-7 (NEDC) and 7.0e-6 m/s (FTP-75).
@@ -77,7 +77,7 @@ def test_step_means_agree_with_the_walker(pair):
     switch is placed: measured 9 (NEDC) and 33 (FTP-75) steps beyond 1e-9 m2, none beyond
     7.4e-7 m2. Held instantaneous values (a trapezoid) are off by up to 1.2e-5 m2 in thousands
     of steps, which both limits catch."""
-    cycle, P, c, w = pair
+    _, _, c, w = pair
     dA = np.abs(c.A_eff_hold - w.A_eff_hold)
     assert np.count_nonzero(dA > 1e-9) <= 0.005 * len(c.t)
     assert dA.max() < 2e-6

@@ -2,8 +2,8 @@
 
 The solo walker (:func:`invdyn.inverse.simulate_inverse`) is hybrid and adaptive: it finds
 mode switches between grid points by root finding and integrates the brake and saturated
-phases with LSODA at ``rtol = 1e-8``. That costs 0.5-1.5 s per NEDC run, mostly Python
-overhead. This module runs the *same phase logic on the same grid*, compiled with numba, one
+phases with LSODA at ``rtol = 1e-8``. That costs a few hundred ms to over a second per NEDC
+run, mostly Python overhead. This module runs the *same phase logic on the same grid*, compiled with numba, one
 case per loop iteration (scalar code, parallel over the cases), with three simplifications
 that are the whole difference to the solo run:
 
@@ -504,7 +504,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                         p = pp_tr + frac * (p_tr - pp_tr)
                         p, p_half, extra = _brake_steps(p, frac, substeps, dt, py0, py1, y0, y1, a_min, ratio, P, want_mid)
                         n_exp += substeps + extra
-                        if p_half == p_half:  # the midpoint is in the brake phase
+                        if not math.isnan(p_half):  # the midpoint is in the brake phase
                             A_mid = a_min
                             F_mid = _brake_force_mid(m_blend, m_0, m_1, py0, py1, py2, y0, y1, y2, dt, p_half,
                                                      ratio, gear, P)
