@@ -3,7 +3,7 @@
 Usage (from the project root)::
 
     PYTHONPATH=src .venv/bin/python bench/profile_walker.py [--cycle NEDC] [--model SP FP]
-        [--repeats 5] [--cprofile N]
+        [--repeats 5] [--cprofile N] [--accuracy [--substeps 1 2 4]]
 
 Each phase is timed exclusively: a method of ``invdyn.inverse._Walker`` is wrapped with a
 timer for the duration of the run, and time spent in a nested timed method is counted there,
@@ -14,7 +14,8 @@ not in its caller. The phases:
                           generated state/input calls it makes)
 * throttle crossings      ``_crossing``: where a throttle phase ends inside a step (brentq)
 * brake (walker)          ``brake``: setting up a brake phase and filling its outputs
-* brake zero dynamics     ``_brake_zero_dynamics``, ``ode`` (LSODA, events included)
+* brake zero dynamics     ``_brake_path``: the grid solver (or LSODA), the release
+                          located; ``ode``: LSODA wherever it runs
 * saturated               ``saturated``
 * gear switches/blends    ``switch_gear``, ``start_blend``
 * reference               ``ref``, ``ref_grid``: driver derivatives and blends off the grid
@@ -27,6 +28,11 @@ The timer costs about a microsecond per call, small against these phases. ``--cp
 also prints cProfile's top N functions by tottime and by cumtime (with cProfile's own
 overhead, which inflates call-heavy code). Wall times are medians over ``--repeats`` runs,
 after one warm-up run.
+
+``--accuracy`` instead checks the brake phases' grid solver: the largest differences of
+brake force, p_i, fuel mass, v and omega_e from a reference run whose brake phases are
+integrated by LSODA at rtol 1e-11 (the grid solver switched off), for LSODA at the default
+rtol and for the grid solver with each ``--substeps``.
 """
 from __future__ import annotations
 
@@ -53,7 +59,7 @@ PHASES = {
     "_throttle_path": "exponential integrator",
     "_crossing": "throttle crossings",
     "brake": "brake (walker)",
-    "_brake_zero_dynamics": "brake zero dynamics",
+    "_brake_path": "brake zero dynamics",
     "ode": "brake zero dynamics",
     "saturated": "saturated",
     "switch_gear": "gear switches/blends",
@@ -119,8 +125,12 @@ def main(argv=None):
     ap.add_argument("--model", nargs="+", default=["SP", "FP"], choices=sorted(PARAMS))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--cprofile", type=int, default=0, metavar="N")
+    ap.add_argument("--accuracy", action="store_true")
+    ap.add_argument("--substeps", type=int, nargs="+", default=[inverse._GridZeroDynamics.substeps])
     args = ap.parse_args(argv)
     cycle = load_cycle(args.cycle)
+    if args.accuracy:
+        return accuracy(cycle, args)
     for model in args.model:
         params = PARAMS[model]()
         inverse.simulate_inverse(cycle, params)                          # warm-up
@@ -150,6 +160,32 @@ def main(argv=None):
             for key in ("tottime", "cumtime"):
                 print(f"\ncProfile, {model}, sorted by {key}:")
                 pstats.Stats(prof, stream=sys.stdout).strip_dirs().sort_stats(key).print_stats(args.cprofile)
+
+
+FIELDS = ("brake_force", "brake_force_hold", "p_i", "fuel_mass", "v", "omega_e")
+
+
+def accuracy(cycle, args):
+    grid = inverse._GridZeroDynamics
+    iterations, substeps = grid.iterations, grid.substeps
+    print(f"max |run - reference| on {args.cycle}; reference: brake phases by LSODA at rtol 1e-11")
+    print("| model | brake phases | " + " | ".join(FIELDS) + " |\n|---|---|" + "---:|" * len(FIELDS))
+    try:
+        for model in args.model:
+            params = PARAMS[model]()
+            grid.iterations = 0                            # the grid solver gives up: LSODA
+            ref = inverse.simulate_inverse(cycle, params, rtol=1e-11)
+            runs = [("LSODA rtol 1e-8", inverse.simulate_inverse(cycle, params))]
+            grid.iterations = iterations
+            for sub in args.substeps:
+                grid.substeps = sub
+                runs.append((f"grid, {sub} substeps", inverse.simulate_inverse(cycle, params)))
+            grid.substeps = substeps
+            for label, run in runs:
+                diffs = [abs(getattr(run, f) - getattr(ref, f)).max() for f in FIELDS]
+                print(f"| {model} | {label} | " + " | ".join(f"{d:.1e}" for d in diffs) + " |")
+    finally:
+        grid.iterations, grid.substeps = iterations, substeps
 
 
 if __name__ == "__main__":

@@ -11,8 +11,10 @@ state is carried across every switch:
   with the engine at idle).
 * BRAKE: required throttle below the closed throttle. The throttle is held closed (the idle
   area in neutral), the brake force is the input, the other states are the zero dynamics and
-  are integrated. It ends when the brake force reaches zero, where the states are those the
-  throttle mode needs, so nothing jumps.
+  are integrated on the grid, vectorised in time (exponential steps of the linearised
+  dynamics, iterated to convergence; LSODA where that does not converge). It ends when the
+  brake force reaches zero, where the states are those the throttle mode needs, so nothing
+  jumps.
 * SATURATED: required throttle above wide open. The throttle is clamped, the model is
   integrated forward with the achieved speed, and the run is reported.
 
@@ -29,6 +31,7 @@ import importlib
 import math
 import time as _time
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -49,6 +52,7 @@ THROTTLE, BRAKE, SATURATED = "throttle", "brake", "saturated"
 _CHUNK = 512            # grid points inverted per vectorised block
 _TINY = 1e-9            # relative size below which an output mismatch needs no blend
 _RELEASE = 1e-3         # [N] brake force below -_RELEASE ends a brake phase
+_CROSSING_CELLS = 32    # cells of a step searched at once for where a throttle phase ends
 
 
 # ----------------------------------------------------------------------------- reference
@@ -110,6 +114,193 @@ def _phi(z):
     p2 = np.where(small, 0.5 + z / 6 + z**2 / 24 + z**3 / 120, (ez - 1 - zs) / zs**2)
     p3 = np.where(small, 1 / 6 + z / 24 + z**2 / 120 + z**3 / 720, (ez - 1 - zs - zs**2 / 2) / zs**3)
     return p1, p2, p3
+
+
+def _expm_stack(M):
+    """exp(M) for a stack of small square matrices (..., m, m): scaling and squaring with a
+    degree-12 Taylor polynomial, vectorised over the stack (one scaling for all; truncation
+    error below 1e-16 once the scaled 1-norm is at most 1/2)."""
+    norm = float(np.max(np.sum(np.abs(M), axis=-2))) if M.size else 0.0
+    s = int(np.ceil(np.log2(norm / 0.5))) if norm > 0.5 else 0
+    X = M / 2.0**s
+    eye = np.eye(M.shape[-1])
+    P = eye + X / 12.0
+    for j in range(11, 0, -1):
+        P = eye + (X @ P) / j
+    for _ in range(s):
+        P = P @ P
+    return P
+
+
+def _linear_recurrence(E, g, w0):
+    """w_1 .. w_M of w_{j+1} = E_j w_j + g_j from w_0 (E: (M, d, d), g: (M, d)), by a
+    parallel prefix: log2 M batched compositions of the affine maps instead of M steps."""
+    E, g = E.copy(), g.copy()           # row j: the map w_{j+1-span} -> w_{j+1}
+    span = 1
+    while span < len(E):
+        g[span:] = np.einsum("kij,kj->ki", E[span:], g[:-span]) + g[span:]
+        E[span:] = E[span:] @ E[:-span]
+        span *= 2
+    return np.einsum("kij,j->ki", E, w0) + g
+
+
+class _NoConvergence(RuntimeError):
+    """The grid iteration of a brake phase's zero dynamics did not converge."""
+
+
+class _GridZeroDynamics:
+    """The zero dynamics eta' = s(t, eta) of a brake mode on the grid, vectorised in time.
+
+    The steps are the grid intervals cut into ``substeps`` (the first interval from the
+    phase start to the next grid point), each step with its midpoint as a third node. On a step, eta' = A eta + N(t) with A the
+    generated Jacobian ds/deta (``<mode>_zd_jacobian``) at the midpoint and N = s - A eta
+    replaced by the quadratic through its values at the three nodes; that linear ODE is
+    solved exactly (the matrix exponential of the system augmented with N's Taylor
+    coefficients): stable for any stiffness and exact for the linear part, the shuffle
+    oscillation included, so the error is set by N''' alone (N is smooth: A takes up the
+    fast linear part). The states at all nodes of a window of steps are found together by
+    a Newton-like iteration: s and A evaluated at all nodes in one vectorised call each,
+    then a sweep of the linear recurrence. Windows start short (a release usually comes
+    within seconds) and double. Between the nodes the state is the step's exact solution
+    (dense output). A window that does not converge raises ``_NoConvergence``.
+    """
+
+    #: iteration converged when no node state changes by more than this share of the
+    #: solver tolerance atol + rtol |eta| (the discretisation error is below the tolerance)
+    converged = 1e-2
+    iterations = 20
+    #: steps per grid interval: with 4, the error against LSODA at rtol 1e-11 is that of
+    #: LSODA at rtol 1e-8 (bench/profile_walker.py --accuracy; 2: twice that, 1: 40 times)
+    substeps = 4
+    windows = (16, 256)          # grid intervals in the first window, and at most (each doubles)
+
+    def __init__(self, walker, mode, held, names, atol):
+        self.w, self.mode, self.held, self.names = walker, mode, held, tuple(names)
+        self.atol, self.rtol = np.asarray(atol, dtype=float), walker.rtol
+        self.d = len(names)
+
+    def _eval(self, Z, T, Y):
+        """s at all nodes, rows; the state dicts for the generated code from Z (rows = nodes)."""
+        x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
+        n = len(T)
+        S = np.stack([np.broadcast_to(np.asarray(r, dtype=float), (n,)) for r in self.mode.eta_rate(x, Y, self.held)], axis=1)
+        return x, S
+
+    def _window(self, X, z0):
+        """States at the major nodes X (z0 at X[0]) and at the step midpoints; the scaled
+        augmented step matrices (for the dense output)."""
+        d, M, D = self.d, len(X) - 1, self.scale
+        h = np.diff(X)
+        T = np.concatenate([X, X[:-1] + 0.5 * h])            # major nodes, then midpoints
+        Y = [list(self.w.ref(T, 1))]
+        Ym = [[a[M + 1:] for a in Y[0]]]
+        Z = np.tile(np.asarray(z0, dtype=float), (len(T), 1))
+        aug = np.zeros((M, d + 3, d + 3))
+        aug[:, d, d + 1] = aug[:, d + 1, d + 2] = 1.0            # u = (s^2/2, s, 1): u1' = u2, u2' = u3
+        w0 = np.asarray(z0, dtype=float) / D
+        previous = np.inf
+        for sweep in range(1, self.iterations + 1):
+            x, S = self._eval(Z, T, Y)
+            xm = {key: (val[M + 1:] if np.ndim(val) else val) for key, val in x.items()}
+            A = np.stack([np.broadcast_to(np.asarray(e, dtype=float), (M,))
+                          for e in self.mode.jacobian(xm, Ym, self.held)], axis=1).reshape(M, d, d)
+            N0 = S[:M] - np.einsum("kij,kj->ki", A, Z[:M])
+            N1 = S[1:M + 1] - np.einsum("kij,kj->ki", A, Z[1:M + 1])
+            Nm = S[M + 1:] - np.einsum("kij,kj->ki", A, Z[M + 1:])
+            hh = h[:, None]
+            aug[:, :d, :d] = A * D[None, None, :] / D[None, :, None]     # in the scaled state eta / D
+            aug[:, :d, d] = 4.0 * (N0 - 2.0 * Nm + N1) / hh**2 / D      # N''
+            aug[:, :d, d + 1] = (-3.0 * N0 + 4.0 * Nm - N1) / hh / D     # N'(0)
+            aug[:, :d, d + 2] = N0 / D
+            half = _expm_stack(0.5 * h[:, None, None] * aug)
+            full = half @ half
+            W = np.concatenate([w0[None, :], _linear_recurrence(full[:, :d, :d], full[:, :d, d + 2], w0)])
+            Wm = np.einsum("kij,kj->ki", half[:, :d, :d], W[:M]) + half[:, :d, d + 2]
+            Znew = np.concatenate([W, Wm]) * D
+            if not np.all(np.isfinite(Znew)):
+                break
+            change = float(np.max(np.abs(Znew - Z) / (self.atol + self.rtol * np.abs(Znew))))
+            Z = Znew
+            # the error left: this change, or (converging at the rate of the last two sweeps)
+            # rate / (1 - rate) times it, as in Newton iterations of implicit Runge-Kutta solvers
+            rate = change / previous if sweep > 1 and previous > 0.0 else 1.0
+            previous = change
+            if change <= self.converged or (rate < 0.5 and rate / (1.0 - rate) * change <= self.converged):
+                self.w.stats["grid_solver_sweeps"] += sweep
+                self.w.stats["grid_solver_windows"] += 1
+                return T, Z, aug.copy(), Y
+        raise _NoConvergence(f"zero dynamics on the grid from t = {X[0]:.2f} s")
+
+    def solve(self, t_cur, z0, major, release=None):
+        """From z0 at t_cur through the major nodes (t_cur first, then grid points); stops at
+        the first downward zero of ``release(t, eta)`` (checked at every node, then located
+        by brentq on the dense output). Sets t_end, z_end, ended."""
+        z0 = np.asarray(z0, dtype=float)
+        self.scale = np.maximum(np.abs(z0), 1e3 * self.atol)
+        self.X, self.Zmaj, self.Zmid, self.aug = [], [], [], []
+        self.ended, self.t_end, self.z_end = False, float(major[-1]), z0
+        first, size = 0, self.windows[0] * self.substeps
+        while first < len(major) - 1:
+            last = min(first + size, len(major) - 1)
+            X = major[first:last + 1]
+            M = len(X) - 1
+            T, Z, aug, Y = self._window(X, z0)
+            self.X.append(X[:-1]), self.Zmaj.append(Z[:M]), self.Zmid.append(Z[M + 1:]), self.aug.append(aug)
+            z0 = Z[M]
+            if release is not None:
+                x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
+                F = np.broadcast_to(np.asarray(self.mode.input(x, Y, self.held), dtype=float), (len(T),))
+                g = np.empty(2 * M + 1)                          # in time order: X0, mid0, X1, ...
+                g[0::2], g[1::2] = F[:M + 1] + _RELEASE, F[M + 1:] + _RELEASE
+                down = np.flatnonzero((g[:-1] >= 0.0) & (g[1:] <= 0.0))
+                if len(down):
+                    q = np.empty(2 * M + 1)
+                    q[0::2], q[1::2] = T[:M + 1], T[M + 1:]
+                    i = down[0]
+                    self._pack()
+                    if g[i + 1] == 0.0:
+                        t_e = q[i + 1]
+                    else:
+                        t_e = brentq(lambda tt: release(tt, self.states_at([tt])[:, 0]), q[i], q[i + 1],
+                                     xtol=4 * np.finfo(float).eps, rtol=4 * np.finfo(float).eps)
+                    self.ended, self.t_end = True, float(t_e)
+                    self.z_end = self.states_at([t_e])[:, 0]
+                    return self
+            first, size = last, min(2 * size, self.windows[1] * self.substeps)
+        self.X.append(major[-1:]), self.Zmaj.append(z0[None, :])
+        self._pack()
+        self.z_end = z0
+        return self
+
+    def _pack(self):
+        self.Xa, self.Za = np.concatenate(self.X), np.concatenate(self.Zmaj)
+        self.Zma = np.concatenate(self.Zmid) if self.Zmid else np.zeros((0, self.d))
+        self.auga = np.concatenate(self.aug) if self.aug else np.zeros((0, self.d + 3, self.d + 3))
+
+    def states_at(self, times):
+        """eta at ``times`` within the solved span, columns: node values where a time is a node
+        (to 1e-9 of a step), the step's exact solution elsewhere."""
+        times = np.asarray(times, dtype=float)
+        out = np.empty((self.d, len(times)))
+        tol = 1e-9 * self.w.dt
+        n_steps = len(self.auga)
+        for c, tt in enumerate(times):
+            j = min(max(int(np.searchsorted(self.Xa, tt + tol, side="right")) - 1, 0), len(self.Xa) - 1)
+            s = tt - self.Xa[j]
+            if abs(s) <= tol or j >= n_steps:
+                out[:, c] = self.Za[j]
+                continue
+            h = self.Xa[j + 1] - self.Xa[j] if j + 1 < len(self.Xa) else np.inf
+            if abs(s - 0.5 * h) <= tol:
+                out[:, c] = self.Zma[j]
+                continue
+            if abs(s - h) <= tol:
+                out[:, c] = self.Za[j + 1]
+                continue
+            E = _expm_stack(s * self.auga[j])
+            d = self.d
+            out[:, c] = (E[:d, :d] @ (self.Za[j] / self.scale) + E[:d, d + 2]) * self.scale
+        return out
 
 
 # ----------------------------------------------------------------------------- generated modes
@@ -256,7 +447,8 @@ class _Walker:
         self.blend: Blend | None = None
         self.saturations: list[Interval] = []
         self.stats = {"ode_rhs_evaluations": 0, "ode_steps": 0, "ode_solves": 0, "blends": 0,
-                      "exponential_steps": 0, "lockup_times": []}
+                      "exponential_steps": 0, "grid_solver_windows": 0, "grid_solver_sweeps": 0,
+                      "grid_solver_fallbacks": 0, "lockup_times": []}
         self.m0 = self.P.vehicle_mass + self.P.wheel_inertia / self.P.wheel_radius**2
 
     # -- reference y = v_d + blend
@@ -342,13 +534,14 @@ class _Walker:
         return (A > self.P.throttle_area_max) | (x["p_i"] >= self.P.ambient_pressure)
 
     # -- throttle phase: solution on a set of times from a start state
-    def _throttle_path(self, mode, held, t0, eta0, times, Y):
+    def _throttle_path(self, mode, held, t0, eta0, times, Y, from_start=False):
         """States and throttle at ``times`` (>= t0, increasing) with eta starting at eta0 at t0.
 
         Without zero dynamics the state is static. With affine scalar zero dynamics
         eta' = J eta + b(t), each interval is stepped exactly for b quadratic in time
         (from b at both ends and the midpoint): an exponential integrator, stable for any
-        stiffness and accurate to O(dt^4) in b.
+        stiffness and accurate to O(dt^4) in b. The intervals run from one time to the
+        next, or each from t0 (``from_start``: points inside one step, any order).
         """
         if not mode.eta:
             x = mode.state({}, [Y], held)
@@ -356,11 +549,15 @@ class _Walker:
         if len(mode.eta) != 1 or not mode.eta_affine:
             raise NotImplementedError(f"mode {mode.name}: only none or scalar affine zero dynamics in throttle phases")
         name = mode.eta[0]
-        starts = np.concatenate([[t0], times[:-1]])
+        n = len(times)
+        starts = np.full(n, float(t0)) if from_start else np.concatenate([[t0], times[:-1]])
         h = times - starts
-        Ym = self.ref(0.5 * (starts + times), mode.r)
-        Y0 = self.ref(starts, mode.r)
-        ref = {name: np.full(len(times), float(eta0))}
+        # the reference at the step starts and midpoints in one evaluation of the driver
+        Ysm = self.ref(np.concatenate([starts[:1] if from_start else starts, 0.5 * (starts + times)]), mode.r)
+        m0 = 1 if from_start else n
+        Y0 = [np.broadcast_to(a[:m0], (n,)) for a in Ysm]
+        Ym = [a[m0:] for a in Ysm]
+        ref = {name: np.full(n, float(eta0))}
         b = []
         for YY in (Y0, Ym, Y):
             xx = mode.state(ref, [YY], held)
@@ -376,31 +573,40 @@ class _Walker:
         p1, p2, p3 = _phi(z)
         E = np.exp(z)
         forcing = h * p1 * b0 + h**2 * p2 * c1 + 2 * h**3 * p3 * c2
-        eta = np.empty(len(times))
-        e = float(eta0)
-        for j in range(len(times)):
-            e = E[j] * e + forcing[j]
-            eta[j] = e
-        self.stats["exponential_steps"] += len(times)
+        if from_start:
+            eta = E * float(eta0) + forcing
+        else:
+            eta = _linear_recurrence(E[:, None, None], forcing[:, None], np.array([float(eta0)]))[:, 0]
+        self.stats["exponential_steps"] += n
         x = mode.state({name: eta}, [Y], held)
         return x, mode.input(x, [Y], held)
 
     def _crossing(self, mode, held, t_cur, x_start, k, j, at, g):
         """Where g(state, throttle) changes sign between the grid point before j (or t_cur)
-        and grid point j: the time and the state there, on the throttle phase's own path."""
+        and grid point j: the time and the state there, on the throttle phase's own path.
+        The first sign change on _CROSSING_CELLS cells of the interval (one vectorised
+        evaluation) brackets it for brentq."""
         t_lo = max(t_cur, self.t[j - 1]) if j > 0 else t_cur
         x_lo = x_start if j == k else at(j - 1 - k)
+        e0 = x_lo[mode.eta[0]] if mode.eta else None
 
-        def point(tt):
-            e0 = x_lo[mode.eta[0]] if mode.eta else None
-            xt, At = self._throttle_path(mode, held, t_lo, e0, np.array([tt]), self.ref([tt], mode.r))
-            return {key: float(np.ravel(val)[0]) for key, val in xt.items()}, float(np.ravel(At)[0])
+        def points(tts):
+            xt, At = self._throttle_path(mode, held, t_lo, e0, tts, self.ref(tts, mode.r), from_start=True)
+            At = np.broadcast_to(At, tts.shape)
+            return [({key: float(np.broadcast_to(val, tts.shape)[i]) for key, val in xt.items()}, float(At[i]))
+                    for i in range(len(tts))]
 
         def f(tt):
-            return g(*point(tt))
+            return g(*points(np.array([tt]))[0])
 
-        t_x = brentq(f, t_lo, self.t[j], xtol=1e-10) if f(t_lo) * f(self.t[j]) < 0 else t_lo
-        return t_x, point(t_x)[0]
+        cells = np.linspace(t_lo, self.t[j], _CROSSING_CELLS + 1)
+        gs = np.array([g(*p) for p in points(cells)])
+        change = np.flatnonzero(gs[:-1] * gs[1:] < 0)
+        if gs[0] * gs[-1] >= 0 or not len(change):
+            return t_lo, points(np.array([t_lo]))[0][0]
+        i = change[0]
+        t_x = brentq(f, cells[i], cells[i + 1], xtol=1e-10)
+        return t_x, points(np.array([t_x]))[0][0]
 
     def throttle(self, t_cur, k, gear, clutch, x0, decided):
         P, n, rules = self.P, len(self.t), self.rules
@@ -502,9 +708,10 @@ class _Walker:
             j_gear = self.scan_gear(start, hi, gear, y[off:], braking=True)
         t_stop = self.t[j_gear] if j_gear < n else self.t[-1]
 
-        # the reference between grid points: cubic Hermite in (y, y') and (y', y''); its error,
-        # about dt^4 max|y^(4)| / 384, is far below the solver tolerance, at 1/50 of the cost
-        # of evaluating the driver. A blend's derivatives are too large for that (FP's rejoin
+        # the reference between grid points (the release located inside a step, the LSODA
+        # fallback): cubic Hermite in (y, y') and (y', y''); its error, about
+        # dt^4 max|y^(4)| / 384, is far below the solver tolerance, at 1/50 of the cost of
+        # evaluating the driver. A blend's derivatives are too large for that (FP's rejoin
         # is short): while one is active the reference is evaluated exactly.
         lo_i, hi_i = max(k - 1, 0), min(n, j_gear + 1)
         ref_at = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
@@ -523,10 +730,6 @@ class _Walker:
             Y = [[yy, yy1]]
             return mode.state(dict(zip(names, z)), Y, held), Y
 
-        def rates(tt, z):
-            xx, Y = full(tt, z)
-            return [float(r) for r in mode.eta_rate(xx, Y, held)]
-
         def released(tt, z):
             # the brake is released where the force it must give falls below -_RELEASE: the
             # margin makes a release right at the start of the phase (the throttle demand only
@@ -534,41 +737,32 @@ class _Walker:
             xx, Y = full(tt, z)
             return float(mode.input(xx, Y, held)) + _RELEASE
 
-        released.terminal, released.direction = True, -1.0
         z0 = [x0[name] for name in names]
         grid_eval = self.t[k:j_gear]
         grid_eval = grid_eval[grid_eval >= t_cur]
         mids = self.mids_between(t_cur, t_stop)
         t_mid = self.t[mids] + 0.5 * self.dt
-        t_eval = np.concatenate([grid_eval, t_mid])
-        is_grid = np.concatenate([np.ones(len(grid_eval), bool), np.zeros(len(t_mid), bool)])
-        order = np.argsort(t_eval, kind="stable")
-        t_eval, is_grid = t_eval[order], is_grid[order]
-        mid_of = np.concatenate([np.full(len(grid_eval), -1), mids])[order]
         ended = False
         t_end, z_end = t_cur, z0
         z_grid = np.zeros((len(names), 0))
         if t_stop > t_cur:
-            sol = self.ode(rates, t_cur, t_stop, z0, t_eval, events=None if neutral else [released],
-                           atol=self._atol(names))
-            z_all = np.atleast_2d(sol.y) if np.size(sol.y) else np.zeros((len(names), 0))
-            done = z_all.shape[1]
-            z_grid = z_all[:, is_grid[:done]]
-            z_mid, i_mid = z_all[:, ~is_grid[:done]], mid_of[:done][~is_grid[:done]]
-            if len(i_mid):
-                Ym = [list(ref_at(tt)) for tt in self.t[i_mid] + 0.5 * self.dt]
+            path = self._brake_path(mode, held, names, t_cur, t_stop, j_gear, z0, full,
+                                    None if neutral else released)
+            ended, t_end, z_end = path.ended, path.t_end, list(path.z_end)
+            if ended:                       # the outputs up to the release (t_eval's rule)
+                grid_eval, keep = grid_eval[grid_eval <= t_end], t_mid <= t_end
+                mids, t_mid = mids[keep], t_mid[keep]
+            z_grid = path.states_at(grid_eval)
+            if len(mids):
+                z_mid = path.states_at(t_mid)
+                Ym = [list(ref_at(tt)) for tt in t_mid]
                 Ym = [[np.array([a for a, _ in Ym]), np.array([b for _, b in Ym])]]
                 xm = mode.state(dict(zip(names, z_mid)), Ym, held)
                 Fm = np.asarray(mode.input(xm, Ym, held), dtype=float)
                 if neutral:
                     Fm = np.where(Ym[0][0] <= 0.0, np.maximum(Fm, P.brake_hold_force), Fm)
-                self.mid["A_eff"][i_mid] = held["A_eff"]
-                self.mid["brake_force"][i_mid] = np.maximum(Fm, 0.0)
-            ended = (not neutral) and len(sol.t_events[0]) > 0
-            if ended:
-                t_end, z_end = float(sol.t_events[0][0]), list(sol.y_events[0][0])
-            else:
-                t_end, z_end = t_stop, list(sol.sol(t_stop)) if sol.sol is not None else z0
+                self.mid["A_eff"][mids] = held["A_eff"]
+                self.mid["brake_force"][mids] = np.maximum(Fm, 0.0)
         m = z_grid.shape[1]
         k_first = self.first_grid_at_or_after(t_cur)
         if m:
@@ -589,6 +783,43 @@ class _Walker:
         if j_gear >= n:
             return self.t[-1], n, BRAKE, gear, clutch, x_end
         return t_stop, j_gear, BRAKE, gear, clutch, x_end
+
+    def _brake_path(self, mode, held, names, t_cur, t_stop, j_gear, z0, full, released):
+        """The zero dynamics of a brake phase from z0 at t_cur to t_stop or the release:
+        on the grid (:class:`_GridZeroDynamics`); with LSODA if that does not converge.
+        Either way the result has ``ended``, ``t_end``, ``z_end`` and ``states_at(times)``."""
+        atol = self._atol(names)
+        j_last = min(j_gear, len(self.t) - 1)
+        grid = self.t[self.first_grid_at_or_after(t_cur): j_last + 1]
+        grid = grid[grid > t_cur + 1e-9 * self.dt]
+        major = np.concatenate([[t_cur], grid])
+        sub = _GridZeroDynamics.substeps
+        if sub > 1 and len(major) > 1:
+            frac = np.arange(sub) / sub
+            major = np.concatenate([(major[:-1, None] + np.diff(major)[:, None] * frac).ravel(), major[-1:]])
+        try:
+            return _GridZeroDynamics(self, mode, held, names, atol).solve(t_cur, z0, major, released)
+        except _NoConvergence:
+            self.stats["grid_solver_fallbacks"] += 1
+
+        def rates(tt, z):
+            xx, Y = full(tt, z)
+            return [float(r) for r in mode.eta_rate(xx, Y, held)]
+
+        events = None
+        if released is not None:
+            released.terminal, released.direction = True, -1.0
+            events = [released]
+        sol = self.ode(rates, t_cur, t_stop, z0, None, events=events, atol=atol)
+        ended = released is not None and len(sol.t_events[0]) > 0
+
+        def states_at(times):
+            if not len(times):
+                return np.zeros((len(z0), 0))
+            return np.asarray(sol.sol(times), dtype=float).reshape(len(z0), len(times))
+        return SimpleNamespace(ended=ended, t_end=float(sol.t_events[0][0]) if ended else t_stop,
+                               z_end=list(sol.y_events[0][0]) if ended else list(sol.sol(t_stop)),
+                               states_at=states_at)
 
     # -- saturated phase
     def saturated(self, t_cur, k, gear, clutch, x):
@@ -697,7 +928,9 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     dt : output grid step; gear decisions are taken on this grid. [s]
     rejoin_time : duration of the blend back onto the smoothed cycle after a disturbance
         (default: the model's, SP 2 s, FP 0.5 s). [s]
-    rtol : relative tolerance of the ODE solves in brake and saturated phases.
+    rtol : relative tolerance of the LSODA solves (saturated phases; brake phases where the
+        grid solver does not converge) and of the grid solver's iteration in brake phases
+        (its steps are fixed: see ``_GridZeroDynamics.substeps``).
     """
     P = params or sp.SPParams()
     if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
