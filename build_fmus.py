@@ -7,7 +7,7 @@ Usage::
 Each ``fmu_src/*.py`` whose name does not start with ``_`` is one FMU. The FMU carries, in
 its ``resources/`` folder (which pythonfmu puts first on ``sys.path``): the slave, the
 shared ``fmu_src/_*.py`` plumbing, the ``invdyn`` package and the built-in drive cycles
-(``resources/cycles/*.csv``), so that it runs with only numpy and scipy installed.
+(``resources/cycles/*.csv``), so that it runs with only numpy, scipy and numba installed.
 
 pythonfmu's ``modelDescription.xml`` is incomplete (no ``InitialUnknowns``, no units, no
 ranges, 16-digit start values that do not round-trip); :func:`complete_model_description`
@@ -22,6 +22,9 @@ it runs the same slave in any FMI 2.0 host, C tools included. The Python it star
 without Python is recorded at build time (``--python``, default: the Python running this
 script) and can be overridden on the target machine with ``INVDYN_FMU_PYTHON`` and
 ``INVDYN_FMU_LIBPYTHON``; ``resources/python_runtime.txt`` in each FMU says what was recorded.
+
+An FMU whose slave runs numba-compiled code (:data:`PRECOMPILE`) also carries numba's cache of
+that code, compiled here by the recorded Python in the FMU's own copy of the package.
 """
 from __future__ import annotations
 
@@ -52,6 +55,17 @@ if str(PACKAGE.parent) not in sys.path:  # run from a source tree that is not in
 from invdyn.fmu_spec import BASE_UNITS, SI_UNITS, SPECS, FmuSpec  # noqa: E402
 
 MODEL_DESCRIPTION = "modelDescription.xml"
+
+#: FMUs whose slave runs numba-compiled code -> a statement that compiles it. numba keys its
+#: on-disk cache (``__pycache__/*.nbi``, ``*.nbc`` next to the source) by the source's content
+#: hash and the CPU, not by path or time, so the cache compiled at build time in the FMU's copy
+#: of the package stays valid wherever a host extracts the FMU: on a CPU like the build
+#: machine's, the first instantiation loads the kernel (~0.2 s) instead of compiling it (~9 s).
+#: Elsewhere numba compiles once and caches in the extracted folder.
+PRECOMPILE = {
+    "StiffPowertrainInverse": "from invdyn.batch import simulate_inverse_compiled; from invdyn.cycles import "
+                              "load_cycle; simulate_inverse_compiled(load_cycle('NEDC', builtin_dir='cycles'))",
+}
 
 
 # --------------------------------------------------------------------------- discovery
@@ -133,7 +147,7 @@ def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = 
     cycles_dir
         Folder whose ``*.csv`` files become ``resources/cycles``.
     python
-        Python executable (of an environment with numpy and scipy) that the FMU starts in a
+        Python executable (of an environment with numpy, scipy and numba) that the FMU starts in a
         host without Python; default: the running one (``sys.executable``).
 
     Returns
@@ -186,7 +200,7 @@ dirs = [get("LIBDIR"), os.path.join(sys.base_prefix, "lib"), get("LIBPL"),
 found = [os.path.join(d, n) for d in dirs if d for n in names
          if n and ".so" in n and os.path.isfile(os.path.join(d, n))]
 versions = {}
-for module in ("numpy", "scipy"):
+for module in ("numpy", "scipy", "numba"):
     try:
         versions[module] = __import__(module).__version__
     except Exception as exc:
@@ -204,7 +218,7 @@ def python_runtime(python: str | Path | None = None) -> dict:
     Parameters
     ----------
     python
-        Python executable; default ``sys.executable``. Its environment needs numpy and scipy.
+        Python executable; default ``sys.executable``. Its environment needs numpy, scipy and numba.
 
     Returns
     -------
@@ -220,7 +234,7 @@ def python_runtime(python: str | Path | None = None) -> dict:
     runtime["python"] = exe  # as given: a venv's python is found through its pyvenv.cfg
     missing = [m for m, v in runtime["packages"].items() if v is None]
     if missing:
-        raise RuntimeError(f"the Python {exe} has no {', '.join(missing)}: the FMUs need numpy and scipy")
+        raise RuntimeError(f"the Python {exe} has no {', '.join(missing)}: the FMUs need numpy, scipy and numba")
     return runtime
 
 
@@ -422,11 +436,31 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict) -> 
                                       Path(stage) / "layer.so")
             entries[binary] = so.read_bytes()
         entries["resources/python_runtime.txt"] = _runtime_note(runtime).encode()
+    if spec.model_identifier in PRECOMPILE:
+        entries.update(_numba_cache(entries, PRECOMPILE[spec.model_identifier], runtime))
     tmp = fmu.with_suffix(".fmu.tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name, data in entries.items():
             zf.writestr(name, data)
     tmp.replace(fmu)
+
+
+def _numba_cache(entries: dict, statement: str, runtime: dict) -> dict:
+    """numba's cache files for `statement` run by the recorded Python in the FMU's resources."""
+    with tempfile.TemporaryDirectory(prefix="invdyn_numba_") as stage:
+        resources = Path(stage) / "resources"
+        for name, data in entries.items():
+            if name.startswith("resources/"):
+                (Path(stage) / name).parent.mkdir(parents=True, exist_ok=True)
+                (Path(stage) / name).write_bytes(data)
+        probe = f"import invdyn; assert invdyn.__file__.startswith({str(resources)!r}), invdyn.__file__; {statement}"
+        env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")}
+        proc = subprocess.run([runtime["python"], "-c", probe], cwd=resources, env=dict(env, PYTHONPATH=str(resources)),
+                              capture_output=True, text=True, timeout=600)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compiling the numba cache failed: {proc.stderr.strip()[-2000:]}")
+        return {f"resources/{path.relative_to(resources).as_posix()}": path.read_bytes()
+                for path in sorted(resources.rglob("__pycache__/*")) if path.suffix in (".nbi", ".nbc")}
 
 
 # --------------------------------------------------------------------------- pairs and SSP
@@ -631,7 +665,7 @@ def _cross_check_readme(model: str, spec: FmuSpec, interval: float, partner: str
         f"Exported by invdyn's build_fmus.py (pythonfmu slaves, invdyn's own FMI 2.0 export layer).\n"
         f"{model}_ref.csv: fmpy {installed('fmpy')} over the default experiment with communication "
         f"step {_number(interval)} s (chosen to keep each CSV within 1 MB).{inputs}\n\n"
-        "The target machine needs Python 3 with numpy and scipy: the FMU starts the Python "
+        "The target machine needs Python 3 with numpy, scipy and numba: the FMU starts the Python "
         "recorded when it was built (resources/python_runtime.txt); set INVDYN_FMU_PYTHON (and, "
         "for another Python installation, INVDYN_FMU_LIBPYTHON) to use another one.\n"
     )

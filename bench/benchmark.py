@@ -63,10 +63,12 @@ class Tuning:
 
 
 #: D1 is the paper's (a = 5 s; Kp = 8e-5, Ki = 1e-6, Kd = 0); D2 tracks tighter, D3 looser,
-#: with the PID gains scaled by the same factor 2 as the inverse 1/a roughly.
+#: the PID gains doubled / halved with a (bench/consistency.py measures how well they match).
 TUNINGS = (Tuning("D1", 5.0, 8e-5, 1e-6), Tuning("D2", 3.0, 1.6e-4, 2e-6), Tuning("D3", 8.0, 4e-5, 5e-7))
 CYCLES = ("NEDC", "FTP75")
-LIGHT = {"engine_displacement": 1.6e-3, "vehicle_mass": 1100.0}   # the paper's 1.6 L / 1100 kg car
+#: the paper's parameter change: a 1.6 L engine in an 1100 kg car; the closed throttle leaks less
+#: (5e-6 m2, default 6e-6), or the small FP engine could not hold idle (it needs 5.99e-6 m2)
+LIGHT = {"engine_displacement": 1.6e-3, "vehicle_mass": 1100.0, "throttle_area_min": 5e-6}
 
 
 def vehicles() -> dict:
@@ -106,7 +108,7 @@ def _row(case: dict, method: str, times: list, steps: int, rhs: int, solver: str
 
 def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, repeats: int, rtol: float) -> list:
     """The inverse (walker and, for SP, the compiled path) and forward PID runs of one combination."""
-    from invdyn.batch import simulate_inverse_compiled
+    from invdyn.batch import BatchGrid, simulate_inverse_compiled
     from invdyn.cycles import load_cycle
     from invdyn.forward import PIDDriver, simulate_forward_pid
     from invdyn.fp_forward import simulate_forward_pid_fp
@@ -125,11 +127,16 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
                       "grid_points": st["grid_points"], **_tracking(r, cycle)}))
     if model == "SP":
         simulate_inverse_compiled(cycle, P, a=tuning.a)           # compile or load the numba cache
-        times, r = timed(lambda: simulate_inverse_compiled(cycle, P, a=tuning.a), max(repeats, 7))
+        # timed with the grid (smoothed cycle, band, blend tables) built in every call, as on a
+        # first run; a sweep keeps it per (cycle, a, dt): grid_kept_wall_s
+        times, r = timed(lambda: simulate_inverse_compiled(cycle, P, a=tuning.a, grid=BatchGrid(cycle, tuning.a)),
+                         max(repeats, 7))
+        kept, _ = timed(lambda: simulate_inverse_compiled(cycle, P, a=tuning.a), max(repeats, 7))
         st = r.stats
         rows.append(_row(case, "inverse compiled", times, st["ode_steps"], st["ode_rhs_evaluations"], st["solver"],
                          {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
-                          "grid_points": st["grid_points"], "engine": st["engine"], **_tracking(r, cycle)}))
+                          "grid_points": st["grid_points"], "engine": st["engine"],
+                          "grid_kept_wall_s": statistics.median(kept), **_tracking(r, cycle)}))
     driver = PIDDriver(kp=tuning.kp, ki=tuning.ki, kd=0.0)
     forward = simulate_forward_pid if model == "SP" else simulate_forward_pid_fp
     times, r = timed(lambda: forward(cycle, P, driver, rtol=rtol), repeats)

@@ -104,10 +104,10 @@ def _simulate_logged(path, **kwargs):
 
 @pytest.fixture(scope="module")
 def nedc_reference():
-    """The in-process inverse simulation of NEDC with the default parameters."""
-    from invdyn.inverse import simulate_inverse
+    """The in-process inverse simulation of NEDC with the default parameters and solver."""
+    from invdyn.batch import simulate_inverse_compiled
 
-    return simulate_inverse(load_cycle("NEDC"), SPParams(), a=5.0, dt=0.1)
+    return simulate_inverse_compiled(load_cycle("NEDC"), SPParams(), a=5.0, dt=0.1)
 
 
 # --------------------------------------------------------------------------- the descriptions
@@ -246,16 +246,19 @@ def test_inverse_outputs_valid_after_initialisation(fmu_paths, unzipped, nedc_re
     inst.fmu.freeInstance()
 
 
-def test_inverse_fmu_parameters_reach_the_model(fmu_paths):
-    """Non-default a, dt, a km/h parameter and the cycle: the FMU runs what it was given."""
+@pytest.mark.parametrize("solver", ["compiled", "walker"])
+def test_inverse_fmu_parameters_reach_the_model(fmu_paths, solver):
+    """Non-default a, dt, a km/h parameter, the cycle and each solver: the FMU runs what it was given."""
+    from invdyn.batch import simulate_inverse_compiled
     from invdyn.inverse import simulate_inverse
 
     start_values = {"cycle": "HWFET", "a": 3.0, "dt": 0.2, "vehicle_mass": 1200.0,
-                    "upshift_speed_1": 20.0 / 3.6}
+                    "upshift_speed_1": 20.0 / 3.6, "solver": solver}
     res = simulate_fmu(str(fmu_paths[INV]), stop_time=300.0, step_size=0.2, output_interval=0.2,
                        start_values=start_values)
     params = SPParams().replace(vehicle_mass=1200.0, upshift_speeds=(20.0, 34.0, 53.0, 73.0))
-    ref = simulate_inverse(load_cycle("HWFET"), params, a=3.0, dt=0.2)
+    run = {"compiled": simulate_inverse_compiled, "walker": simulate_inverse}[solver]
+    ref = run(load_cycle("HWFET"), params, a=3.0, dt=0.2)
     for name in ("v_ref", "A_eff", "fuel_mass", "distance"):
         expected = np.array([sample(ref, t)[name] for t in res["time"]])
         scale = float(np.max(np.abs(expected)))
@@ -378,6 +381,12 @@ def test_out_of_range_parameter_fails_initialisation(fmu_paths, model, name, val
     outcome, messages = _simulate_logged(fmu_paths[model], stop_time=1.0, start_values={name: value})
     _assert_failed_in_initialisation(outcome, messages, *fragments)
     _still_works(fmu_paths[model])
+
+
+def test_unknown_solver_fails_initialisation(fmu_paths):
+    outcome, messages = _simulate_logged(fmu_paths[INV], stop_time=1.0, start_values={"solver": "rk4"})
+    _assert_failed_in_initialisation(outcome, messages, "solver must be one of compiled, walker", "'rk4'")
+    _still_works(fmu_paths[INV])
 
 
 @pytest.mark.parametrize("name, value", [("a", 0.0), ("dt", 5.0)])

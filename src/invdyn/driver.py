@@ -22,7 +22,6 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline
 
 MAX_ORDER = 4
 
@@ -59,7 +58,8 @@ def _bumps(u: np.ndarray, max_order: int) -> list:
 
 @lru_cache(maxsize=1)
 def _integral_tables():
-    """Normalisation I0 = int phi and Hermite splines of Phi0 = int phi / I0, Phi1 = int u phi / I0."""
+    """Normalisation I0 = int phi and the cubic Hermite tables (power-basis coefficients on 4000
+    uniform intervals of [-1, 1]) of Phi0 = int phi / I0 and Phi1 = int u phi / I0."""
     nodes, weights = np.polynomial.legendre.leggauss(10)
     edges = np.linspace(-1.0, 1.0, 4001)
     mid, half = 0.5 * (edges[1:] + edges[:-1]), 0.5 * np.diff(edges)
@@ -74,7 +74,18 @@ def _integral_tables():
     phi0[-1] = 1.0          # exact: the smooth step ends at one
     phi1[-1] = 0.0          # exact: the kernel is even
     d_edges = bump(edges) / norm
-    return norm, CubicHermiteSpline(edges, phi0, d_edges), CubicHermiteSpline(edges, phi1, edges * d_edges)
+    return norm, _hermite_coefficients(edges, phi0, d_edges), _hermite_coefficients(edges, phi1, edges * d_edges)
+
+
+def _hermite_coefficients(x: np.ndarray, y: np.ndarray, dydx: np.ndarray) -> np.ndarray:
+    """Power-basis coefficients (4, len(x) - 1), highest power first, of the cubic Hermite
+    interpolant of (x, y, dy/dx): scipy's ``CubicHermiteSpline(x, y, dydx).c``, by the same
+    operations (so bit for bit), without importing scipy.interpolate (0.4 s, which an FMU's
+    first instantiation would pay)."""
+    dx = np.diff(x)
+    slope = np.diff(y) / dx
+    t = (dydx[:-1] + dydx[1:] - 2 * slope) / dx
+    return np.array([t / dx, (slope - dydx[:-1]) / dx - t, dydx[:-1], y[:-1]])
 
 
 def kernel(s: np.ndarray, a: float, order: int = 0) -> np.ndarray:
@@ -86,9 +97,10 @@ def kernel(s: np.ndarray, a: float, order: int = 0) -> np.ndarray:
 @lru_cache(maxsize=1)
 def _table_arrays():
     """The power-basis coefficients of the Hermite tables of Phi0 and Phi1, one contiguous
-    array per power (highest first, as PPoly.c), and their breakpoints."""
+    array per power (highest first), and their breakpoints."""
     _, phi0, phi1 = _integral_tables()
-    return ([np.ascontiguousarray(c) for c in phi0.c], [np.ascontiguousarray(c) for c in phi1.c], phi0.x)
+    return ([np.ascontiguousarray(c) for c in phi0], [np.ascontiguousarray(c) for c in phi1],
+            np.linspace(-1.0, 1.0, phi0.shape[1] + 1))
 
 
 def _tables_at(s: np.ndarray, a: float, ramp: bool = True):
@@ -222,11 +234,10 @@ def smooth_step_down(x: np.ndarray, order: int = 0) -> np.ndarray:
     the smoothed cycle.
     """
     x = np.asarray(x, dtype=float)
-    u = np.clip(2.0 * x - 1.0, -1.0, 1.0)
-    norm, phi0, _ = _integral_tables()
     if order == 0:
-        return 1.0 - phi0(u)
-    return -(2.0 ** order) * bump(u, order - 1) / norm
+        return 1.0 - _tables_at(np.atleast_1d(2.0 * x - 1.0), 1.0, ramp=False)[1].reshape(x.shape)
+    u = np.clip(2.0 * x - 1.0, -1.0, 1.0)
+    return -(2.0 ** order) * bump(u, order - 1) / _integral_tables()[0]
 
 
 class SignalSmoother:

@@ -320,6 +320,11 @@ INVERSE = FmuSpec(
         Var("dt", "parameter", "fixed", "Real", "s",
             "Internal time grid of the inverse simulation; outputs are linear between grid points",
             start=0.1, min=1e-3, max=1.0),
+        Var("solver", "parameter", "fixed", "String", None,
+            "Inverse solver: 'compiled' (numba kernel on the grid, fixed-step brake and wide-open "
+            "phases; milliseconds per cycle) or 'walker' (adaptive: mode switches root-found between "
+            "grid points, LSODA at rtol 1e-8; about a second per cycle); they agree to 1e-6 in fuel",
+            start="compiled"),
         *sp_parameter_vars(),
         *(Var(name, "output", "discrete" if name in _INTEGER_OUTPUTS else "continuous",
               "Integer" if name in _INTEGER_OUTPUTS else "Real",

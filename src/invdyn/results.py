@@ -115,14 +115,18 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
     last grid point at or before ``t`` (it changes only on the grid). Outside the grid the end
     values are held.
     """
-    k = grid_index(result.t, t)
+    grid = result.t
+    k = grid_index(grid, t)
+    # one search for all outputs (an FMU calls this at every step): the weight of grid point
+    # k + 1, clamped so that the end values are held outside the grid
+    w = min(max((t - grid[k]) / (grid[k + 1] - grid[k]), 0.0), 1.0) if k + 1 < len(grid) else 0.0
     out = {}
     for name, _, _ in outputs:
         arr = getattr(result, name)
         if name == "gear":
             out[name] = int(arr[k])
-        elif name in _STEP_OUTPUTS:   # a mean over the step that starts at grid point k
+        elif name in _STEP_OUTPUTS or w == 0.0:   # a step mean holds over the step that starts at k
             out[name] = float(arr[k])
         else:
-            out[name] = float(np.interp(t, result.t, arr))
+            out[name] = float(arr[k] + w * (arr[k + 1] - arr[k]))
     return out
