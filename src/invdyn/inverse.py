@@ -52,7 +52,7 @@ THROTTLE, BRAKE, SATURATED = "throttle", "brake", "saturated"
 _CHUNK = 512            # grid points inverted per vectorised block
 _TINY = 1e-9            # relative size below which an output mismatch needs no blend
 _RELEASE = 1e-3         # [N] brake force below -_RELEASE ends a brake phase
-_CROSSING_CELLS = 32    # cells of a step searched at once for where a throttle phase ends
+_CROSSING_CELLS = 256   # cells of a step searched at once for where a throttle phase ends
 
 
 # ----------------------------------------------------------------------------- reference
@@ -136,12 +136,17 @@ def _linear_recurrence(E, g, w0):
     """w_1 .. w_M of w_{j+1} = E_j w_j + g_j from w_0 (E: (M, d, d), g: (M, d)), by a
     parallel prefix: log2 M batched compositions of the affine maps instead of M steps."""
     E, g = E.copy(), g.copy()           # row j: the map w_{j+1-span} -> w_{j+1}
+    scalar = E.shape[1:] == (1, 1)
     span = 1
     while span < len(E):
-        g[span:] = np.einsum("kij,kj->ki", E[span:], g[:-span]) + g[span:]
-        E[span:] = E[span:] @ E[:-span]
+        if scalar:                      # the same with products of numbers
+            g[span:] = E[span:, 0] * g[:-span] + g[span:]
+            E[span:] = E[span:] * E[:-span]
+        else:
+            g[span:] = np.einsum("kij,kj->ki", E[span:], g[:-span]) + g[span:]
+            E[span:] = E[span:] @ E[:-span]
         span *= 2
-    return np.einsum("kij,j->ki", E, w0) + g
+    return (E[:, 0] * w0 if scalar else np.einsum("kij,j->ki", E, w0)) + g
 
 
 class _NoConvergence(RuntimeError):
@@ -172,7 +177,7 @@ class _GridZeroDynamics:
     #: steps per grid interval: with 4, the error against LSODA at rtol 1e-11 is that of
     #: LSODA at rtol 1e-8 (bench/profile_walker.py --accuracy; 2: twice that, 1: 40 times)
     substeps = 4
-    windows = (16, 256)          # grid intervals in the first window, and at most (each doubles)
+    windows = (32, 256)          # grid intervals in the first window, and at most (each doubles)
 
     def __init__(self, walker, mode, held, names, atol):
         self.w, self.mode, self.held, self.names = walker, mode, held, tuple(names)
@@ -281,25 +286,17 @@ class _GridZeroDynamics:
         """eta at ``times`` within the solved span, columns: node values where a time is a node
         (to 1e-9 of a step), the step's exact solution elsewhere."""
         times = np.asarray(times, dtype=float)
-        out = np.empty((self.d, len(times)))
-        tol = 1e-9 * self.w.dt
-        n_steps = len(self.auga)
-        for c, tt in enumerate(times):
-            j = min(max(int(np.searchsorted(self.Xa, tt + tol, side="right")) - 1, 0), len(self.Xa) - 1)
-            s = tt - self.Xa[j]
-            if abs(s) <= tol or j >= n_steps:
-                out[:, c] = self.Za[j]
-                continue
-            h = self.Xa[j + 1] - self.Xa[j] if j + 1 < len(self.Xa) else np.inf
-            if abs(s - 0.5 * h) <= tol:
-                out[:, c] = self.Zma[j]
-                continue
-            if abs(s - h) <= tol:
-                out[:, c] = self.Za[j + 1]
-                continue
-            E = _expm_stack(s * self.auga[j])
-            d = self.d
-            out[:, c] = (E[:d, :d] @ (self.Za[j] / self.scale) + E[:d, d + 2]) * self.scale
+        d, tol, X, n_steps = self.d, 1e-9 * self.w.dt, self.Xa, len(self.auga)
+        j = np.clip(np.searchsorted(X, times + tol, side="right") - 1, 0, len(X) - 1)
+        s = times - X[j]
+        h = np.where(j + 1 < len(X), X[np.minimum(j + 1, len(X) - 1)] - X[j], np.inf)
+        at_node = (np.abs(s) <= tol) | (j >= n_steps)
+        at_mid = ~at_node & (np.abs(s - 0.5 * h) <= tol)
+        out = self.Za[j].T.copy()
+        out[:, at_mid] = self.Zma[j[at_mid]].T
+        for c in np.flatnonzero(~at_node & ~at_mid):
+            E = _expm_stack(s[c] * self.auga[j[c]])
+            out[:, c] = (E[:d, :d] @ (self.Za[j[c]] / self.scale) + E[:d, d + 2]) * self.scale
         return out
 
 
@@ -541,9 +538,11 @@ class _Walker:
         eta' = J eta + b(t), each interval is stepped exactly for b quadratic in time
         (from b at both ends and the midpoint): an exponential integrator, stable for any
         stiffness and accurate to O(dt^4) in b. The intervals run from one time to the
-        next, or each from t0 (``from_start``: points inside one step, any order).
+        next, or each from t0 (``from_start``: points inside one step, any order). ``Y``:
+        the reference at ``times``, or None to evaluate it here (with the other times).
         """
         if not mode.eta:
+            Y = self.ref(times, mode.r) if Y is None else Y
             x = mode.state({}, [Y], held)
             return x, mode.input(x, [Y], held)
         if len(mode.eta) != 1 or not mode.eta_affine:
@@ -552,20 +551,24 @@ class _Walker:
         n = len(times)
         starts = np.full(n, float(t0)) if from_start else np.concatenate([[t0], times[:-1]])
         h = times - starts
-        # the reference at the step starts and midpoints in one evaluation of the driver
-        Ysm = self.ref(np.concatenate([starts[:1] if from_start else starts, 0.5 * (starts + times)]), mode.r)
-        m0 = 1 if from_start else n
-        Y0 = [np.broadcast_to(a[:m0], (n,)) for a in Ysm]
-        Ym = [a[m0:] for a in Ysm]
-        ref = {name: np.full(n, float(eta0))}
-        b = []
-        for YY in (Y0, Ym, Y):
+        ref = {name: float(eta0)}
+
+        def affine(YY):     # J and b of eta' = J eta + b along the reference YY
             xx = mode.state(ref, [YY], held)
             s = np.asarray(mode.eta_rate(xx, [YY], held)[0], dtype=float)
             jac = np.broadcast_to(np.asarray(mode.jacobian(ref, [YY], held)[0], dtype=float), s.shape)
-            b.append(s - jac * eta0)
-        Jm = np.broadcast_to(np.asarray(mode.jacobian(ref, [Ym], held)[0], dtype=float), h.shape)
-        b0, bm, b1 = b
+            return jac, s - jac * eta0
+
+        # at t0 and the midpoints (one evaluation of the driver) and at the times; the other
+        # step starts are the times before
+        t_new = [[t0], 0.5 * (starts + times)] + ([times] if Y is None else [])
+        Ysm = self.ref(np.concatenate(t_new), mode.r)
+        if Y is None:
+            Y, Ysm = [a[n + 1:] for a in Ysm], [a[: n + 1] for a in Ysm]
+        Jsm, bsm = affine(Ysm)
+        _, b1 = affine(Y)
+        Jm, bm = Jsm[1:], bsm[1:]
+        b0 = np.full(n, bsm[0]) if from_start else np.concatenate([bsm[:1], b1[:-1]])
         hs = np.where(h > 0, h, 1.0)
         c1 = (-3 * b0 + 4 * bm - b1) / hs
         c2 = 2 * (b0 - 2 * bm + b1) / hs**2
@@ -591,10 +594,10 @@ class _Walker:
         e0 = x_lo[mode.eta[0]] if mode.eta else None
 
         def points(tts):
-            xt, At = self._throttle_path(mode, held, t_lo, e0, tts, self.ref(tts, mode.r), from_start=True)
-            At = np.broadcast_to(At, tts.shape)
-            return [({key: float(np.broadcast_to(val, tts.shape)[i]) for key, val in xt.items()}, float(At[i]))
-                    for i in range(len(tts))]
+            xt, At = self._throttle_path(mode, held, t_lo, e0, tts, None, from_start=True)
+            cols = {key: np.broadcast_to(val, tts.shape).tolist() for key, val in xt.items()}
+            At = np.broadcast_to(At, tts.shape).tolist()
+            return [({key: col[i] for key, col in cols.items()}, At[i]) for i in range(len(tts))]
 
         def f(tt):
             return g(*points(np.array([tt]))[0])
@@ -616,6 +619,13 @@ class _Walker:
         while k < n:
             hi = min(n, k + _CHUNK)
             Y = self.ref_grid(k, hi, mode.r)
+            # the selector follows the reference: a gear change ends the chunk (the state there
+            # is needed, the rest not)
+            off = 1 if decided else 0
+            j_shift = self.scan_gear(k + off, hi, gear, Y[0][off:], braking=False)
+            if j_shift + 1 < hi:
+                hi = j_shift + 1
+                Y = [a[: hi - k] for a in Y]
             eta0 = x_start[mode.eta[0]] if mode.eta else None
             mids = self.mids_between(t_cur, self.t[hi - 1] + self.dt)
             t_mid = self.t[mids] + 0.5 * self.dt
@@ -643,8 +653,7 @@ class _Walker:
             j_lock = k + lock_idx[0] if len(lock_idx) else hi
             bad_idx = np.flatnonzero(bad)
             j_bad = k + bad_idx[0] if len(bad_idx) else hi
-            off = 1 if decided else 0
-            j_gear = self.scan_gear(k + off, min(j_bad, j_lock), gear, Y[0][off:], braking=False)
+            j_gear = min(j_shift, j_bad, j_lock)
             j_end = min(j_bad, j_gear, j_lock)
             m = j_end - k
             self.fill(slice(k, j_end), THROTTLE, gear, {key: np.broadcast_to(val, Y[0].shape)[:m] for key, val in x.items()},
@@ -708,8 +717,8 @@ class _Walker:
             j_gear = self.scan_gear(start, hi, gear, y[off:], braking=True)
         t_stop = self.t[j_gear] if j_gear < n else self.t[-1]
 
-        # the reference between grid points (the release located inside a step, the LSODA
-        # fallback): cubic Hermite in (y, y') and (y', y''); its error, about
+        # the reference between grid points (the release located inside a step, the step
+        # means, the LSODA fallback): cubic Hermite in (y, y') and (y', y''); its error, about
         # dt^4 max|y^(4)| / 384, is far below the solver tolerance, at 1/50 of the cost of
         # evaluating the driver. A blend's derivatives are too large for that (FP's rejoin
         # is short): while one is active the reference is evaluated exactly.
