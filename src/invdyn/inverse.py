@@ -105,15 +105,29 @@ class _GridHermite:
 
 
 def _phi(z):
-    """phi_1, phi_2, phi_3 of the exponential integrator, stable for small |z|."""
+    """phi_1, phi_2, phi_3 of the exponential integrator, stable for small |z| (there the
+    series phi_k(z) = sum_j z^j / (j + k)!, to z^7: truncation error below 1e-15)."""
     z = np.asarray(z, dtype=float)
     small = np.abs(z) < 0.05
     zs = np.where(small, 1.0, z)
-    ez = np.exp(zs)
-    p1 = np.where(small, 1 + z / 2 + z**2 / 6 + z**3 / 24, (ez - 1) / zs)
-    p2 = np.where(small, 0.5 + z / 6 + z**2 / 24 + z**3 / 120, (ez - 1 - zs) / zs**2)
-    p3 = np.where(small, 1 / 6 + z / 24 + z**2 / 120 + z**3 / 720, (ez - 1 - zs - zs**2 / 2) / zs**3)
-    return p1, p2, p3
+    em1 = np.expm1(zs)
+    p = [em1 / zs, (em1 - zs) / zs**2, (em1 - zs - zs**2 / 2) / zs**3]
+    if np.any(small):
+        zz = z[small]
+        for k in (1, 2, 3):
+            acc = np.full(zz.shape, 1.0 / math.factorial(k + 7))
+            for j in range(6, -1, -1):
+                acc = acc * zz + 1.0 / math.factorial(k + j)
+            p[k - 1] = np.where(small, 0.0, p[k - 1])
+            p[k - 1][small] = acc
+    return tuple(p)
+
+
+def _scalar_step(a, s, n0, n1, n2):
+    """exp(a s) and the forced response at s of eta' = a eta + n0 + n1 t + n2 t^2 / 2
+    from eta = 0 (arrays over steps): the scalar case of the augmented matrix exponential."""
+    p1, p2, p3 = _phi(a * s)
+    return np.exp(a * s), s * p1 * n0 + s**2 * p2 * n1 + s**3 * p3 * n2
 
 
 def _expm_stack(M):
@@ -201,7 +215,8 @@ class _GridZeroDynamics:
         Ym = [[a[M + 1:] for a in Y[0]]]
         Z = np.tile(np.asarray(z0, dtype=float), (len(T), 1))
         aug = np.zeros((M, d + 3, d + 3))
-        aug[:, d, d + 1] = aug[:, d + 1, d + 2] = 1.0            # u = (s^2/2, s, 1): u1' = u2, u2' = u3
+        # in the time sigma = s / h across the step and the state eta / D: u = (sigma^2/2, sigma, 1)
+        aug[:, d, d + 1] = aug[:, d + 1, d + 2] = 1.0            # u1' = u2, u2' = u3
         w0 = np.asarray(z0, dtype=float) / D
         previous = np.inf
         for sweep in range(1, self.iterations + 1):
@@ -213,14 +228,22 @@ class _GridZeroDynamics:
             N1 = S[1:M + 1] - np.einsum("kij,kj->ki", A, Z[1:M + 1])
             Nm = S[M + 1:] - np.einsum("kij,kj->ki", A, Z[M + 1:])
             hh = h[:, None]
-            aug[:, :d, :d] = A * D[None, None, :] / D[None, :, None]     # in the scaled state eta / D
-            aug[:, :d, d] = 4.0 * (N0 - 2.0 * Nm + N1) / hh**2 / D      # N''
-            aug[:, :d, d + 1] = (-3.0 * N0 + 4.0 * Nm - N1) / hh / D     # N'(0)
-            aug[:, :d, d + 2] = N0 / D
-            half = _expm_stack(0.5 * h[:, None, None] * aug)
-            full = half @ half
-            W = np.concatenate([w0[None, :], _linear_recurrence(full[:, :d, :d], full[:, :d, d + 2], w0)])
-            Wm = np.einsum("kij,kj->ki", half[:, :d, :d], W[:M]) + half[:, :d, d + 2]
+            aug[:, :d, :d] = hh[:, :, None] * A * D[None, None, :] / D[None, :, None]
+            aug[:, :d, d] = 4.0 * hh * (N0 - 2.0 * Nm + N1) / D       # h^3 N''
+            aug[:, :d, d + 1] = hh * (-3.0 * N0 + 4.0 * Nm - N1) / D    # h^2 N'(0)
+            aug[:, :d, d + 2] = hh * N0 / D
+            # the maps over each step and over its first half: w -> E w + g
+            if d == 1:                                                  # in closed form
+                coeffs = aug[:, 0, 0], aug[:, 0, 3], aug[:, 0, 2], aug[:, 0, 1]
+                Eh, gh = _scalar_step(coeffs[0], 0.5, *coeffs[1:])
+                Ef, gf = _scalar_step(coeffs[0], 1.0, *coeffs[1:])
+                Eh, gh, Ef, gf = Eh[:, None, None], gh[:, None], Ef[:, None, None], gf[:, None]
+            else:
+                half = _expm_stack(0.5 * aug)
+                full = half @ half
+                Eh, gh, Ef, gf = half[:, :d, :d], half[:, :d, d + 2], full[:, :d, :d], full[:, :d, d + 2]
+            W = np.concatenate([w0[None, :], _linear_recurrence(Ef, gf, w0)])
+            Wm = np.einsum("kij,kj->ki", Eh, W[:M]) + gh
             Znew = np.concatenate([W, Wm]) * D
             if not np.all(np.isfinite(Znew)):
                 break
@@ -242,7 +265,7 @@ class _GridZeroDynamics:
         by brentq on the dense output). Sets t_end, z_end, ended."""
         z0 = np.asarray(z0, dtype=float)
         self.scale = np.maximum(np.abs(z0), 1e3 * self.atol)
-        self.X, self.Zmaj, self.Zmid, self.aug = [], [], [], []
+        self.X, self.Zmaj, self.Zmid, self.aug, self.h = [], [], [], [], []
         self.ended, self.t_end, self.z_end = False, float(major[-1]), z0
         first, size = 0, self.windows[0] * self.substeps
         while first < len(major) - 1:
@@ -250,7 +273,8 @@ class _GridZeroDynamics:
             X = major[first:last + 1]
             M = len(X) - 1
             T, Z, aug, Y = self._window(X, z0)
-            self.X.append(X[:-1]), self.Zmaj.append(Z[:M]), self.Zmid.append(Z[M + 1:]), self.aug.append(aug)
+            self.X.append(X[:-1]), self.Zmaj.append(Z[:M]), self.Zmid.append(Z[M + 1:])
+            self.aug.append(aug), self.h.append(np.diff(X))
             z0 = Z[M]
             if release is not None:
                 x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
@@ -281,6 +305,7 @@ class _GridZeroDynamics:
         self.Xa, self.Za = np.concatenate(self.X), np.concatenate(self.Zmaj)
         self.Zma = np.concatenate(self.Zmid) if self.Zmid else np.zeros((0, self.d))
         self.auga = np.concatenate(self.aug) if self.aug else np.zeros((0, self.d + 3, self.d + 3))
+        self.ha = np.concatenate(self.h) if self.h else np.zeros(0)
 
     def states_at(self, times):
         """eta at ``times`` within the solved span, columns: node values where a time is a node
@@ -295,7 +320,7 @@ class _GridZeroDynamics:
         out = self.Za[j].T.copy()
         out[:, at_mid] = self.Zma[j[at_mid]].T
         for c in np.flatnonzero(~at_node & ~at_mid):
-            E = _expm_stack(s[c] * self.auga[j[c]])
+            E = _expm_stack(s[c] / self.ha[j[c]] * self.auga[j[c]])
             out[:, c] = (E[:d, :d] @ (self.Za[j[c]] / self.scale) + E[:d, d + 2]) * self.scale
         return out
 
