@@ -103,6 +103,20 @@ class _GridHermite:
         rate = h00 * y1[j] + h10 * dt * y2[j] + h01 * y1[j + 1] + h11 * dt * y2[j + 1]
         return float(value), float(rate)
 
+    def many(self, tt):
+        """The same at an array of times: (y, y') arrays."""
+        tt = np.asarray(tt, dtype=float)
+        if self.last < 0:
+            return np.full(tt.shape, float(self.y[0])), np.full(tt.shape, float(self.y1[0]))
+        dt = self.dt
+        j = np.clip(((tt - self.t0) / dt).astype(int), 0, self.last)
+        s = (tt - self.t0) / dt - j
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        y, y1, y2 = self.y, self.y1, self.y2
+        value = h00 * y[j] + h10 * dt * y1[j] + h01 * y[j + 1] + h11 * dt * y1[j + 1]
+        rate = h00 * y1[j] + h10 * dt * y2[j] + h01 * y1[j + 1] + h11 * dt * y2[j + 1]
+        return value, rate
+
 
 def _phi(z):
     """phi_1, phi_2, phi_3 of the exponential integrator, stable for small |z| (there the
@@ -748,15 +762,23 @@ class _Walker:
         # evaluating the driver. A blend's derivatives are too large for that (FP's rejoin
         # is short): while one is active the reference is evaluated exactly.
         lo_i, hi_i = max(k - 1, 0), min(n, j_gear + 1)
-        ref_at = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
+        ref_at = grid_ref = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
+        blend_end = -np.inf
         if self.blend is not None and self.blend.t0 + self.blend.duration > t_cur:
-            grid_ref, blend_end = ref_at, self.blend.t0 + self.blend.duration
+            blend_end = self.blend.t0 + self.blend.duration
 
             def ref_at(tt):
                 if tt >= blend_end:
                     return grid_ref(tt)
                 y0, y1_ = self.ref([tt], 1)
                 return float(y0[0]), float(y1_[0])
+
+        def ref_many(tts):      # ref_at at an array of times
+            yy, yy1 = grid_ref.many(tts)
+            inside = tts < blend_end
+            if np.any(inside):
+                yy[inside], yy1[inside] = self.ref(tts[inside], 1)
+            return yy, yy1
         names = mode.eta
 
         def full(tt, z):
@@ -789,8 +811,7 @@ class _Walker:
             z_grid = path.states_at(grid_eval)
             if len(mids):
                 z_mid = path.states_at(t_mid)
-                Ym = [list(ref_at(tt)) for tt in t_mid]
-                Ym = [[np.array([a for a, _ in Ym]), np.array([b for _, b in Ym])]]
+                Ym = [list(ref_many(t_mid))]
                 xm = mode.state(dict(zip(names, z_mid)), Ym, held)
                 Fm = np.asarray(mode.input(xm, Ym, held), dtype=float)
                 if neutral:
