@@ -141,7 +141,10 @@ def main(argv=None):
             plain.append(time.perf_counter() - start)
         runs = [profile_once(cycle, params) for _ in range(args.repeats)]
         wall = statistics.median(r[0] for r in runs)
-        names = sorted({p for r in runs for p in r[1]}, key=lambda p: -statistics.median(r[1].get(p, 0.0) for r in runs))
+        def share(phase, runs=runs):
+            return statistics.median(r[1].get(phase, 0.0) for r in runs)
+
+        names = sorted({p for r in runs for p in r[1]}, key=lambda p: -share(p))
         stats = runs[-1][2].stats
         print(f"\n## {model} on {args.cycle}: {stats['grid_points']} grid points, modes {stats['modes']}")
         print(f"wall time {statistics.median(plain) * 1e3:.1f} ms without timers, {wall * 1e3:.1f} ms with "
@@ -150,7 +153,7 @@ def main(argv=None):
               + "".join(f"; {k} {v}" for k, v in stats.items() if k.startswith("grid_solver")))
         print("| phase | wall ms | share |\n|---|---:|---:|")
         for p in names:
-            ms = statistics.median(r[1].get(p, 0.0) for r in runs) * 1e3
+            ms = share(p) * 1e3
             print(f"| {p} | {ms:.1f} | {ms / (wall * 1e3):.0%} |")
         if args.cprofile:
             prof = cProfile.Profile()

@@ -145,16 +145,24 @@ def _scalar_step(a, s, n0, n1, n2):
 
 
 def _expm_stack(M):
-    """exp(M) for a stack of small square matrices (..., m, m): scaling and squaring with a
-    degree-12 Taylor polynomial, vectorised over the stack (one scaling for all; truncation
-    error below 1e-16 once the scaled 1-norm is at most 1/2)."""
+    """exp(M) for a stack of small square matrices (..., m, m): scaling and squaring with the
+    degree-12 Taylor polynomial, vectorised over the stack (one scaling for all; relative
+    truncation error about 2e-14 once the scaled 1-norm is at most 1/2). The polynomial is
+    evaluated as B0 + X^4 (B1 + X^4 B2), B_i of degree 3 in X (Paterson-Stockmeyer: five
+    matrix products instead of twelve)."""
     norm = float(np.max(np.sum(np.abs(M), axis=-2))) if M.size else 0.0
     s = int(np.ceil(np.log2(norm / 0.5))) if norm > 0.5 else 0
     X = M / 2.0**s
     eye = np.eye(M.shape[-1])
-    P = eye + X / 12.0
-    for j in range(11, 0, -1):
-        P = eye + (X @ P) / j
+    X2 = X @ X
+    X3 = X2 @ X
+    X4 = X2 @ X2
+    c = [1.0 / math.factorial(j) for j in range(13)]
+
+    def block(i):           # sum_{j<4} c[4i + j] X^j
+        return c[4 * i] * eye + c[4 * i + 1] * X + c[4 * i + 2] * X2 + c[4 * i + 3] * X3
+
+    P = block(0) + X4 @ (block(1) + X4 @ (block(2) + c[12] * X4))
     for _ in range(s):
         P = P @ P
     return P
@@ -184,26 +192,29 @@ class _NoConvergence(RuntimeError):
 class _GridZeroDynamics:
     """The zero dynamics eta' = s(t, eta) of a brake mode on the grid, vectorised in time.
 
-    The steps are the grid intervals cut into ``substeps`` (the first interval from the
-    phase start to the next grid point), each step with its midpoint as a third node. On a step, eta' = A eta + N(t) with A the
-    generated Jacobian ds/deta (``<mode>_zd_jacobian``) at the midpoint and N = s - A eta
-    replaced by the quadratic through its values at the three nodes; that linear ODE is
-    solved exactly (the matrix exponential of the system augmented with N's Taylor
-    coefficients): stable for any stiffness and exact for the linear part, the shuffle
+    The steps are the grid intervals cut into ``substeps`` (the first interval runs from
+    the phase start to the next grid point), each step with its midpoint as a third node.
+    On a step, eta' = A eta + N(t) with A the generated Jacobian ds/deta
+    (``<mode>_zd_jacobian``) at the midpoint and N = s - A eta replaced by the quadratic
+    through its values at the three nodes; that linear ODE is solved exactly (the matrix
+    exponential of the system augmented with N's Taylor coefficients; phi functions for a
+    scalar eta): stable for any stiffness and exact for the linear part, the shuffle
     oscillation included, so the error is set by N''' alone (N is smooth: A takes up the
     fast linear part). The states at all nodes of a window of steps are found together by
     a Newton-like iteration: s and A evaluated at all nodes in one vectorised call each,
-    then a sweep of the linear recurrence. Windows start short (a release usually comes
-    within seconds) and double. Between the nodes the state is the step's exact solution
-    (dense output). A window that does not converge raises ``_NoConvergence``.
+    then a sweep of the linear recurrence (a parallel prefix). Windows start short (a
+    release usually comes within seconds) and double. Between the nodes the state is the
+    step's exact solution (dense output). A window that does not converge raises
+    ``_NoConvergence``.
     """
 
     #: iteration converged when no node state changes by more than this share of the
     #: solver tolerance atol + rtol |eta| (the discretisation error is below the tolerance)
     converged = 1e-2
     iterations = 20
-    #: steps per grid interval: with 4, the error against LSODA at rtol 1e-11 is that of
-    #: LSODA at rtol 1e-8 (bench/profile_walker.py --accuracy; 2: twice that, 1: 40 times)
+    #: steps per grid interval: with 4, the error against LSODA at rtol 1e-11 is about that
+    #: of LSODA at rtol 1e-8 on NEDC and FTP-75, SP and FP (bench/profile_walker.py
+    #: --accuracy; with 2 up to 20 times that, with 1 up to some hundred times)
     substeps = 4
     windows = (32, 256)          # grid intervals in the first window, and at most (each doubles)
 
@@ -216,7 +227,9 @@ class _GridZeroDynamics:
         """s at all nodes, rows; the state dicts for the generated code from Z (rows = nodes)."""
         x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
         n = len(T)
-        S = np.stack([np.broadcast_to(np.asarray(r, dtype=float), (n,)) for r in self.mode.eta_rate(x, Y, self.held)], axis=1)
+        S = np.empty((n, self.d))
+        for i, r in enumerate(self.mode.eta_rate(x, Y, self.held)):
+            S[:, i] = r                                 # broadcasts a constant rate
         return x, S
 
     def _window(self, X, z0):
@@ -236,8 +249,10 @@ class _GridZeroDynamics:
         for sweep in range(1, self.iterations + 1):
             x, S = self._eval(Z, T, Y)
             xm = {key: (val[M + 1:] if np.ndim(val) else val) for key, val in x.items()}
-            A = np.stack([np.broadcast_to(np.asarray(e, dtype=float), (M,))
-                          for e in self.mode.jacobian(xm, Ym, self.held)], axis=1).reshape(M, d, d)
+            A = np.empty((M, d * d))
+            for i, e in enumerate(self.mode.jacobian(xm, Ym, self.held)):
+                A[:, i] = e                             # row by row; constants broadcast
+            A = A.reshape(M, d, d)
             N0 = S[:M] - np.einsum("kij,kj->ki", A, Z[:M])
             N1 = S[1:M + 1] - np.einsum("kij,kj->ki", A, Z[1:M + 1])
             Nm = S[M + 1:] - np.einsum("kij,kj->ki", A, Z[M + 1:])
