@@ -642,7 +642,9 @@ class _Walker:
         """Where g(state, throttle) changes sign between the grid point before j (or t_cur)
         and grid point j: the time and the state there, on the throttle phase's own path.
         The first sign change on _CROSSING_CELLS cells of the interval (one vectorised
-        evaluation) brackets it for brentq."""
+        evaluation) brackets it; that cell is cut again until it is shorter than 1e-8 s
+        (three rounds for a grid of 0.1 s), and the root is interpolated linearly there
+        (error about (1e-8 s)^2 |g''/g'| / 8)."""
         t_lo = max(t_cur, self.t[j - 1]) if j > 0 else t_cur
         x_lo = x_start if j == k else at(j - 1 - k)
         e0 = x_lo[mode.eta[0]] if mode.eta else None
@@ -653,16 +655,20 @@ class _Walker:
             At = np.broadcast_to(At, tts.shape).tolist()
             return [({key: col[i] for key, col in cols.items()}, At[i]) for i in range(len(tts))]
 
-        def f(tt):
-            return g(*points(np.array([tt]))[0])
-
-        cells = np.linspace(t_lo, self.t[j], _CROSSING_CELLS + 1)
-        gs = np.array([g(*p) for p in points(cells)])
-        change = np.flatnonzero(gs[:-1] * gs[1:] < 0)
-        if gs[0] * gs[-1] >= 0 or not len(change):
-            return t_lo, points(np.array([t_lo]))[0][0]
-        i = change[0]
-        t_x = brentq(f, cells[i], cells[i + 1], xtol=1e-10)
+        a, b = t_lo, self.t[j]
+        while True:
+            cells = np.linspace(a, b, _CROSSING_CELLS + 1)
+            gs = np.array([g(*p) for p in points(cells)])
+            if a == t_lo and gs[0] * gs[-1] >= 0:               # no sign change (or g = 0 at t_lo)
+                return t_lo, points(np.array([t_lo]))[0][0]
+            i = int(np.flatnonzero((gs[:-1] * gs[1:] < 0) | (gs[1:] == 0))[0])
+            a, b = cells[i], cells[i + 1]
+            if gs[i + 1] == 0:
+                t_x = b
+                break
+            if b - a < 1e-8:
+                t_x = a - gs[i] * (b - a) / (gs[i + 1] - gs[i])
+                break
         return t_x, points(np.array([t_x]))[0][0]
 
     def throttle(self, t_cur, k, gear, clutch, x0, decided):
