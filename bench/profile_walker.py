@@ -3,7 +3,7 @@
 Usage (from the project root)::
 
     PYTHONPATH=src .venv/bin/python bench/profile_walker.py [--cycle NEDC] [--model SP FP]
-        [--repeats 5] [--cprofile N] [--accuracy [--substeps 1 2 4]]
+        [--repeats 5] [--cprofile N] [--accuracy [--step 0.1 0.05 0.025]]
 
 Each phase is timed exclusively: a method of ``invdyn.inverse._Walker`` is wrapped with a
 timer for the duration of the run, and time spent in a nested timed method is counted there,
@@ -32,7 +32,7 @@ after one warm-up run.
 ``--accuracy`` instead checks the brake phases' grid solver: the largest differences of
 brake force, p_i, fuel mass, v and omega_e from a reference run whose brake phases are
 integrated by LSODA at rtol 1e-11 (the grid solver switched off), for LSODA at the default
-rtol and for the grid solver with each ``--substeps``.
+rtol and for the grid solver with each longest step ``--step`` [s].
 """
 from __future__ import annotations
 
@@ -126,7 +126,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--cprofile", type=int, default=0, metavar="N")
     ap.add_argument("--accuracy", action="store_true")
-    ap.add_argument("--substeps", type=int, nargs="+", default=[inverse._GridZeroDynamics.substeps])
+    ap.add_argument("--step", type=float, nargs="+", default=[inverse._GridZeroDynamics.step])
     args = ap.parse_args(argv)
     cycle = load_cycle(args.cycle)
     if args.accuracy:
@@ -170,7 +170,7 @@ FIELDS = ("brake_force", "brake_force_hold", "p_i", "fuel_mass", "v", "omega_e")
 
 def accuracy(cycle, args):
     grid = inverse._GridZeroDynamics
-    iterations, substeps = grid.iterations, grid.substeps
+    iterations, step = grid.iterations, grid.step
     print(f"max |run - reference| on {args.cycle}; reference: brake phases by LSODA at rtol 1e-11")
     print("| model | brake phases | " + " | ".join(FIELDS) + " |\n|---|---|" + "---:|" * len(FIELDS))
     try:
@@ -180,15 +180,15 @@ def accuracy(cycle, args):
             ref = inverse.simulate_inverse(cycle, params, rtol=1e-11)
             runs = [("LSODA rtol 1e-8", inverse.simulate_inverse(cycle, params))]
             grid.iterations = iterations
-            for sub in args.substeps:
-                grid.substeps = sub
-                runs.append((f"grid, {sub} substeps", inverse.simulate_inverse(cycle, params)))
-            grid.substeps = substeps
+            for h in args.step:
+                grid.step = h
+                runs.append((f"grid, steps {h} s", inverse.simulate_inverse(cycle, params)))
+            grid.step = step
             for label, run in runs:
                 diffs = [abs(getattr(run, f) - getattr(ref, f)).max() for f in FIELDS]
                 print(f"| {model} | {label} | " + " | ".join(f"{d:.1e}" for d in diffs) + " |")
     finally:
-        grid.iterations, grid.substeps = iterations, substeps
+        grid.iterations, grid.step = iterations, step
 
 
 if __name__ == "__main__":

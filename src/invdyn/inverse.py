@@ -192,8 +192,9 @@ class _NoConvergence(RuntimeError):
 class _GridZeroDynamics:
     """The zero dynamics eta' = s(t, eta) of a brake mode on the grid, vectorised in time.
 
-    The steps are the grid intervals cut into ``substeps`` (the first interval runs from
-    the phase start to the next grid point), each step with its midpoint as a third node.
+    The steps are the grid intervals cut into equal steps no longer than ``step`` (the first
+    interval runs from the phase start to the next grid point), each step with its midpoint
+    as a third node.
     On a step, eta' = A eta + N(t) with A the generated Jacobian ds/deta
     (``<mode>_zd_jacobian``) at the midpoint and N = s - A eta replaced by the quadratic
     through its values at the three nodes; that linear ODE is solved exactly (the matrix
@@ -212,11 +213,12 @@ class _GridZeroDynamics:
     #: solver tolerance atol + rtol |eta| (the discretisation error is below the tolerance)
     converged = 1e-2
     iterations = 20
-    #: steps per grid interval: with 4, the error against LSODA at rtol 1e-11 is about that
-    #: of LSODA at rtol 1e-8 on NEDC and FTP-75, SP and FP (bench/profile_walker.py
-    #: --accuracy; with 2 up to 20 times that, with 1 up to some hundred times)
-    substeps = 4
-    windows = (32, 256)          # grid intervals in the first window, and at most (each doubles)
+    #: longest step [s]: with 0.025 (4 per interval of the 0.1 s grid), the error against
+    #: LSODA at rtol 1e-11 is about that of LSODA at rtol 1e-8 on NEDC and FTP-75, SP and FP
+    #: (bench/profile_walker.py --accuracy; with 0.05 up to 20 times that, with 0.1 up to
+    #: some hundred times)
+    step = 0.025
+    windows = (128, 1024)        # steps in the first window, and at most (each doubles)
 
     def __init__(self, walker, mode, held, names, atol):
         self.w, self.mode, self.held, self.names = walker, mode, held, tuple(names)
@@ -296,7 +298,7 @@ class _GridZeroDynamics:
         self.scale = np.maximum(np.abs(z0), 1e3 * self.atol)
         self.X, self.Zmaj, self.Zmid, self.aug, self.h = [], [], [], [], []
         self.ended, self.t_end, self.z_end = False, float(major[-1]), z0
-        first, size = 0, self.windows[0] * self.substeps
+        first, size = 0, self.windows[0]
         while first < len(major) - 1:
             last = min(first + size, len(major) - 1)
             X = major[first:last + 1]
@@ -324,7 +326,7 @@ class _GridZeroDynamics:
                     self.ended, self.t_end = True, float(t_e)
                     self.z_end = self.states_at([t_e])[:, 0]
                     return self
-            first, size = last, min(2 * size, self.windows[1] * self.substeps)
+            first, size = last, min(2 * size, self.windows[1])
         self.X.append(major[-1:]), self.Zmaj.append(z0[None, :])
         self._pack()
         self.z_end = z0
@@ -869,7 +871,7 @@ class _Walker:
         grid = self.t[self.first_grid_at_or_after(t_cur): j_last + 1]
         grid = grid[grid > t_cur + 1e-9 * self.dt]
         major = np.concatenate([[t_cur], grid])
-        sub = _GridZeroDynamics.substeps
+        sub = max(1, int(np.ceil(self.dt / _GridZeroDynamics.step - 1e-9)))    # steps per interval
         if sub > 1 and len(major) > 1:
             frac = np.arange(sub) / sub
             major = np.concatenate([(major[:-1, None] + np.diff(major)[:, None] * frac).ravel(), major[-1:]])
@@ -1006,7 +1008,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
         (default: the model's, SP 2 s, FP 0.5 s). [s]
     rtol : relative tolerance of the LSODA solves (saturated phases; brake phases where the
         grid solver does not converge) and of the grid solver's iteration in brake phases
-        (its steps are fixed: see ``_GridZeroDynamics.substeps``).
+        (its steps are fixed: see ``_GridZeroDynamics.step``).
     """
     P = params or sp.SPParams()
     if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
