@@ -508,8 +508,13 @@ class _Walker:
     def ref(self, t, order=None):
         order = self.R if order is None else order
         Y = self.drv.derivatives(t, order)
-        if self.blend is not None:
-            Y = [a + b for a, b in zip(Y, self.blend.terms(t, order))]
+        if self.blend is not None:          # the blend is zero outside [t0, t0 + T]: add it where on
+            t = np.atleast_1d(np.asarray(t, dtype=float))
+            on = np.flatnonzero((t >= self.blend.t0) & (t <= self.blend.t0 + self.blend.duration))
+            if len(on):
+                Y = [np.array(a, dtype=float) for a in Y]
+                for a, e in zip(Y, self.blend.terms(t[on], order)):
+                    a[on] += e
         return Y
 
     def ref_grid(self, lo, hi, order=None):
