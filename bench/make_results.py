@@ -39,18 +39,17 @@ def run_scripts(quick: bool) -> None:
         subprocess.run(cmd, cwd=ROOT, check=True)
 
 
-def _section(path: Path, make: str) -> str:
-    if path.is_file():
-        return path.read_text().strip()
-    return f"_Not generated yet: run `{make}`._"
-
-
-def _demote(markdown: str) -> str:
-    """Headings of an included file shifted so that its top level sits below the page's sections (###)."""
-    lines = markdown.splitlines()
+def _include(path: Path, make: str) -> str:
+    """A generated Markdown file under one of the page's sections: its title (a first line
+    that is a heading) dropped, its other headings shifted to start at ###."""
+    if not path.is_file():
+        return f"_Not generated yet: run `{make}`._"
+    lines = path.read_text().strip().splitlines()
+    if lines and lines[0].startswith("#"):
+        lines = lines[1:]
     levels = [len(line) - len(line.lstrip("#")) for line in lines if line.startswith("#")]
     shift = 3 - min(levels) if levels else 0
-    return "\n".join("#" * shift + line if line.startswith("#") else line for line in lines)
+    return "\n".join("#" * shift + line if line.startswith("#") else line for line in lines).strip()
 
 
 def figures_section() -> str:
@@ -115,15 +114,15 @@ def page() -> str:
         "",
         benchmark_summary(),
         "",
-        _demote(_section(RESULTS / "benchmark.md", "python bench/benchmark.py")),
+        _include(RESULTS / "benchmark.md", "python bench/benchmark.py"),
         "",
         "## Against FASTSim",
         "",
-        _demote(_section(RESULTS / "fastsim.md", "python bench/fastsim_peer.py")),
+        _include(RESULTS / "fastsim.md", "python bench/fastsim_peer.py"),
         "",
         "## Consistency in design-space exploration (the paper's Table I)",
         "",
-        _demote(_section(RESULTS / "consistency.md", "python bench/consistency.py")),
+        _include(RESULTS / "consistency.md", "python bench/consistency.py"),
         "",
         "## Figures",
         "",

@@ -327,3 +327,17 @@ def test_params_replace_keeps_type_and_validates():
     assert isinstance(Q, FPParams) and Q.driveshaft_stiffness == 5000.0
     with pytest.raises(ValueError, match="driveshaft_damping"):
         P.replace(driveshaft_damping=-5.0)
+
+
+def test_inverse_brake_release_within_round_off_of_a_node():
+    """FTP-75 with a = 8 s: a brake release whose force crosses zero within round-off of a
+    node of the brake-phase grid solver, where the grid's Hermite reference and the exact one
+    give the force opposite signs (the root search had no bracket and raised before)."""
+    from invdyn.cycles import load_cycle
+    from invdyn.inverse import simulate_inverse
+
+    result = simulate_inverse(load_cycle("FTP75"), FPParams(), a=8.0)
+    assert result.stats["modes"]["brake"] > 1000
+    assert np.all(np.isfinite(result.brake_force)) and np.all(np.isfinite(result.A_eff))
+    # the brake never pulls: within the release margin of 1e-3 N (inverse._RELEASE)
+    assert result.brake_force.min() >= -1e-3

@@ -318,11 +318,18 @@ class _GridZeroDynamics:
                     q[0::2], q[1::2] = T[:M + 1], T[M + 1:]
                     i = down[0]
                     self._pack()
-                    if g[i + 1] == 0.0:
+                    def f(tt):
+                        return release(tt, self.states_at([tt])[:, 0])
+
+                    # release() takes the reference from the grid's Hermite interpolant, g the
+                    # exact one: within a whisker of zero their signs can differ at a node
+                    fa, fb = (1.0, 0.0) if g[i + 1] == 0.0 else (f(q[i]), f(q[i + 1]))
+                    if fa <= 0.0:
+                        t_e = q[i]
+                    elif fb >= 0.0:
                         t_e = q[i + 1]
                     else:
-                        t_e = brentq(lambda tt: release(tt, self.states_at([tt])[:, 0]), q[i], q[i + 1],
-                                     xtol=4 * np.finfo(float).eps, rtol=4 * np.finfo(float).eps)
+                        t_e = brentq(f, q[i], q[i + 1], xtol=4 * np.finfo(float).eps, rtol=4 * np.finfo(float).eps)
                     self.ended, self.t_end = True, float(t_e)
                     self.z_end = self.states_at([t_e])[:, 0]
                     return self
