@@ -121,8 +121,10 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
 
     times, r = timed(lambda: simulate_inverse(cycle, P, a=tuning.a, rtol=rtol), repeats)
     st = r.stats
-    rows.append(_row(case, "inverse", times, st["ode_steps"] + st["exponential_steps"], st["ode_rhs_evaluations"],
-                     "static on the grid + exponential (zero dynamics) + LSODA (brake, saturated phases)",
+    rows.append(_row(case, "inverse", times, st["ode_steps"] + st["exponential_steps"] + st["grid_solver_steps"],
+                     st["ode_rhs_evaluations"] + st["grid_solver_rhs_evaluations"],
+                     "static on the grid; exponential steps (throttle zero dynamics); grid solver (brake "
+                     "zero dynamics); LSODA (wide open)",
                      {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
                       "grid_points": st["grid_points"], **_tracking(r, cycle)}))
     if model == "SP":
@@ -339,9 +341,8 @@ def targets(rows: list, combos: list, fmus: dict) -> list:
     peer = RESULTS / "fastsim.json"
     if peer.is_file():
         data = json.loads(peer.read_text())
-        summary = data.get("summary") or {}
-        add("SP inverse per simulated second no slower than FASTSim on UDDS", summary.get("measured", "see fastsim.json"),
-            summary.get("met"), "bench/fastsim_peer.py (its own run; ratio measured there in one process)")
+        add("SP inverse per simulated second no slower than FASTSim on UDDS", data.get("verdict", "see fastsim.json"),
+            data.get("target_met"), "bench/fastsim_peer.py (its own run: both measured there, interleaved)")
     else:
         add("SP inverse per simulated second no slower than FASTSim on UDDS", "not measured", None,
             "run bench/fastsim_peer.py (optional dependency: pip install -e '.[bench]')")
@@ -435,6 +436,8 @@ def parse_args(argv=None):
     ap.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of inverse and forward (default 1e-6)")
     ap.add_argument("--no-fmu", action="store_true", help="skip the FMU part")
     ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default bench/results)")
+    ap.add_argument("--from-json", type=Path, metavar="PATH", help="no runs: the targets and the Markdown again "
+                                                                    "from a saved benchmark.json (after fastsim_peer.py)")
     ap.add_argument("--fmu-worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.quick:
@@ -448,6 +451,11 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.fmu_worker:
         print(json.dumps(_fmu_worker(json.loads(args.fmu_worker))))
+        return 0
+    if args.from_json:
+        data = json.loads(args.from_json.read_text())
+        data["targets"] = targets(data["rows"], data["combinations"], data["fmus"])
+        write(data, args.out)
         return 0
     started = time.perf_counter()
     info = machine()
@@ -474,14 +482,18 @@ def main(argv=None) -> int:
     data = {"machine": info, "quick": args.quick, "repeats": args.repeats, "rtol": args.rtol, "rows": rows,
             "combinations": combos, "fmus": fmus, "targets": targets(rows, combos, fmus),
             "benchmark_wall_s": time.perf_counter() - started}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "benchmark.json").write_text(json.dumps(data, indent=1, default=str) + "\n")
-    write_csv(args.out / "benchmark.csv", rows)
-    text = markdown(data)
-    (args.out / "benchmark.md").write_text(text)
-    print(text)
-    print(f"wrote {args.out / 'benchmark.json'}, benchmark.csv, benchmark.md in {data['benchmark_wall_s']:.0f} s")
+    write(data, args.out)
     return 0
+
+
+def write(data: dict, out: Path):
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "benchmark.json").write_text(json.dumps(data, indent=1, default=str) + "\n")
+    write_csv(out / "benchmark.csv", data["rows"])
+    text = markdown(data)
+    (out / "benchmark.md").write_text(text)
+    print(text)
+    print(f"wrote {out / 'benchmark.json'}, benchmark.csv, benchmark.md (benchmark {data['benchmark_wall_s']:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,9 @@ What is timed (wall clock, ``time.perf_counter``; medians, plus minima in the JS
 * Ours: ``invdyn.inverse.simulate_inverse(cycle)`` on the built-in UDDS, 0.1 s output grid
   (default) and 1.0 s (FASTSim's step); ``load_cycle("UDDS")`` is done once outside the timer,
   its time is reported separately.
-* If ``invdyn.batch.simulate_inverse_compiled`` exists: that, after one warm-up call (JIT).
+* Ours compiled: ``invdyn.batch.simulate_inverse_compiled(cycle)`` after one warm-up call
+  (numba), with the grid (smoothed cycle, tolerance band) built in every call, as FASTSim builds
+  its ``SimDrive`` (the like-for-like row the verdict uses), and kept per cycle, as in a sweep.
 
 The repeats of all rows are interleaved round by round so that the machine's load (noisy, shared)
 hits every row alike. Per-simulated-second figures divide by the cycle's duration (UDDS 1369 s)
@@ -151,12 +153,17 @@ class OursRun:
 
 
 class CompiledRun:
-    def __init__(self, cycle, fn):
-        self.cycle, self.fn, self.res = cycle, fn, None
+    """The compiled SP inverse; with ``fresh_grid`` the grid (smoothed cycle, tolerance band)
+    is built in every call, as FASTSim builds its SimDrive; else it is kept per cycle, as in
+    a sweep."""
+
+    def __init__(self, cycle, fn, fresh_grid: bool):
+        self.cycle, self.fn, self.fresh_grid, self.res = cycle, fn, fresh_grid, None
 
     def __call__(self) -> float:
         start = time.perf_counter()
-        self.res = self.fn(self.cycle)
+        grid = _batch.BatchGrid(self.cycle) if self.fresh_grid else None
+        self.res = self.fn(self.cycle, grid=grid)
         return time.perf_counter() - start
 
 
@@ -221,7 +228,7 @@ def markdown(out: dict) -> str:
             f"engine; the real car's base engine is a 2.5 L I4); ours is the built-in 1500 kg, 2 L petrol "
             f"sedan (`SPParams()`) on the built-in UDDS. FASTSim's timed region is `SimDrive(veh, cyc)` + "
             f"`run()` (file loading excluded; history kept every step, its default); ours is "
-            f"`simulate_inverse(cycle)` (cycle loading, {out['load_cycle_s'] * 1e3:.2f} ms, excluded). "
+            f"`simulate_inverse(cycle)` or `simulate_inverse_compiled(cycle)` (cycle loading, {out['load_cycle_s'] * 1e3:.2f} ms, excluded). "
             f"FASTSim's fuel is its fuel energy in gasoline gallon equivalents ({f['mpgge']:.1f} mpgge), ours "
             f"is burnt fuel mass / 0.745 kg/L.")
         lines.append("")
@@ -243,7 +250,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=5, help="repeats of each SP inverse row (>= 5 recommended)")
     ap.add_argument("--fastsim-repeats", type=int, default=50, help="repeats of FASTSim (>= 20)")
-    ap.add_argument("--compiled-repeats", type=int, default=20, help="repeats of simulate_inverse_compiled")
+    ap.add_argument("--compiled-repeats", type=int, default=20, help="repeats of each compiled row")
     ap.add_argument("--quick", action="store_true", help="1 / 5 / 3 repeats: a smoke test")
     ap.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "fastsim.json")
     ap.add_argument("--md", type=Path, default=ROOT / "bench" / "results" / "fastsim.md")
@@ -268,17 +275,11 @@ def main(argv=None) -> int:
     ours01, ours10 = OursRun(cycle, 0.1), OursRun(cycle, 1.0)
     tasks["sp_dt0.1"], counts["sp_dt0.1"] = ours01, args.repeats
     tasks["sp_dt1.0"], counts["sp_dt1.0"] = ours10, args.repeats
-    compiled = None
-    compiled_fn = getattr(_batch, "simulate_inverse_compiled", None)
-    compiled_info = {"available": compiled_fn is not None}
-    if compiled_fn is not None:
-        compiled = CompiledRun(cycle, compiled_fn)
-        try:
-            compiled_info["warmup_s"] = compiled()  # JIT compile / cache load
-            tasks["compiled"], counts["compiled"] = compiled, args.compiled_repeats
-        except Exception as exc:  # another agent's work in progress: report, do not fail
-            compiled_info["error"] = f"{type(exc).__name__}: {exc}"
-            compiled = None
+    compiled = CompiledRun(cycle, _batch.simulate_inverse_compiled, fresh_grid=True)
+    compiled_kept = CompiledRun(cycle, _batch.simulate_inverse_compiled, fresh_grid=False)
+    compiled_info = {"warmup_s": compiled()}  # numba: compile or load the cache
+    tasks["compiled"], counts["compiled"] = compiled, args.compiled_repeats
+    tasks["compiled_kept"], counts["compiled_kept"] = compiled_kept, args.compiled_repeats
     fs_run = None
     if fsim is not None:
         fs_run = FastSimRun(fsim)
@@ -311,7 +312,8 @@ def main(argv=None) -> int:
                      "fuel_l_per_100km": facts["fuel_l_per_100km"], **fs_only})
     for key, runner, label in (("sp_dt0.1", ours01, "ours: SP inverse, dt 0.1 s"),
                                ("sp_dt1.0", ours10, "ours: SP inverse, dt 1.0 s"),
-                               ("compiled", compiled, "ours: simulate_inverse_compiled")):
+                               ("compiled", compiled, "ours: SP inverse compiled, grid built per call"),
+                               ("compiled_kept", compiled_kept, "ours: SP inverse compiled, grid kept (a sweep)")):
         if key not in raw or runner is None:
             continue
         facts = result_facts(runner.res, P)
@@ -334,13 +336,15 @@ def main(argv=None) -> int:
         "fastsim": fs_out, "compiled": compiled_info, "rows": rows,
     }
     if fs_out is not None:
-        ours = [r for r in rows if r["label"].startswith("ours")]
-        best = min(ours, key=lambda r: r["wall_per_simulated_s"])
-        met = best["ratio_vs_fastsim"] <= 1.0
+        # the like-for-like timed region: FASTSim builds its SimDrive from vehicle and cycle
+        # in every run, ours builds its grid from the cycle in every call
+        fair = next(r for r in rows if r["label"] == "ours: SP inverse compiled, grid built per call")
+        met = fair["ratio_vs_fastsim"] <= 1.0
         out["target_met"] = met
         out["verdict"] = (f"Target (ours per simulated second no slower than FASTSim): "
-                          f"{'met' if met else 'not met'}; best of ours is `{best['label']}` at "
-                          f"{best['ratio_vs_fastsim']:.3g}x FASTSim's wall time per simulated second.")
+                          f"{'met' if met else 'not met'}; `{fair['label']}` runs at "
+                          f"{fair['ratio_vs_fastsim']:.3g}x FASTSim's wall time per simulated second "
+                          f"({fair['ratio_of_minima_vs_fastsim']:.3g}x by the minima).")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2, default=str) + "\n")
     md = markdown(out)

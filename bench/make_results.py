@@ -25,8 +25,8 @@ FIGURES = ROOT / "docs" / "figures"
 PAGE = ROOT / "docs" / "results.md"
 
 #: (script, its arguments in a quick run) in the order --run makes them
-SCRIPTS = (("bench/benchmark.py", ["--quick"]), ("bench/consistency.py", ["--quick"]),
-           ("bench/fastsim_peer.py", ["--quick"]), ("bench/figures.py", []))
+SCRIPTS = (("bench/fastsim_peer.py", ["--quick"]), ("bench/benchmark.py", ["--quick"]),   # the benchmark reads fastsim.json
+           ("bench/consistency.py", ["--quick"]), ("bench/figures.py", []))
 
 #: figure keys of figures.json in page order, with the section each belongs to
 FIGURE_ORDER = ("fig2", "fig3", "fig4", "fig5", "fig7_8_fp", "fig10_11_de", "ftp75", "wltc")
@@ -107,12 +107,24 @@ def page() -> str:
         "Each combination is a vehicle model, a driver tuning and a cycle; inverse and forward run in the same "
         "process, one after the other, at the same relative tolerance. Driver tunings: D1 is the paper's "
         "(a = 5 s; Kp = 8e-5, Ki = 1e-6, Kd = 0), D2 tighter (a = 3 s; gains x2), D3 looser (a = 8 s; gains /2). "
-        "`light` is the paper's parameter change: a 1.6 L engine in an 1100 kg car. Steps: solver steps of "
-        "every ODE solve plus, for the inverse, the exponential steps of the zero dynamics; DE counts its "
-        "Picard sweeps over the grid plus the input evaluation, as the paper does. RHS evaluations of the "
-        "vectorised parts count one per grid point.",
+        "`light` is the paper's parameter change: a 1.6 L engine in an 1100 kg car (closed throttle 5e-6 m2). "
+        "Steps: solver steps of every ODE solve plus, for the inverse, the exponential steps of the throttle "
+        "zero dynamics and the grid solver's steps in brake phases (the compiled SP path: its fixed sub-steps); "
+        "DE counts its Picard sweeps over the grid plus the input evaluation, as the paper does. RHS "
+        "evaluations of the vectorised parts count one per node.",
         "",
         benchmark_summary(),
+        "",
+        "Where a target is missed, what limits it (profiles: `python bench/profile_walker.py`, "
+        "`python bench/bench_compiled.py`): the walker (`invdyn.inverse`, SP and FP) is numpy code around "
+        "the generated inversion functions; its time goes to the brake phases' zero dynamics (solved on the "
+        "grid, vectorised in time), to the driver's derivative evaluations and to the throttle phases' "
+        "exponential steps, each a few hundred small numpy calls per phase. Only SP has a compiled path "
+        "(`invdyn.batch`, numba); FP would need the generated code in a numba-compilable form (no dicts, no "
+        "`numpy.select` on scalars) and its clutch rules in the kernel. The compiled SP run on a 1 Hz cycle "
+        "(FTP-75, UDDS) spends most of its time building the smoothed cycle (one kernel term per breakpoint "
+        "and grid point); a sweep builds it once per cycle. An FMU's first instantiation in a process "
+        "imports numpy, numba and the package and loads numba's cache.",
         "",
         _include(RESULTS / "benchmark.md", "python bench/benchmark.py"),
         "",

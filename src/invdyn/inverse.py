@@ -287,6 +287,9 @@ class _GridZeroDynamics:
             if change <= self.converged or (rate < 0.5 and rate / (1.0 - rate) * change <= self.converged):
                 self.w.stats["grid_solver_sweeps"] += sweep
                 self.w.stats["grid_solver_windows"] += 1
+                self.w.stats["grid_solver_steps"] += M
+                # each sweep evaluates the rates at every node (and the Jacobian at the midpoints)
+                self.w.stats["grid_solver_rhs_evaluations"] += sweep * len(T)
                 return T, Z, aug.copy(), Y
         raise _NoConvergence(f"zero dynamics on the grid from t = {X[0]:.2f} s")
 
@@ -508,7 +511,8 @@ class _Walker:
         self.saturations: list[Interval] = []
         self.stats = {"ode_rhs_evaluations": 0, "ode_steps": 0, "ode_solves": 0, "blends": 0,
                       "exponential_steps": 0, "grid_solver_windows": 0, "grid_solver_sweeps": 0,
-                      "grid_solver_fallbacks": 0, "lockup_times": []}
+                      "grid_solver_steps": 0, "grid_solver_rhs_evaluations": 0, "grid_solver_fallbacks": 0,
+                      "lockup_times": []}
         self.m0 = self.P.vehicle_mass + self.P.wheel_inertia / self.P.wheel_radius**2
 
     # -- reference y = v_d + blend
