@@ -172,7 +172,7 @@ def build_fmu(script: Path, out_dir: Path = DEFAULT_OUT, *, package_dir: Path = 
         with _restored_imports(script.parent, Path(package_dir).resolve().parent):
             fmu = Path(FmuBuilder.build_FMU(script, dest=out_dir, project_files=project_files))
             spec = SPECS.get(fmu.stem) or _register_slave_spec(script, fmu.stem)
-    _rewrite_fmu(fmu, spec, script.stem, python_runtime(python))
+    _rewrite_fmu(fmu, spec, script.stem, python_runtime(python), Path(package_dir).resolve())
     return fmu
 
 
@@ -414,9 +414,9 @@ def complete_model_description(root: ET.Element, spec: FmuSpec) -> None:
             ET.SubElement(initial, "Unknown", index=index[var.name])
 
 
-def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict) -> None:
-    """Complete ``modelDescription.xml`` inside the zip `fmu` and, on Linux, replace
-    pythonfmu's binary by the export layer compiled for this FMU."""
+def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict, package_dir: Path) -> None:
+    """Complete ``modelDescription.xml`` inside the zip `fmu`, on Linux replace pythonfmu's
+    binary by the export layer compiled for this FMU, and add numba's cache (:data:`PRECOMPILE`)."""
     with zipfile.ZipFile(fmu) as zf:
         entries = {info.filename: zf.read(info) for info in zf.infolist()}
     if MODEL_DESCRIPTION not in entries:
@@ -437,7 +437,9 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict) -> 
             entries[binary] = so.read_bytes()
         entries["resources/python_runtime.txt"] = _runtime_note(runtime).encode()
     if spec.model_identifier in PRECOMPILE:
-        entries.update(_numba_cache(entries, PRECOMPILE[spec.model_identifier], runtime))
+        cache = _numba_cache(entries, PRECOMPILE[spec.model_identifier], runtime)
+        entries.update(cache)
+        _seed_package_cache(cache, package_dir)
     tmp = fmu.with_suffix(".fmu.tmp")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name, data in entries.items():
@@ -461,6 +463,22 @@ def _numba_cache(entries: dict, statement: str, runtime: dict) -> dict:
             raise RuntimeError(f"compiling the numba cache failed: {proc.stderr.strip()[-2000:]}")
         return {f"resources/{path.relative_to(resources).as_posix()}": path.read_bytes()
                 for path in sorted(resources.rglob("__pycache__/*")) if path.suffix in (".nbi", ".nbc")}
+
+
+def _seed_package_cache(cache: dict, package_dir: Path) -> None:
+    """The same cache files into the package the FMUs were built from. A host that imported
+    that package already (``invdyn fmu-run``, a test harness) runs the FMU on it, not on the
+    FMU's copy (Python's module cache wins), and would otherwise compile the kernel on its
+    first run. numba checks each index against the source's content hash, so a file that does
+    not match its source is ignored and rewritten, never used."""
+    prefix = f"resources/{package_dir.name}/"
+    for name, data in cache.items():
+        target = package_dir / name.removeprefix(prefix)
+        try:
+            target.parent.mkdir(exist_ok=True)
+            target.write_bytes(data)
+        except OSError:          # a read-only install: numba compiles there on first use
+            return
 
 
 # --------------------------------------------------------------------------- pairs and SSP
