@@ -245,6 +245,24 @@ def _content_lines(text: str):
             yield number, line
 
 
+def _open_table(path, error: type):
+    """(where, header line number, header, iterator over the data lines) of a CSV table in the
+    cycle file format; `error` for an unreadable, non-UTF-8 or empty file."""
+    where = str(Path(path).resolve())
+    try:
+        text = Path(where).read_bytes().decode("utf-8-sig")
+    except OSError as exc:
+        raise error(f"{where}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    lines = _content_lines(text)
+    try:
+        header_number, header = next(lines)
+    except StopIteration:
+        raise error(f"{where}:1: empty file: no header line and no data") from None
+    return where, header_number, header, lines
+
+
 def _split(line: str) -> list[str]:
     """Fields of one CSV line, white space stripped."""
     return [f.strip() for f in next(csv.reader([line]))]
@@ -333,19 +351,7 @@ def read_columns(path: str | os.PathLike, columns: dict, *, what: str, error: ty
     (where, lines, data): the absolute path as text, the file line of each data row, and
     column name -> array.
     """
-    path = Path(path).resolve()
-    where = str(path)
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except OSError as exc:
-        raise error(f"{where}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise error(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    lines = _content_lines(text)
-    try:
-        header_number, header = next(lines)
-    except StopIteration:
-        raise error(f"{where}:1: empty file: no header line and no data") from None
+    where, header_number, header, lines = _open_table(path, error)
     names = [f.lower() for f in _split(header)]
     wanted = list(columns)
     for column in wanted:
@@ -406,20 +412,7 @@ def read_cycle_csv(
     CycleError
         For any fault, with the file and line number when a line is at fault.
     """
-    path = Path(path).resolve()
-    where = str(path)
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except OSError as exc:
-        raise CycleError(f"{where}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise CycleError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-
-    lines = _content_lines(text)
-    try:
-        header_number, header = next(lines)
-    except StopIteration:
-        raise CycleError(f"{where}:1: empty file: no header line and no data") from None
+    where, header_number, header, lines = _open_table(path, CycleError)
     i_time, i_speed, factor, n_columns = _parse_header(where, header_number, header)
 
     times: list[float] = []
@@ -454,7 +447,7 @@ def read_cycle_csv(
             f"{where}:{previous_number}: a cycle needs at least 2 data rows, found {len(times)}"
         )
     return Cycle(
-        name=name if name is not None else path.stem,
+        name=name if name is not None else Path(where).stem,
         time=np.array(times),
         speed=np.array(speeds),
         source=where,
