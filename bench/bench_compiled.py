@@ -34,18 +34,10 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
+from _bench_common import timed  # noqa: E402
 from invdyn import batch, sp
 from invdyn.cycles import load_cycle
 from invdyn.inverse import simulate_inverse
-
-
-def timed(fn, repeats: int) -> list:
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return out
 
 
 def fmt(times: list) -> str:
@@ -59,14 +51,14 @@ def bench_cycle(name: str, P, a: float, dt: float, repeats: int, walker_repeats:
     r = batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt)
     first = time.perf_counter() - t0
     grid = batch.shared_grid(cycle, a, dt)
-    kept = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt), repeats)
+    kept = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt), repeats)[0]
     built = timed(lambda: batch.simulate_inverse_compiled(cycle, P, a=a, dt=dt,
-                                                          grid=batch.BatchGrid(cycle, a, dt)), repeats)
-    setup = timed(lambda: batch.BatchGrid(cycle, a, dt), repeats)
-    kernel = timed(lambda: batch.run_kernel(grid, [P], 2, trace=True), repeats)
+                                                          grid=batch.BatchGrid(cycle, a, dt)), repeats)[0]
+    setup = timed(lambda: batch.BatchGrid(cycle, a, dt), repeats)[0]
+    kernel = timed(lambda: batch.run_kernel(grid, [P], 2, trace=True), repeats)[0]
     out = batch.run_kernel(grid, [P], 2, trace=True)
-    assembly = timed(lambda: batch._result_from_trace(grid, P, out[7][0], out[8][0], 2, 0.0), repeats)
-    walker = timed(lambda: simulate_inverse(cycle, P, a=a, dt=dt), walker_repeats)
+    assembly = timed(lambda: batch._result_from_trace(grid, P, out[7][0], out[8][0], 2, 0.0), repeats)[0]
+    walker = timed(lambda: simulate_inverse(cycle, P, a=a, dt=dt), walker_repeats)[0]
     w = simulate_inverse(cycle, P, a=a, dt=dt)
     wm = statistics.median(walker)
     print(f"\n{name}: {r.stats['grid_points']} grid points, engine {r.stats['engine']}, "
@@ -80,8 +72,9 @@ def bench_cycle(name: str, P, a: float, dt: float, repeats: int, walker_repeats:
     print(f"  walker                 {fmt(walker)}")
     st = r.stats
     print(f"  compiled: {st['ode_steps']} fixed steps, {st['ode_rhs_evaluations']} RHS evaluations, "
-          f"{st['inversions']} static inversions; walker: {w.stats['ode_steps']} LSODA steps, "
-          f"{w.stats['ode_rhs_evaluations']} RHS evaluations in {w.stats['ode_solves']} solves")
+          f"{st['inversions']} static inversions; walker: {w.stats['grid_solver_steps']} grid-solver steps "
+          f"({w.stats['grid_solver_rhs_evaluations']} rate evaluations), {w.stats['exponential_steps']} exponential "
+          f"steps, {w.stats['ode_steps']} LSODA steps ({w.stats['ode_rhs_evaluations']} RHS evaluations)")
 
 
 def main(argv=None) -> int:

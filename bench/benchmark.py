@@ -31,7 +31,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -49,6 +48,8 @@ FMU_STEP = 0.1          # [s] communication step of the SP/FP FMUs (the issue's 
 DE_FMU_STEP = 0.01      # [s] DE: the set-point table lasts 20 s
 
 sys.path.insert(0, str(ROOT / "src"))
+
+from _bench_common import machine, timed  # noqa: E402
 
 
 # --------------------------------------------------------------------------- the grid
@@ -84,16 +85,6 @@ DE_SETUPS = (("DE a=1.0 dt=5ms", 1.0, 0.005), ("DE a=0.5 dt=5ms", 0.5, 0.005), (
 
 
 # --------------------------------------------------------------------------- measuring
-
-def timed(fn, repeats: int):
-    """(wall times [s] of `repeats` calls, the last call's result)."""
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - start)
-    return times, result
-
 
 def _tracking(result, cycle) -> dict:
     report = result.stats["tracking"]
@@ -321,7 +312,7 @@ def targets(rows: list, combos: list, fmus: dict) -> list:
                 ratio = c.get(f"forward_over_{key}_wall")
                 if ratio is not None:
                     add(f"{model} inverse vs forward PID wall time >= {need:g}x ({label})", f"{ratio:.1f}x",
-                        ratio >= need, f"NEDC, tuning D1, same rtol, median wall times of this run")
+                        ratio >= need, "NEDC, tuning D1, same rtol, median wall times of this run")
     for vehicle, method, limit in (("SP sedan", "inverse compiled", 0.005), ("SP sedan", "inverse", 0.005),
                                    ("FP sedan", "inverse", 0.030)):
         r = row(vehicle, "NEDC", method)
@@ -350,23 +341,6 @@ def targets(rows: list, combos: list, fmus: dict) -> list:
 
 
 # --------------------------------------------------------------------------- report
-
-def machine() -> dict:
-    import fmpy
-    import numba
-    import scipy
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    cpu = ""
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(), "load_average_1min": load,
-            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-            "numba": numba.__version__, "fmpy": fmpy.__version__,
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-
 
 def _ms(seconds: float) -> str:
     return f"{seconds * 1e3:.1f}" if seconds < 10 else f"{seconds * 1e3:.0f}"

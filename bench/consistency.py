@@ -33,7 +33,6 @@ import dataclasses
 import itertools
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -44,8 +43,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-import scipy  # noqa: E402
 
+from _bench_common import machine  # noqa: E402
 from invdyn.cycles import KMH, load_cycle  # noqa: E402
 from invdyn.forward import PIDDriver, simulate_forward_pid  # noqa: E402
 from invdyn.fp import FPParams  # noqa: E402
@@ -102,13 +101,6 @@ ACCEL_DEADBAND = 0.02
 
 
 # ----------------------------------------------------------------------------- runs
-def machine() -> dict:
-    """Where the numbers were measured."""
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
-
-
 def simulate(method: str, model: str, cycle, params, tuning: dict, solver: dict):
     """One simulation; returns (result, wall time [s])."""
     started = time.perf_counter()
@@ -500,7 +492,7 @@ def findings(runs, p1, p2) -> list[str]:
          f"{rec('inverse', i1, 0.3)['tracking']['rms_error_kmh']:.2f} km/h for a = 5 s, so the response-matched pair is "
          f"a = 5 s with Kp {matched['kp']:.2g}, Ki {matched['ki']:.2g}."]
     gaps = {m: [fuel(m, b, r) - fuel(m, a, r) for r in RADII] for m, a, b in (("forward", f1, f2), ("inverse", i1, i2))}
-    s.append(f"Both methods keep the ranking of their two core tunings between r = 0.3 m and 0.45 m "
+    s.append("Both methods keep the ranking of their two core tunings between r = 0.3 m and 0.45 m "
              if core["forward"]["ranking_preserved"] and core["inverse"]["ranking_preserved"] else
              f"Core table: the forward method {'keeps' if core['forward']['ranking_preserved'] else 'reverses'} the "
              f"ranking and the inverse method {'keeps' if core['inverse']['ranking_preserved'] else 'reverses'} it ")

@@ -37,8 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -50,6 +48,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
+from _bench_common import machine  # noqa: E402
 from invdyn import batch as _batch  # noqa: E402
 from invdyn.cycles import load_cycle  # noqa: E402
 from invdyn.inverse import simulate_inverse  # noqa: E402
@@ -61,30 +60,6 @@ KWH_PER_GGE = 33.7          # FASTSim's gasoline gallon equivalent [kWh/gal]
 L100_PER_MPG = 235.214583   # L/100 km = 235.2146 / mpg (US gallon)
 M_PER_MILE = 1609.344
 INSTALL_HINT = "fastsim is not installed: pip install -e '.[bench]' (optional benchmark dependency)"
-
-
-def machine_info(fastsim_version: str | None) -> dict:
-    cpu_model = None
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import scipy
-    info = {
-        "platform": platform.platform(), "machine": platform.machine(), "cpu_model": cpu_model,
-        "cpu_count": os.cpu_count(), "python": platform.python_version(),
-        "numpy": np.__version__, "scipy": scipy.__version__, "fastsim": fastsim_version,
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-    }
-    try:
-        import numba
-        info["numba"] = numba.__version__
-    except ImportError:
-        info["numba"] = None
-    return info
 
 
 def summary(times: list[float], duration: float, samples: int) -> dict:
@@ -204,7 +179,7 @@ def markdown(out: dict) -> str:
     fs = out["fastsim"]
     lines = ["# SP inverse vs FASTSim on UDDS", ""]
     m = out["machine"]
-    lines.append(f"One run, one machine ({m['cpu_model']}, {m['cpu_count']} CPUs, shared and noisy; "
+    lines.append(f"One run, one machine ({m['cpu']}, {m['cpu_count']} CPUs, shared and noisy; "
                  f"Python {m['python']}, numpy {m['numpy']}, fastsim {m['fastsim']}). "
                  f"Medians; ratio = ours / FASTSim (construct + run) per simulated second. "
                  f"Simulated time = cycle duration {out['cycle_duration_s']:.0f} s for both.")
@@ -329,7 +304,7 @@ def main(argv=None) -> int:
 
     out = {
         "what": "wall time per simulated second on UDDS: SP inverse (invdyn) vs FASTSim quasi-static",
-        "machine": machine_info(fastsim_version),
+        "machine": machine(fastsim=fastsim_version),
         "cycle": "UDDS", "cycle_duration_s": duration, "load_cycle_s": load_s,
         "ours_params": "invdyn.sp.SPParams() (1500 kg, 2 L petrol sedan)",
         "ours_fuel_density_kg_per_l": P.fuel_density,
