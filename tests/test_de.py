@@ -145,12 +145,26 @@ def test_table_must_rest_at_its_ends():
 
 # --------------------------------------------------------------------------- stable inversion
 
-def test_naive_forward_integration_of_the_zero_dynamics_diverges(demo):
+def test_naive_forward_integration_of_the_zero_dynamics_diverges(demo, inverse):
+    """Integrated forward from rest (RK4 on the inversion's own 5 ms grid, so no step-size path
+    is involved), the zero dynamics cannot pre-actuate for the first set-point change (the
+    smoothed set-points move from t = 3 - a = 2 s): the deviation from the bounded solution
+    starts at that missing pre-actuation and grows at the unstable eigenvalue (+15.8 1/s)."""
     t, eta, message = naive_forward_zero_dynamics(demo, P, bound=0.5)
-    # from the exact stationary start, the unstable mode (+15.8 1/s) amplifies the first
-    # set-point change (from t = 3 - a = 2 s) until p_i or p_e is off by 50 %
-    assert "left the bound" in message
-    assert 2.0 < t[-1] < 4.0
+    assert t[0] == pytest.approx(2.0)
+    k0 = int(np.searchsorted(inverse.t, t[0] - 1e-9))
+    bounded = np.vstack([inverse.states["p_i"], inverse.states["p_e"]])[:, k0:k0 + t.size]
+    deviation = np.max(np.abs(eta - bounded) / bounded, axis=0)
+    # the seed is physics, not round-off: the bounded solution has moved by 5e-5 at 2 s
+    assert deviation[0] > 1e-6
+    # linear regime (deviation below 1 %): log-linear growth at the unstable eigenvalue; 3 %
+    # allows for the set-points (and so the linearisation) moving during the ramp
+    linear = deviation < 1e-2
+    assert np.count_nonzero(linear) > 20
+    rate = np.polyfit(t[linear], np.log(deviation[linear]), 1)[0]
+    assert rate == pytest.approx(inverse.zero_dynamics_eigenvalues.real.max(), rel=0.03)
+    # and it runs away (off by 10 % or the model cannot be evaluated) within a second
+    assert deviation[-1] > 0.1 and t[-1] < 3.0, message
 
 
 def test_stable_inversion_converges_with_a_small_residual(inverse):

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time as timer
-
 import numpy as np
 import pytest
 
@@ -132,10 +130,12 @@ def test_input_checks():
         check_tracking(cycle, np.array([1.0, 0.0]), np.array([0.0, 0.0]))
 
 
-def test_band_is_fast_on_a_long_grid():
-    # vectorised: 2000 breakpoints x 200000 points well under a second
+def test_band_on_a_long_grid_is_the_band_at_each_point():
+    """200001 points (a 10 ms grid over FTP-75) in one vectorised call give, point by point,
+    what one-point calls give (speed is measured in bench/, never asserted here)."""
     cycle = load_cycle("FTP75")
     t = np.linspace(0.0, cycle.time[-1], 200_001)
-    start = timer.perf_counter()
-    tolerance_band(cycle, t)
-    assert timer.perf_counter() - start < 1.0
+    lower, upper = tolerance_band(cycle, t)
+    for k in np.random.default_rng(7).choice(t.size, 200, replace=False):
+        lo, up = tolerance_band(cycle, t[k:k + 1])
+        assert (lower[k], upper[k]) == (lo[0], up[0])

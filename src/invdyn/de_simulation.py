@@ -31,7 +31,7 @@ import numpy as np
 from . import de
 from .cycles import CycleError, read_columns
 from .driver import SignalSmoother
-from .stable_inversion import ZeroDynamics, integrate_forward, solve_stable_inversion
+from .stable_inversion import ZeroDynamics, integrate_forward, sample_Y, solve_stable_inversion
 
 SETPOINT_DIR = Path(__file__).resolve().parent / "setpoints"
 """Folder of the built-in set-point tables (shipped inside the package)."""
@@ -251,15 +251,18 @@ def feasibility_notes(result: DEInverseResult) -> list[str]:
 
 def naive_forward_zero_dynamics(table: SetpointTable, params: de.DEParams | None = None, *, a: float = 1.0,
                                 dt: float = 0.005, bound: float = 0.5):
-    """Integrate the DE zero dynamics forward in time as an initial-value problem from the
-    stationary start (the method for stable zero dynamics). Returns (t, eta, message): it
-    stops where eta leaves ``bound`` (relative) or the model cannot be evaluated."""
+    """Integrate the DE zero dynamics forward in time as an initial-value problem (the method
+    for stable zero dynamics), from the stationary point where the smoothed set-points first
+    move (the table's first change less ``a``): a causal solution rests until then, and
+    integrating the rest would only amplify round-off. Returns (t, eta, message): it stops
+    where eta leaves ``bound`` (relative) or the model cannot be evaluated."""
     P = params or de.DEParams()
     t = _grid(table, dt)
     Y = desired_outputs(table, t, a)
+    start = max(int(np.searchsorted(t, table.time[1] - a, side="right")) - 1, 0)
+    t, Y = t[start:], [[np.asarray(d)[start:] for d in y] for y in Y]
     zd = ZeroDynamics(de.MODEL, _generated(), MODE, P)
-    from .stable_inversion import classify, sample_Y
-    eta0 = classify(zd, sample_Y(Y, 0)).eta
+    eta0 = zd.stationary_eta(sample_Y(Y, 0))
     return integrate_forward(zd, t, Y, eta0, bound=bound)
 
 

@@ -235,45 +235,56 @@ def classify(zd: ZeroDynamics, Y0, guess=None, axis_tol: float = 1e-6) -> Classi
 
 # --------------------------------------------------------------------------- IVP (stable case)
 
-def integrate_forward(zd: ZeroDynamics, t: np.ndarray, Y, eta0, *, rtol=1e-8, bound: float | None = None):
+def integrate_forward(zd: ZeroDynamics, t: np.ndarray, Y, eta0, *, bound: float | None = None):
     """Integrate eta' = s(eta, Y(t)) forward from eta0 as an initial-value problem (the
     paper's method for stable zero dynamics), Y linear between the grid points.
 
-    Returns (t_reached, eta (n_eta, M), message): integration stops where the solver fails or
-    where |eta - eta0| / |eta0| exceeds ``bound`` (divergence), and says so in ``message``.
-    """
-    from scipy.integrate import solve_ivp
+    Classical RK4 with the grid's own steps: every grid point is a step, so every change of
+    the desired outputs is seen whatever the machine (an adaptive implicit solver may step
+    over a set-point change, and its damping at large steps hides an unstable mode). RK4 is
+    stable for |lambda| h < 2.78; a grid too coarse for the linearisation's fastest
+    eigenvalue at eta0 is refused.
 
+    Returns (t_reached, eta (n_eta, M), message): integration stops where the zero dynamics
+    cannot be evaluated or where |eta - eta0| / |eta0| exceeds ``bound`` (divergence), and
+    says so in ``message``.
+    """
     t = np.asarray(t, dtype=float)
     eta0 = np.asarray(eta0, dtype=float)
-    flat = [(i, k) for i, y in enumerate(Y) for k in range(len(y))]
-
-    def Y_at(tt):
-        vals = {ik: np.interp(tt, t, np.broadcast_to(Y[ik[0]][ik[1]], t.shape)) for ik in flat}
-        return [[np.atleast_1d(vals[(i, k)]) for k in range(len(Y[i]))] for i in range(len(Y))]
-
-    def f(tt, e):
-        try:
-            return zd.rate(e.reshape(-1, 1), Y_at(tt))[:, 0]
-        except StableInversionError:
-            return np.full_like(e, np.nan)
-
+    h = np.diff(t)
+    fastest = np.max(np.abs(np.linalg.eigvals(zd.jacobian(eta0, sample_Y(Y, 0)))), initial=0.0)
+    if fastest * np.max(h) > 2.5:
+        raise ValueError(f"{zd.model.name}/{zd.mode}: grid step {np.max(h):g} s too coarse for explicit RK4 on "
+                         f"zero dynamics with an eigenvalue of modulus {fastest:.3g} 1/s: use a step below "
+                         f"{2.5 / fastest:.3g} s")
     scale = np.where(eta0 != 0.0, np.abs(eta0), 1.0)
-    events = []
-    if bound is not None:
-        def leave(tt, e):
-            return bound - np.max(np.abs(e - eta0) / scale)
-        leave.terminal = True
-        events.append(leave)
-    sol = solve_ivp(f, (t[0], t[-1]), eta0, method="LSODA", t_eval=t, rtol=rtol, atol=1e-9 * scale,
-                    events=events or None)
-    if sol.status == 1:
-        message = f"left the bound |d eta|/|eta| = {bound:g} at t = {sol.t_events[0][0]:.3f} s"
-    elif sol.status < 0:
-        message = f"solver failed at t = {sol.t[-1]:.3f} s: {sol.message}"
-    else:
-        message = "reached the end"
-    return sol.t, sol.y, message
+
+    def s(e, Yk):
+        return zd.rate(e.reshape(-1, 1), Yk)[:, 0]
+
+    def midpoint(k):
+        return [[0.5 * (a + b) for a, b in zip(ya, yb)] for ya, yb in zip(sample_Y(Y, k), sample_Y(Y, k + 1))]
+
+    eta = np.empty((eta0.size, t.size))
+    eta[:, 0] = eta0
+    message = "reached the end"
+    for k in range(t.size - 1):
+        e, hk, Ymid = eta[:, k], h[k], midpoint(k)
+        try:
+            k1 = s(e, sample_Y(Y, k))
+            k2 = s(e + 0.5 * hk * k1, Ymid)
+            k3 = s(e + 0.5 * hk * k2, Ymid)
+            k4 = s(e + hk * k3, sample_Y(Y, k + 1))
+        except StableInversionError as err:
+            message = f"the zero dynamics could not be evaluated at t = {t[k]:.3f} s: {err}"
+            return t[:k + 1], eta[:, :k + 1], message
+        eta[:, k + 1] = e + hk / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if not np.all(np.isfinite(eta[:, k + 1])):
+            return t[:k + 1], eta[:, :k + 1], f"the zero dynamics left their domain at t = {t[k + 1]:.3f} s"
+        if bound is not None and np.max(np.abs(eta[:, k + 1] - eta0) / scale) > bound:
+            return (t[:k + 2], eta[:, :k + 2],
+                    f"left the bound |d eta|/|eta| = {bound:g} at t = {t[k + 1]:.3f} s")
+    return t, eta, message
 
 
 # --------------------------------------------------------------------------- DCP iteration
