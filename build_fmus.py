@@ -188,8 +188,20 @@ def build_all(out_dir: Path = DEFAULT_OUT, *, src_dir: Path = FMU_SRC, package_d
 
 # --------------------------------------------------------------------------- FMI export layer
 
+#: What the FMUs import at run time on the target machine, with the minimum versions (those of
+#: pyproject.toml): the one statement of the runtime needs, in python_runtime.txt, in each FMU's
+#: documentation, in the build's checks and (a test keeps it so) in the README.
+RUNTIME_PACKAGES = {"numpy": "1.24", "scipy": "1.10", "numba": "0.59"}
+
+
+def runtime_needs() -> str:
+    """``numpy >= 1.24, scipy >= 1.10 and numba >= 0.59``: the packages the FMUs import."""
+    items = [f"{name} >= {version}" for name, version in RUNTIME_PACKAGES.items()]
+    return ", ".join(items[:-1]) + " and " + items[-1]
+
+
 # Run by the recorded Python: where it is, its libpython (what a C host must dlopen) and the
-# versions of what the slaves need.
+# versions of what the slaves need (the module names come as arguments).
 _RUNTIME_PROBE = r"""
 import json, os, sys, sysconfig
 get = sysconfig.get_config_var
@@ -200,7 +212,7 @@ dirs = [get("LIBDIR"), os.path.join(sys.base_prefix, "lib"), get("LIBPL"),
 found = [os.path.join(d, n) for d in dirs if d for n in names
          if n and ".so" in n and os.path.isfile(os.path.join(d, n))]
 versions = {}
-for module in ("numpy", "scipy", "numba"):
+for module in sys.argv[1:]:
     try:
         versions[module] = __import__(module).__version__
     except Exception as exc:
@@ -218,7 +230,7 @@ def python_runtime(python: str | Path | None = None) -> dict:
     Parameters
     ----------
     python
-        Python executable; default ``sys.executable``. Its environment needs numpy, scipy and numba.
+        Python executable; default ``sys.executable``. Its environment needs :data:`RUNTIME_PACKAGES`.
 
     Returns
     -------
@@ -227,14 +239,15 @@ def python_runtime(python: str | Path | None = None) -> dict:
         ``version``, ``prefix``, ``base_prefix``, ``packages`` (module -> version or None).
     """
     exe = str(Path(python) if python else Path(sys.executable))
-    proc = subprocess.run([exe, "-I", "-c", _RUNTIME_PROBE], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([exe, "-I", "-c", _RUNTIME_PROBE, *RUNTIME_PACKAGES], capture_output=True, text=True, timeout=120)
     if proc.returncode != 0:
         raise RuntimeError(f"cannot run the Python {exe}: {proc.stderr.strip()}")
     runtime = json.loads(proc.stdout)
     runtime["python"] = exe  # as given: a venv's python is found through its pyvenv.cfg
     missing = [m for m, v in runtime["packages"].items() if v is None]
     if missing:
-        raise RuntimeError(f"the Python {exe} has no {', '.join(missing)}: the FMUs need numpy, scipy and numba")
+        raise RuntimeError(f"the Python {exe} has no {', '.join(missing)}: the FMUs need {runtime_needs()} "
+                           f"({exe} -m pip install {' '.join(missing)})")
     return runtime
 
 
@@ -308,9 +321,10 @@ def _runtime_note(runtime: dict) -> str:
         f"python     {runtime['python']}\n"
         f"libpython  {runtime['libpython'] or '(none found)'}\n"
         f"version    Python {runtime['version']}; {packages}\n"
-        "Override on the target machine: INVDYN_FMU_PYTHON=<python of an environment with numpy\n"
-        "and scipy>, INVDYN_FMU_LIBPYTHON=<its libpython3.X.so> (needed for another Python\n"
-        "installation). A host that is itself Python (fmpy) runs the FMU in its own interpreter.\n"
+        f"The FMU imports {runtime_needs()}.\n"
+        "Override on the target machine: INVDYN_FMU_PYTHON=<python of an environment with those>,\n"
+        "INVDYN_FMU_LIBPYTHON=<its libpython3.X.so> (needed for another Python installation).\n"
+        "A host that is itself Python (fmpy) runs the FMU in its own interpreter.\n"
     )
 
 
@@ -683,7 +697,7 @@ def _cross_check_readme(model: str, spec: FmuSpec, interval: float, partner: str
         f"Exported by invdyn's build_fmus.py (pythonfmu slaves, invdyn's own FMI 2.0 export layer).\n"
         f"{model}_ref.csv: fmpy {installed('fmpy')} over the default experiment with communication "
         f"step {_number(interval)} s (chosen to keep each CSV within 1 MB).{inputs}\n\n"
-        "The target machine needs Python 3 with numpy, scipy and numba: the FMU starts the Python "
+        f"The target machine needs Python 3 with {runtime_needs()}: the FMU starts the Python "
         "recorded when it was built (resources/python_runtime.txt); set INVDYN_FMU_PYTHON (and, "
         "for another Python installation, INVDYN_FMU_LIBPYTHON) to use another one.\n"
     )

@@ -19,7 +19,8 @@ How a Python exception reaches the host: ``build_fmus.py`` replaces pythonfmu's 
 library by our own (``fmi_export/``), which turns any exception escaping a slave method into
 ``fmi2Error`` with the traceback in the FMI log, after the messages the slave queued with
 :meth:`Fmi2Slave.log`. :meth:`SpecSlave._fail` queues a one-line reason first (the FMI log
-always receives errors; the reason also goes to ``sys.stderr`` for hosts that show no log).
+always receives errors; in a Python host with debug logging off the export layer prints them
+on ``sys.stderr`` instead, once).
 Messages are passed to the host's logger as an argument of a ``"%s"`` format, so they reach
 it verbatim. (pythonfmu's own library returned ``fmi2Fatal``, lost the exception text,
 released the slave twice and used each message as a printf format; none of that applies.)
@@ -155,6 +156,5 @@ class SpecSlave(Fmi2Slave):
         reason = f"{self.spec.model_identifier} {self.instance_name!r}: {where} failed: {exc}"
         if not isinstance(exc, ValueError):  # a bug rather than bad user input: say what kind
             reason += f" ({type(exc).__name__})"
-        self.log(reason, Fmi2Status.error)
-        print(reason, file=sys.stderr, flush=True)
+        self.log(reason, Fmi2Status.error)      # the export layer prints it where no logger gets it
         raise exc

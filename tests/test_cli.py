@@ -49,7 +49,7 @@ def test_simulate_writes_series_and_plot(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "L/100 km" in text and "max |v - v_cycle|" in text and "run time" in text
     rows = list(csv.DictReader(open(out)))
-    assert float(rows[-1]["time"]) == pytest.approx(1180.0, abs=0.2) and "fuel_mass" in rows[0]
+    assert float(rows[-1]["time [s]"]) == pytest.approx(1180.0, abs=0.2) and "fuel_mass [kg]" in rows[0]
     assert png.stat().st_size > 1000
 
 

@@ -16,12 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from . import sp
-from .cycles import BUILTIN, CycleError, load_cycle
+from .cycles import BUILTIN, CycleError, load_cycle, with_rest_lead_in
 from .results import FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
 from .sweep import SweepError
 
 DEFAULT_FMU_DIR = Path("dist") / "fmus"
 KMH = 3.6
+DEFAULT_DT = 0.1         # [s] the power trains' output and gear-selector grid
+DE_DEFAULT_A = 1.0       # [s] the DE's set-point smoothing (its set-points change within seconds)
+DE_DEFAULT_DT = 0.005    # [s] the DE's grid: its zero dynamics have eigenvalues of -6.8 and +15.8 1/s
 
 _SET_HELP = ("parameter values NAME=VALUE in SI units (tuples comma separated), e.g. vehicle_mass=1700 "
              "wheel_radius=0.45; driver: a [s] (implicit driver), kp ki kd brake_gain (forward PID). "
@@ -45,6 +48,7 @@ def _cmd_cycles(args) -> int:
                   f"{c.distance / c.duration * KMH:9.1f}")
         return 0
     c = load_cycle(args.name)
+    with_rest_lead_in(c, 0.0)     # what every simulation requires of a cycle
     moving = np.diff(c.time)[(c.speed[1:] > 0) | (c.speed[:-1] > 0)].sum()
     stops = int(np.sum((c.speed[1:] == 0) & (c.speed[:-1] > 0)))
     print(f"{c.name}: {c.source}")
@@ -57,17 +61,29 @@ def _cmd_cycles(args) -> int:
     return 0
 
 
+def _de_parameter_table() -> list[tuple]:
+    """(name, unit, default, min, max, description) of the DE's parameters and its driver's."""
+    from dataclasses import fields
+
+    from . import de
+    rows = [(f.name, f.metadata["unit"], f.default, f.metadata.get("min"), f.metadata.get("max"),
+             f.metadata["description"]) for f in fields(de.DEParams)]
+    return rows + [("a", "s", DE_DEFAULT_A, None, None, "driver: half-width of the set-point smoothing kernel")]
+
+
 def _cmd_params(args) -> int:
     from .sweep import parameter_table
     print(f"{'name':24s} {'unit':12s} {'default':>22s} {'range':>22s}  description")
-    for name, unit, default, lo, hi, doc in parameter_table(args.model):
+    for name, unit, default, lo, hi, doc in (_de_parameter_table() if args.model == "DE" else parameter_table(args.model)):
         rng = f"[{lo:g}, {hi:g}]" if lo is not None and hi is not None else ""
         dflt = ",".join(f"{x:g}" for x in default) if isinstance(default, tuple) else f"{default:g}"
         print(f"{name:24s} {unit:12s} {dflt:>22s} {rng:>22s}  {doc}")
     return 0
 
 
-def _write_table(path: Path, columns: dict):
+def _write_table(path: Path, columns: dict, units: dict):
+    """Columns to CSV, with each CSV header naming its unit (``v [m/s]``), or to Parquet
+    (pyarrow), with the units in the schema's field metadata."""
     names = list(columns)
     if path.suffix.lower() == ".parquet":
         try:
@@ -75,14 +91,13 @@ def _write_table(path: Path, columns: dict):
             import pyarrow.parquet as pq
         except ImportError:
             raise ValueError("writing Parquet needs pyarrow (pip install pyarrow); or write .csv") from None
-        pq.write_table(pa.table({n: np.asarray(columns[n]) for n in names}), path)
+        fields = [pa.field(n, pa.array(np.asarray(columns[n])).type, metadata={"unit": units[n]}) for n in names]
+        pq.write_table(pa.table({n: np.asarray(columns[n]) for n in names}, schema=pa.schema(fields)), path)
     else:
         data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-        np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+        header = ",".join(f"{n} [{units[n]}]" for n in names)
+        np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.9g")
     print(f"wrote {path}")
-
-
-_write_csv = _write_table
 
 
 def _plot_series(path: Path, series, title, ylabel, lower=None):
@@ -130,25 +145,85 @@ def _summary(label, result, figs):
             f"run time {result.stats['wall_time'] * 1e3:.0f} ms")
 
 
+def _cmd_simulate_de(args) -> int:
+    """The diesel gas flow: stable inversion over a set-point table, checked by a forward replay."""
+    from dataclasses import fields
+
+    from . import de
+    from .de_simulation import load_setpoints, simulate_de_forward, simulate_de_inverse
+    from .de_spec import DE_INVERSE
+
+    if args.method != "inverse":
+        raise ValueError("the DE runs the inverse method (stable inversion); every run replays its inputs forward")
+    known = {f.name for f in fields(de.DEParams)}
+    changes, a = {}, DE_DEFAULT_A if args.a is None else args.a
+    for pair in args.set:
+        name, sep, text = pair.partition("=")
+        if not sep or (name not in known and name != "a"):
+            raise ValueError(f"expected NAME=VALUE with a DE parameter name, got {pair!r}; "
+                             "`invdyn params --model DE` lists them")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"parameter {name}: {text!r} is not a number") from None
+        if name == "a":
+            a = value
+        else:
+            changes[name] = value
+    P = de.DEParams(**changes)
+    table = load_setpoints(args.setpoints or "DE_DEMO")
+    dt = DE_DEFAULT_DT if args.dt is None else args.dt
+    inv = simulate_de_inverse(table, P, a=a, dt=dt)
+    started = time.perf_counter()
+    fwd = simulate_de_forward(inv.t, inv.inputs["u_egr"], inv.inputs["A_vgt"], P)
+    replay = time.perf_counter() - started
+    errors = {k: float(np.max(np.abs(fwd[k] - inv.reference[k]))) for k in ("lambda", "x_egr")}
+    print(f"DE inverse {table.name} (a = {a:g} s, dt = {dt:g} s): {inv.iterations} Picard iterations, "
+          f"residual {inv.residual:.2g}; run time {inv.seconds * 1e3:.0f} ms")
+    print(f"  forward replay of the inputs ({replay * 1e3:.0f} ms): max |lambda - desired| = {errors['lambda']:.3g}, "
+          f"max |x_egr - desired| = {errors['x_egr']:.3g}")
+    for note in inv.notes:
+        print("  " + note)
+    out = args.out or args.csv
+    if out:
+        units = {"time": "s", **{v.name: v.unit for v in DE_INVERSE.variables if v.causality == "output"},
+                 "lambda_forward": "1", "x_egr_forward": "1"}
+        cols = {"time": inv.t, "lambda_ref": inv.reference["lambda"], "x_egr_ref": inv.reference["x_egr"],
+                **{n: inv.states[n] for n in de.STATE_NAMES}, **{n: inv.inputs[n] for n in de.INPUT_NAMES},
+                "lambda_forward": fwd["lambda"], "x_egr_forward": fwd["x_egr"]}
+        _write_table(Path(out), cols, units)
+    if args.plot:
+        _plot_series(Path(args.plot), [("desired", inv.t, inv.reference["lambda"], "-"),
+                                       ("forward, inverse inputs", inv.t, fwd["lambda"], "--")],
+                     f"DE inverse, {table.name}", "lambda [-]",
+                     ("x_egr [-]", [("desired", inv.t, inv.reference["x_egr"], "-"),
+                                    ("forward, inverse inputs", inv.t, fwd["x_egr"], "--")]))
+    return 0
+
+
 def _cmd_simulate(args) -> int:
+    if args.model == "DE":
+        return _cmd_simulate_de(args)
+    if args.setpoints is not None:
+        raise ValueError("--setpoints is for --model DE; the power trains take --cycle")
     from .sweep import parse_settings
     settings = parse_settings(args.model, args.set)
     if args.a is not None:
         settings["a"] = args.a
     cycle = load_cycle(args.cycle)
-    result, params, drv, figs = _run_case(args.model, args.cycle, args.method, settings, args.dt)
+    result, params, drv, figs = _run_case(args.model, args.cycle, args.method, settings, DEFAULT_DT if args.dt is None else args.dt)
     print(_summary(f"{args.model} {args.method} {cycle.name}", result, figs))
     for note in result.notes:
         print("  " + note)
     out = args.out or args.csv
     if out:
         outputs = FP_INVERSE_OUTPUTS if args.model == "FP" else INVERSE_OUTPUTS
-        cols = {"time": result.t}
-        for n, _, _ in outputs:
+        cols, units = {"time": result.t}, {"time": "s"}
+        for n, unit, _ in outputs:
             value = getattr(result, n, None)
             if value is not None:
-                cols[n] = value
-        _write_table(Path(out), cols)
+                cols[n], units[n] = value, unit
+        _write_table(Path(out), cols, units)
     if args.plot:
         _plot(Path(args.plot), result.t, result.v_ref, result.v, result.A_eff, f"{args.model} {args.method}, {cycle.name}")
     return 0
@@ -164,7 +239,7 @@ def _cmd_compare(args) -> int:
     for method in ("inverse", "forward"):
         if method == "forward":
             print("forward (PID) simulation running: about 10-20 s on NEDC ...", file=sys.stderr, flush=True)
-        runs[method] = _run_case(args.model, args.cycle, method, settings, args.dt)
+        runs[method] = _run_case(args.model, args.cycle, method, settings, DEFAULT_DT if args.dt is None else args.dt)
         print(_summary(f"{args.model} {method:7s} {cycle.name}", runs[method][0], runs[method][3]))
     inv, fwd = runs["inverse"][0], runs["forward"][0]
     f_inv, f_fwd = runs["inverse"][3]["fuel_l_per_100km"], runs["forward"][3]["fuel_l_per_100km"]
@@ -172,7 +247,6 @@ def _cmd_compare(args) -> int:
           f"run time forward / inverse: {fwd.stats['wall_time'] / inv.stats['wall_time']:.1f}x")
     if args.plot:
         from .sweep import _cycle
-        from .cycles import with_rest_lead_in
         cyc = with_rest_lead_in(_cycle(args.cycle), runs["inverse"][2]["a"])
         _plot_series(Path(args.plot),
                      [("cycle", inv.t, cyc.speed_at(inv.t) * KMH, ":"), ("inverse", inv.t, inv.v * KMH, "-"),
@@ -214,10 +288,16 @@ def _cmd_sweep(args) -> int:
         return 130
     print(f"computed {summary.computed} case(s), skipped {summary.skipped} already in {out}; "
           f"{summary.wall_time:.1f} s, {summary.cases_per_minute:.0f} cases/min")
-    if not args.no_report:
+    failed = [row for row in summary.rows if str(row["status"]).startswith("error")]
+    if not args.no_report and len(failed) < len(summary.rows):
         stem = out.with_suffix("")
         print(write_report(out, png=args.report or f"{stem}.png", ranking_csv=f"{stem}_ranking.csv",
                            rank_by=args.rank_by, across=args.across))
+    if failed:
+        # the rows are in the CSV with their reasons; the exit status says that some failed
+        print(f"invdyn: {len(failed)} of {len(summary.rows)} case(s) failed (status column of {out}); first: case "
+              f"{failed[0]['case']}: {str(failed[0]['status'])[len('error: '):]}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -239,38 +319,89 @@ def forward_input_signal(inverse) -> np.ndarray:
     return signal
 
 
-def _cmd_fmu_run(args) -> int:
-    from fmpy import simulate_fmu
+#: The forward FMU's outputs that ``fmu-run --round-trip`` records (prefixed ``forward_``)
+_ROUND_TRIP_OUTPUTS = ("v", "omega_e", "p_i", "fuel_mass", "distance")
 
+
+def _run_fmu(path: Path, stop_time: float, step: float, **options):
+    """One fmpy run of an FMU with a progress bar on stderr (on a terminal) and the FMU's own
+    messages collected: a failure is one line naming the FMU and its reason, a ValueError
+    (bad input, exit 2) in initialisation and a RuntimeError (exit 1) while stepping."""
+    from fmpy import simulate_fmu
+    from tqdm import tqdm
+
+    errors = []
+
+    def logger(_env, _name, status, _category, message):
+        text = message.decode("utf-8", "replace") if isinstance(message, bytes) else str(message)
+        if status >= 3:
+            errors.append(text.strip())
+        elif status == 1:
+            print(f"{path.name}: warning: {text.strip()}", file=sys.stderr)
+
+    bar = tqdm(total=round(stop_time, 6), unit="s", desc=path.stem, file=sys.stderr, leave=False, disable=None,
+               bar_format="{desc}: {percentage:3.0f}% |{bar}| {n:.0f}/{total:.0f} s simulated")
+
+    def step_finished(time_now, _recorder):
+        bar.update(time_now - bar.n)
+        return True
+
+    try:
+        return simulate_fmu(str(path), start_time=0.0, stop_time=stop_time, step_size=step, output_interval=step,
+                            debug_logging=True, logger=logger, step_finished=step_finished, **options)
+    except Exception as exc:   # fmpy raises FMICallException; the FMU logged why (the traceback comes last)
+        reasons = [e for e in errors if "Traceback" not in e] or [e.splitlines()[0] for e in errors]
+        reason = reasons[0] if reasons else f"{path.name}: {exc}"
+        kind = ValueError if "Initialization" in str(exc) or "Instantiate" in str(exc) else RuntimeError
+        raise kind(reason) from None
+    finally:
+        bar.close()
+
+
+def _cmd_fmu_run(args) -> int:
+    from .results import co2_per_km, fuel_per_100km
     from .tracking import check_tracking
 
+    if not (np.isfinite(args.step) and args.step > 0.0):
+        raise ValueError(f"--step must be a positive number of seconds, got {args.step:g}")
     fmu_dir = Path(args.fmu_dir)
     inverse_fmu = fmu_dir / "StiffPowertrainInverse.fmu"
     if not inverse_fmu.exists():
-        raise FileNotFoundError(f"{inverse_fmu} not found: build the FMUs first with `python build_fmus.py`")
+        raise FileNotFoundError(f"{inverse_fmu} not found: run `python build_fmus.py` in the project folder, or "
+                                f"point --fmu-dir at the folder that holds the FMUs")
     cycle = load_cycle(args.cycle)
+    with_rest_lead_in(cycle, 0.0)        # a cycle that cannot be simulated fails here, in one line
     started = time.perf_counter()
-    inv = simulate_fmu(str(inverse_fmu), start_time=0.0, stop_time=cycle.duration, step_size=args.step,
-                       output_interval=args.step, start_values={"cycle": args.cycle, "a": args.a},
-                       output=[n for n, _, _ in INVERSE_OUTPUTS])
+    inv = _run_fmu(inverse_fmu, cycle.duration, args.step, start_values={"cycle": args.cycle, "a": args.a},
+                   output=[n for n, _, _ in INVERSE_OUTPUTS])
     elapsed = time.perf_counter() - started
-    density = sp.SPParams().fuel_density
-    fuel = inv["fuel_mass"][-1] / density / (inv["distance"][-1] / 1e5)
-    print(f"StiffPowertrainInverse.fmu on {cycle.name} (a = {args.a} s, step {args.step} s) through fmpy: "
-          f"{fuel:.3f} L/100 km, {inv['distance'][-1] / 1000:.3f} km, {elapsed:.2f} s")
+    fuel_mass, distance = float(inv["fuel_mass"][-1]), float(inv["distance"][-1])
+    fuel = fuel_per_100km(fuel_mass, distance, sp.SPParams().fuel_density)
+    print(f"{inverse_fmu.name} on {cycle.name} (a = {args.a:g} s, step {args.step:g} s) through fmpy: "
+          f"{fuel:.3f} L/100 km ({co2_per_km(fuel_mass, distance):.1f} g CO2/km), {distance / 1000:.3f} km, "
+          f"{elapsed:.2f} s")
     print("  tracking: " + check_tracking(cycle, inv["time"], inv["v"]).summary())
+    columns = {"time": inv["time"], **{n: inv[n] for n, _, _ in INVERSE_OUTPUTS}}
+    units = {"time": "s", **{n: u for n, u, _ in INVERSE_OUTPUTS}}
+    series = [("reference", inv["time"], inv["v_ref"] * KMH, "-"), ("inverse FMU", inv["time"], inv["v"] * KMH, "--")]
     if args.round_trip:
         forward_fmu = fmu_dir / "StiffPowertrainForward.fmu"
-        fwd = simulate_fmu(str(forward_fmu), start_time=0.0, stop_time=inv["time"][-1], step_size=args.step,
-                           output_interval=args.step, input=forward_input_signal(inv), output=["v", "fuel_mass"])
+        started = time.perf_counter()
+        fwd = _run_fmu(forward_fmu, float(inv["time"][-1]), args.step, input=forward_input_signal(inv),
+                       output=list(_ROUND_TRIP_OUTPUTS))
+        elapsed = time.perf_counter() - started
         err = np.abs(fwd["v"] - inv["v"])
-        print(f"  round trip (inverse inputs -> forward FMU, open loop): max |v_fwd - v_inv| = "
+        print(f"  round trip (inverse inputs -> {forward_fmu.name}, open loop, {elapsed:.2f} s): max |v_fwd - v_inv| = "
               f"{err.max() * 3.6:.3f} km/h at t = {inv['time'][err.argmax()]:.1f} s; "
-              f"fuel {fwd['fuel_mass'][-1] * 1e3:.1f} g vs {inv['fuel_mass'][-1] * 1e3:.1f} g")
+              f"fuel {fwd['fuel_mass'][-1] * 1e3:.1f} g vs {fuel_mass * 1e3:.1f} g")
+        for n in _ROUND_TRIP_OUTPUTS:
+            columns[f"forward_{n}"], units[f"forward_{n}"] = fwd[n], units[n]
+        series.append(("forward FMU, inverse inputs", fwd["time"], fwd["v"] * KMH, ":"))
     if args.csv:
-        _write_csv(Path(args.csv), {n: inv[n] for n in inv.dtype.names})
+        _write_table(Path(args.csv), columns, units)
     if args.plot:
-        _plot(Path(args.plot), inv["time"], inv["v_ref"], inv["v"], inv["A_eff"], f"StiffPowertrainInverse.fmu, {cycle.name}")
+        _plot_series(Path(args.plot), series, f"{inverse_fmu.name}, {cycle.name}", "speed [km/h]",
+                     ("A_eff [mm2]", [("A_eff", inv["time"], inv["A_eff"] * 1e6, "-")]))
     return 0
 
 
@@ -286,20 +417,29 @@ def main(argv: list[str] | None = None) -> int:
     cyc.set_defaults(func=_cmd_cycles)
 
     par = sub.add_parser("params", help="list a model's parameters with units, defaults and ranges")
-    par.add_argument("--model", choices=("SP", "FP"), default="SP", help="SP stiff (default) or FP flexible power train")
+    par.add_argument("--model", choices=("SP", "FP", "DE"), default="SP",
+                     help="SP stiff (default) or FP flexible power train, or DE diesel gas flow")
     par.set_defaults(func=_cmd_params)
 
-    def case_options(p):
-        p.add_argument("--model", choices=("SP", "FP"), default="SP", help="SP stiff (default) or FP flexible power train")
+    def case_options(p, models=("SP", "FP")):
+        p.add_argument("--model", choices=models, default="SP",
+                       help="SP stiff (default) or FP flexible power train" + (", or DE diesel gas flow (EGR/VGT)"
+                                                                              if "DE" in models else ""))
         p.add_argument("--cycle", default="NEDC", help="built-in name or CSV path (default NEDC)")
-        p.add_argument("--a", type=float, default=None, help="tracking time constant of the implicit driver [s] (default 5)")
-        p.add_argument("--dt", type=float, default=0.1, help="output and gear-selector grid [s] (default 0.1)")
+        p.add_argument("--a", type=float, default=None,
+                       help="tracking time constant of the implicit driver [s] (default 5; DE: 1)")
+        p.add_argument("--dt", type=float, default=None, help=f"output and gear-selector grid [s] (default {DEFAULT_DT:g}"
+                       + (f"; DE: {DE_DEFAULT_DT:g})" if "DE" in models else ")"))
         p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help=_SET_HELP)
         p.add_argument("--plot", metavar="PNG", help="write a plot to this PNG file")
 
     sim = sub.add_parser("simulate", help="simulate one case in-process (inverse or forward)",
-                         description="Simulate one case and print fuel [L/100 km], CO2 [g/km], tracking error and run time.")
-    case_options(sim)
+                         description="Simulate one case and print fuel [L/100 km], CO2 [g/km], tracking error and run "
+                                     "time. --model DE: the diesel gas flow over a set-point table (--setpoints), its "
+                                     "stable inversion checked by a forward replay.")
+    case_options(sim, models=("SP", "FP", "DE"))
+    sim.add_argument("--setpoints", metavar="NAME|CSV", default=None,
+                     help="DE only: built-in set-point table (DE_DEMO, the default) or a CSV of time, lambda, x_egr")
     sim.add_argument("--method", choices=("inverse", "forward"), default="inverse",
                      help="inverse (default) or forward with the paper's PID driver (slow on purpose)")
     sim.add_argument("--out", metavar="FILE", help="write the time series to FILE (.csv, or .parquet with pyarrow)")

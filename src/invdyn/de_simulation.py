@@ -127,6 +127,8 @@ def load_setpoints(name_or_path, *, builtin_dir: str | os.PathLike | None = None
             if name_or_path.strip().lower() == name.lower():
                 folder = Path(builtin_dir) if builtin_dir is not None else SETPOINT_DIR
                 return read_setpoint_csv(folder / file, name=name)
+    if not Path(name_or_path).is_file():
+        raise SetpointError(f"{name_or_path}: no such set-point file (built-in tables: {', '.join(BUILTIN_SETPOINTS)})")
     return read_setpoint_csv(name_or_path)
 
 

@@ -54,6 +54,18 @@ class SimulationResult:
         return fuel_per_100km(self.fuel_mass[-1], self.distance[-1], fuel_density)
 
 
+#: CO2 per kg of petrol burnt: carbon mass fraction 0.865 (EN 228 petrol, about CH1.86)
+#: times 44.01/12.011 (complete combustion). [kg/kg]
+CO2_PER_KG_FUEL = 3.17
+
+
+def co2_per_km(fuel_mass: float, distance: float) -> float:
+    """CO2 emitted per distance from burnt fuel mass [kg] and distance [m]. [g/km]"""
+    if distance <= 0.0:
+        raise ValueError("distance travelled is zero: CO2 per distance undefined")
+    return fuel_mass * CO2_PER_KG_FUEL * 1e3 / (distance / 1e3)
+
+
 def fuel_per_100km(fuel_mass: float, distance: float, fuel_density: float) -> float:
     """Fuel consumption from burnt mass [kg], distance [m] and density [kg/L]. [L/100 km]"""
     if distance <= 0.0:

@@ -31,12 +31,10 @@ import numpy as np
 
 from . import fp, sp
 from .cycles import load_cycle, with_rest_lead_in
+from .results import co2_per_km, fuel_per_100km
 from .tracking import check_tracking
 
 KMH = 1 / 3.6
-#: CO2 per kg of petrol burnt: carbon mass fraction 0.865 (EN 228 petrol, about CH1.86)
-#: times 44.01/12.011. [kg/kg]
-CO2_PER_KG_FUEL = 3.17
 
 MODELS = {"SP": sp.SPParams, "FP": fp.FPParams}
 METHODS = ("inverse", "forward")
@@ -141,6 +139,12 @@ def parse_grid_spec(model: str, spec: str) -> tuple[str, list]:
         values = [parse_value(model, name, part) for part in text.split(",") if part.strip()]
     if not values:
         raise SweepError(f"grid axis {name}: no values")
+    if name in known and not is_tuple:     # a grid is known in full: refuse it before any case runs
+        meta = known[name].metadata
+        lo, hi = meta.get("min"), meta.get("max")
+        bad = [x for x in values if (lo is not None and x < lo) or (hi is not None and x > hi)]
+        if bad:
+            raise SweepError(f"grid axis {name}: {bad[0]:g} {meta.get('unit', '')} is outside its range [{lo}, {hi}]")
     return name, values
 
 
@@ -234,7 +238,6 @@ def _grid(cycle_name, a, dt):
 # ----------------------------------------------------------------------------- one case
 def figures(result, cycle, params, a: float) -> dict:
     """The row figures of one solo simulation result."""
-    from .results import fuel_per_100km
     cyc = with_rest_lead_in(cycle, a)
     dev = float(np.max(np.abs(result.v - cyc.speed_at(result.t))))
     tracking = result.stats.get("tracking") or check_tracking(cyc, result.t, result.v)
@@ -245,7 +248,7 @@ def figures(result, cycle, params, a: float) -> dict:
         sat = float(np.sum(result.A_eff >= params.throttle_area_max * (1 - 1e-9))) * dt
     fuel, dist = float(result.fuel_mass[-1]), float(result.distance[-1])
     return {"fuel_l_per_100km": fuel_per_100km(fuel, dist, params.fuel_density),
-            "co2_g_per_km": fuel * CO2_PER_KG_FUEL * 1e3 / (dist / 1e3),
+            "co2_g_per_km": co2_per_km(fuel, dist),
             "max_tracking_error_kmh": dev / KMH, "band_excess_kmh": tracking.max_excess / KMH,
             "saturation_time_s": sat}
 
@@ -323,7 +326,7 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
         for i, c in enumerate(good):
             fuel, dist = res.fuel_mass[i], res.distance[i]
             figs = {"fuel_l_per_100km": res.fuel_l_per_100km[i],
-                    "co2_g_per_km": fuel * CO2_PER_KG_FUEL * 1e3 / (dist / 1e3) if dist > 0 else float("nan"),
+                    "co2_g_per_km": co2_per_km(fuel, dist) if dist > 0 else float("nan"),
                     "max_tracking_error_kmh": res.max_deviation[i] / KMH, "band_excess_kmh": res.band_excess[i] / KMH,
                     "saturation_time_s": res.saturation_time[i]}
             status = "ok" if res.errors[i] is None else "error: " + res.errors[i]
