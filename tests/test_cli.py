@@ -118,3 +118,87 @@ def test_simulate_fp_short_cycle_and_parquet(tmp_path, capsys):
         assert rc == 0 and (tmp_path / "run.parquet").stat().st_size > 0
     else:
         assert rc == 2 and "needs pyarrow" in capsys.readouterr().err
+
+
+def _header(path):
+    return path.read_text().splitlines()[0].split(",")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["fmu-run", "--cycle", "{notrest}"], "cycle must start at rest"),
+    (["fmu-run", "--a", "-1"], "parameter a = -1 s is outside its range"),
+    (["fmu-run", "--step", "0"], "--step must be a positive number"),
+    (["fmu-run", "--cycle", "nowhere.csv"], "no such cycle file"),
+    (["cycles", "{notrest}"], "cycle must start at rest"),
+    (["sweep", "--grid", "vehicle_mass=1500,100000", "--out", "s.csv"], "vehicle_mass: 100000 kg is outside its range"),
+    (["simulate", "--model", "DE", "--setpoints", "nowhere"], "built-in tables: DE_DEMO"),
+    (["simulate", "--setpoints", "DE_DEMO"], "--setpoints is for --model DE"),
+    (["simulate", "--model", "DE", "--set", "colour=red"], "invdyn params --model DE"),
+])
+def test_bad_input_to_the_newer_commands_is_one_line(argv, message, fmu_paths, capsys, tmp_path, monkeypatch):
+    """Each input a newcomer got a traceback or a silent exit 0 for: one line, exit status 2,
+    nothing else on stderr (the FMU's own log goes to the collecting logger)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "notrest.csv").write_text("time,speed\n0,30\n10,40\n20,0\n30,0\n")
+    argv = [a.format(notrest=tmp_path / "notrest.csv") for a in argv]
+    if argv[0] == "fmu-run":
+        argv += ["--fmu-dir", str(next(iter(fmu_paths.values())).parent)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("invdyn: error: ") and message in err and err.count("\n") == 1, err
+
+
+def test_fmu_run_without_fmus_points_to_the_build_and_fmu_dir(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["fmu-run"]) == 2
+    err = capsys.readouterr().err
+    assert "python build_fmus.py" in err and "--fmu-dir" in err and err.count("\n") == 1
+
+
+def test_fmu_run_round_trip_writes_both_results_with_units(fmu_paths, tmp_path, capsys):
+    """--csv holds the inverse FMU's outputs in simulate --out's order, then the forward FMU's;
+    every header names its unit; the console gives fuel, CO2 and both FMUs' run times."""
+    csv_path, png = tmp_path / "fmu.csv", tmp_path / "fmu.png"
+    assert main(["fmu-run", "--cycle", str(_short_cycle(tmp_path)), "--round-trip", "--csv", str(csv_path),
+                 "--plot", str(png), "--fmu-dir", str(next(iter(fmu_paths.values())).parent)]) == 0
+    text = capsys.readouterr().out
+    assert "L/100 km" in text and "g CO2/km" in text and "round trip" in text
+    assert text.count(" s") >= 2 and png.stat().st_size > 1000
+    header = _header(csv_path)
+    assert header[:3] == ["time [s]", "v_ref [m/s]", "v [m/s]"]
+    assert {"forward_v [m/s]", "forward_fuel_mass [kg]", "omega_e [rad/s]", "p_i [Pa]"} <= set(header)
+    rows = list(csv.DictReader(open(csv_path)))
+    # the open-loop replay follows the inverse speed (the round-trip tests bound it at 0.5 km/h)
+    assert max(abs(float(r["forward_v [m/s]"]) - float(r["v [m/s]"])) for r in rows) < 0.5 / 3.6
+    sim = tmp_path / "sim.csv"
+    assert main(["simulate", "--cycle", str(_short_cycle(tmp_path)), "--out", str(sim)]) == 0
+    assert _header(sim) == [h for h in header if not h.startswith("forward_")]
+
+
+def test_sweep_with_failed_cases_exits_1_and_names_the_first(tmp_path, capsys):
+    cases = tmp_path / "cases.csv"
+    cases.write_text("vehicle_mass\n1500\n100000\n")
+    out = tmp_path / "s.csv"
+    assert main(["sweep", "--cases", str(cases), "--cycle", "NEDC", "--out", str(out), "--no-progress",
+                 "--no-report"]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 2 case(s) failed" in err and "vehicle_mass = 100000.0 kg is outside" in err
+    assert [r["status"][:5] for r in csv.DictReader(open(out))] == ["ok", "error"]
+
+
+def test_simulate_de_writes_states_inputs_and_the_forward_check(tmp_path, capsys):
+    out, png = tmp_path / "de.csv", tmp_path / "de.png"
+    assert main(["simulate", "--model", "DE", "--out", str(out), "--plot", str(png)]) == 0
+    text = capsys.readouterr().out
+    assert "DE inverse DE_DEMO" in text and "Picard iterations" in text and "forward replay" in text
+    header = _header(out)
+    assert {"u_egr [m2]", "A_vgt [m2]", "p_e [Pa]", "lambda_ref [1]", "lambda_forward [1]"} <= set(header)
+    rows = list(csv.DictReader(open(out)))
+    assert float(rows[-1]["time [s]"]) == pytest.approx(20.0)
+    # the replay reproduces the set-points (test_de.py: 1e-4 of the set-point range 0.25)
+    assert max(abs(float(r["lambda_forward [1]"]) - float(r["lambda_ref [1]"])) for r in rows) < 2.5e-5
+    assert png.stat().st_size > 1000
+    assert main(["params", "--model", "DE"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.split()[:2] == ["engine_speed", "rad/s"] for line in lines)
+    assert any(line.split()[:2] == ["a", "s"] for line in lines)

@@ -68,3 +68,24 @@ def test_usage_line_runs(line, workdir):
         if option in argv:
             written = workdir / argv[argv.index(option) + 1]
             assert written.stat().st_size > 500, written
+
+
+def test_runtime_needs_are_stated_once_and_alike(build_fmus, fmu_paths):
+    """What a target machine needs for the FMUs: one statement, from build_fmus.RUNTIME_PACKAGES,
+    in the README, in every FMU's python_runtime.txt, and the same minimums as pyproject.toml."""
+    import re
+    import tomllib
+    import zipfile
+
+    needs = build_fmus.runtime_needs()
+    readme = (ROOT / "README.md").read_text()
+    assert readme.count(needs) == 1, needs
+    # none of the earlier, differing statements of them is left
+    for stale in ("numpy, scipy and numba", "numpy and scipy", "with numpy only"):
+        assert stale not in readme, stale
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    minimums = dict(re.match(r"([a-z]+)>=([\d.]+)$", d).groups() for d in pyproject if ">=" in d)
+    assert {name: minimums[name] for name in build_fmus.RUNTIME_PACKAGES} == build_fmus.RUNTIME_PACKAGES
+    for path in fmu_paths.values():
+        with zipfile.ZipFile(path) as fmu:
+            assert needs in fmu.read("resources/python_runtime.txt").decode(), path.name
