@@ -90,9 +90,22 @@ def _shipped_support(src_dir: Path) -> list[Path]:
     return own + [p for p in support_files(FMU_SRC) if p.name not in names]
 
 
+#: Specs of the slaves outside ``invdyn.fmu_spec.SPECS`` (models of your own) built in this
+#: process, for the SSP and cross-check steps; kept here, not in the package's catalogue
+_OWN_SPECS: dict[str, FmuSpec] = {}
+
+
+def spec_of(model_identifier: str) -> FmuSpec:
+    """The spec of a built FMU: the package's catalogue, else a slave of your own built here."""
+    spec = SPECS.get(model_identifier) or _OWN_SPECS.get(model_identifier)
+    if spec is None:
+        raise KeyError(f"no spec for {model_identifier!r}: neither in invdyn.fmu_spec.SPECS nor built here")
+    return spec
+
+
 def _register_slave_spec(script: Path, model_identifier: str) -> FmuSpec:
     """A slave outside ``invdyn.fmu_spec.SPECS`` (a model of your own) carries its spec as the
-    class attribute ``spec``; it is added to SPECS for the rest of this build (SSP, reports)."""
+    class attribute ``spec``; :func:`spec_of` finds it for the rest of this process."""
     import importlib.util
 
     module_spec = importlib.util.spec_from_file_location(f"_slave_{model_identifier}", script)
@@ -102,7 +115,7 @@ def _register_slave_spec(script: Path, model_identifier: str) -> FmuSpec:
     if not isinstance(spec, FmuSpec):
         raise KeyError(f"{script.name}: no variable table for model {model_identifier!r}: neither in "
                        f"invdyn.fmu_spec.SPECS nor a `spec` attribute of the slave class")
-    SPECS[model_identifier] = spec
+    _OWN_SPECS[model_identifier] = spec
     return spec
 
 
@@ -511,8 +524,8 @@ def fmu_pairs(models) -> list[tuple[str, str]]:
 def connections(inverse: str, forward: str) -> list[str]:
     """The variables that connect a pair: outputs of `inverse` named like inputs of `forward`
     (with the same type), in the forward FMU's input order."""
-    outputs = {v.name: v.type for v in SPECS[inverse].outputs}
-    names = [v.name for v in SPECS[forward].inputs if outputs.get(v.name) == v.type]
+    outputs = {v.name: v.type for v in spec_of(inverse).outputs}
+    names = [v.name for v in spec_of(forward).inputs if outputs.get(v.name) == v.type]
     if not names:
         raise ValueError(f"{inverse} has no output named like an input of {forward}")
     return names
@@ -534,7 +547,7 @@ def system_description(inverse: str, forward: str) -> ET.Element:
         component = ET.SubElement(elements, f"{ssd}Component", name=model,
                                   type="application/x-fmu-sharedlibrary", source=f"resources/{model}.fmu")
         connectors = ET.SubElement(component, f"{ssd}Connectors")
-        for var in (*SPECS[model].inputs, *SPECS[model].outputs):
+        for var in (*spec_of(model).inputs, *spec_of(model).outputs):
             connector = ET.SubElement(connectors, f"{ssd}Connector", name=var.name, kind=var.causality,
                                       description=var.description)
             ET.SubElement(connector, f"{ssc}{var.type}")
@@ -542,7 +555,7 @@ def system_description(inverse: str, forward: str) -> ET.Element:
     for name in connections(inverse, forward):
         ET.SubElement(wires, f"{ssd}Connection", startElement=inverse, startConnector=name,
                       endElement=forward, endConnector=name)
-    start, stop, _ = SPECS[inverse].default_experiment
+    start, stop, _ = spec_of(inverse).default_experiment
     ET.SubElement(root, f"{ssd}DefaultExperiment", startTime=_number(start), stopTime=_number(stop))
     ET.indent(root)
     return root
@@ -628,7 +641,7 @@ def export_cross_check(fmus: dict[str, Path], repo_dir: Path, *, tool: str = "in
     order = sorted(fmus, key=lambda m: m in partner)  # the inverse references are inputs
     refs, folders = {}, {}
     for model in order:
-        spec = SPECS[model]
+        spec = spec_of(model)
         start, stop, step = spec.default_experiment
         # start from an estimate (about 22 characters a value) so that usually one run does
         factor = 1
@@ -726,7 +739,7 @@ def main(argv: list[str] | None = None) -> int:
     built = build_all(args.out, src_dir=args.src, python=args.python)
     for model, fmu in built.items():
         problems = validate_fmu(str(fmu))
-        spec = SPECS[model]
+        spec = spec_of(model)
         print(f"built {fmu} ({len(spec.parameters)} parameters, {len(spec.inputs)} inputs, "
               f"{len(spec.outputs)} outputs): " + ("valid" if not problems else "INVALID"))
         for problem in problems:

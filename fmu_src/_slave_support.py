@@ -90,6 +90,7 @@ class SpecSlave(Fmi2Slave):
         super().__init__(**kwargs)
         self.description = self.spec.description
         self.start_time = 0.0
+        self.stop_time = None        # [s] the host's, if it gave one
         self._initialized = False
         for var in self.spec.variables:
             if hasattr(self, var.name):
@@ -120,6 +121,10 @@ class SpecSlave(Fmi2Slave):
         """Log an informational message to the host (shown when debug logging is on)."""
         self.log(message, Fmi2Status.ok)
 
+    def warn(self, message: str) -> None:
+        """Log a warning to the host (shown with debug logging off too)."""
+        self.log(message, Fmi2Status.warning)
+
     def set_outputs(self, values: Mapping[str, object]) -> None:
         """Set every output of the spec from `values` (name -> value; extra keys ignored)."""
         for var in self.spec.outputs:
@@ -129,6 +134,7 @@ class SpecSlave(Fmi2Slave):
 
     def setup_experiment(self, start_time, stop_time, tolerance):
         self.start_time = float(start_time)
+        self.stop_time = None if stop_time is None else float(stop_time)
 
     def exit_initialization_mode(self):
         try:

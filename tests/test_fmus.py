@@ -295,20 +295,21 @@ def _input_schedule(k: int) -> tuple[float, float, int]:
 
 def test_forward_fmu_matches_stepper(fmu_paths, unzipped):
     from invdyn.forward import SPForwardStepper
+    from invdyn.results import with_co2
 
     inst = Instance(fmu_paths[FWD], unzipped[FWD])
     names = [v.name for v in FORWARD.outputs]
     inst.initialize()
     stepper = SPForwardStepper(SPParams())
     stepper.reset()
-    assert inst.get(*names) == pytest.approx(stepper.outputs(), rel=1e-15, abs=0)
+    assert inst.get(*names) == pytest.approx(with_co2(stepper.outputs()), rel=1e-15, abs=0)
     h = 0.1
     for k in range(260):
         A, Fb, gear = _input_schedule(k)
         inst.set(A_eff=A, brake_force=Fb, gear=gear)
         inst.fmu.doStep(k * h, h)
         stepper.step(k * h, h, A, Fb, gear)
-        want = stepper.outputs()
+        want = with_co2(stepper.outputs())
         got = inst.get(*names)
         for name in names:
             assert got[name] == pytest.approx(want[name], rel=1e-12, abs=1e-300), (name, k)
@@ -479,3 +480,51 @@ def test_release_after_failed_initialisation_is_memory_safe(fmu_paths, tmp_path)
     """, cwd=tmp_path, extra_env={"PYTHONMALLOC": "debug"})
     assert proc.returncode == 0, (proc.returncode, proc.stdout, proc.stderr[-2000:])
     assert proc.stdout.count("FAILED") == 20 and "DONE" in proc.stdout
+
+
+# --------------------------------------------------------------------------- cycle length, CO2
+
+@pytest.mark.parametrize("model", [INV, "FlexiblePowertrainInverse"])
+def test_inverse_fmu_says_how_long_the_cycle_runs(fmu_paths, unzipped, model, tmp_path):
+    """cycle_duration after initialisation (a 60 s cycle that rests 8 s, so 5 s of the 5 s
+    lead-in are there and no idle is prepended: exactly 60 s); an info message with it; a
+    warning when the host's stop time ends the experiment first; one warning, not one per
+    step, when the host steps past the end (the outputs then hold)."""
+    cycle = tmp_path / "short.csv"
+    cycle.write_text("time,speed\n0,0\n8,0\n20,30\n40,30\n52,0\n60,0\n")
+    inst = Instance(fmu_paths[model], unzipped[model])
+    inst.fmu.setupExperiment(startTime=0.0, stopTime=30.0)
+    inst.fmu.enterInitializationMode()
+    inst.set(cycle=str(cycle))
+    inst.fmu.exitInitializationMode()
+    assert inst.get("cycle_duration")["cycle_duration"] == pytest.approx(60.0, abs=1e-9)
+    texts = [m for _, _, m in inst.messages]
+    assert any("simulated from 0 to 60 s" in m for m in texts)
+    warnings = [m for status, _, m in inst.messages if status == 1]
+    assert len(warnings) == 1 and "stops at 30 s, before the end" in warnings[0]
+    for k in range(70):
+        inst.fmu.doStep(float(k), 1.0)
+    past = [m for status, _, m in inst.messages if status == 1 and "past the end" in m]
+    assert len(past) == 1 and "t = 61 s" in past[0]
+    assert inst.get("v", "distance")["v"] == 0.0
+    inst.fmu.terminate()
+    inst.fmu.freeInstance()
+
+
+@pytest.mark.parametrize("model", sorted(m for m in SPECS if "Powertrain" in m))
+def test_co2_outputs_are_the_fuel_outputs_times_3_17(fmu_paths, model):
+    """3.17 kg CO2 per kg petrol (carbon mass fraction 0.865, 44.01/12.011 kg CO2 per kg C),
+    written here from its definition, not taken from the package."""
+    factor = 0.865 * 44.01 / 12.011
+    kwargs = {}
+    if model.endswith("Forward"):
+        t = np.arange(0.0, 20.01, 0.1)
+        signal = np.zeros(len(t), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
+        signal["time"], signal["A_eff"], signal["gear"] = t, np.where(t > 2.0, 5e-5, 6e-6), np.where(t > 2.0, 1, 0)
+        kwargs["input"] = signal
+    res = simulate_fmu(str(fmu_paths[model]), stop_time=20.0, step_size=0.1,
+                       output=["fuel_rate", "fuel_mass", "co2_rate", "co2_mass"], **kwargs)
+    assert res["fuel_mass"][-1] > 0.0
+    # the factor is stated to 3 digits (3.17 against 3.1696...): 2e-4 relative
+    np.testing.assert_allclose(res["co2_rate"], factor * res["fuel_rate"], rtol=2e-4)
+    np.testing.assert_allclose(res["co2_mass"], factor * res["fuel_mass"], rtol=2e-4)

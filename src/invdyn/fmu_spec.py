@@ -26,7 +26,7 @@ from dataclasses import dataclass, fields
 from typing import Mapping
 
 from .fp import FPParams
-from .results import FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
+from .results import CO2_FROM_FUEL, FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
 from .sp import SPParams
 
 BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
@@ -302,6 +302,19 @@ NEDC_DURATION = 1180.0
 
 _INTEGER_OUTPUTS = {"gear"}
 
+
+def _output_vars(table):
+    """FMU outputs from rows (name, unit, description) of a results table (the gear an Integer)."""
+    return tuple(Var(name, "output", "discrete" if name in _INTEGER_OUTPUTS else "continuous",
+                     "Integer" if name in _INTEGER_OUTPUTS else "Real",
+                     None if name in _INTEGER_OUTPUTS else unit, description)
+                 for name, unit, description in table)
+
+
+_CYCLE_DURATION = Var("cycle_duration", "output", "discrete", "Real", "s",
+                      "End of the simulated cycle, known after initialisation: the cycle's duration plus "
+                      "any idle prepended so that it rests for a at the start; past it the outputs hold")
+
 INVERSE = FmuSpec(
     model_identifier="StiffPowertrainInverse",
     description=(
@@ -326,10 +339,8 @@ INVERSE = FmuSpec(
             "grid points, LSODA at rtol 1e-8; about a second per cycle); they agree to 1e-6 in fuel",
             start="compiled"),
         *sp_parameter_vars(),
-        *(Var(name, "output", "discrete" if name in _INTEGER_OUTPUTS else "continuous",
-              "Integer" if name in _INTEGER_OUTPUTS else "Real",
-              None if name in _INTEGER_OUTPUTS else unit, description)
-          for name, unit, description in INVERSE_OUTPUTS),
+        *_output_vars(INVERSE_OUTPUTS),
+        _CYCLE_DURATION,
     ),
     default_experiment=(0.0, NEDC_DURATION, 0.1),
 )
@@ -356,6 +367,7 @@ FORWARD = FmuSpec(
         Var("fuel_rate", "output", "continuous", "Real", "kg/s",
             "Fuel mass flow floored at the idle flow: the integrand of the fuel figure"),
         Var("fuel_mass", "output", "continuous", "Real", "kg", "Fuel burnt since the start"),
+        *_output_vars(row for row in INVERSE_OUTPUTS if row[0] in CO2_FROM_FUEL),
         Var("distance", "output", "continuous", "Real", "m", "Distance travelled since the start"),
         Var("F_wheel", "output", "continuous", "Real", "N",
             "Tractive force at the wheels, > 0 when propelling"),
@@ -363,13 +375,6 @@ FORWARD = FmuSpec(
     default_experiment=(0.0, NEDC_DURATION, 0.1),
 )
 """``StiffPowertrainForward``: the same model stepped forward from its inputs."""
-
-def _inverse_outputs(table):
-    return tuple(Var(name, "output", "discrete" if name in _INTEGER_OUTPUTS else "continuous",
-                     "Integer" if name in _INTEGER_OUTPUTS else "Real",
-                     None if name in _INTEGER_OUTPUTS else unit, description)
-                 for name, unit, description in table)
-
 
 FP_INVERSE = FmuSpec(
     model_identifier="FlexiblePowertrainInverse",
@@ -379,7 +384,7 @@ FP_INVERSE = FmuSpec(
         "smoothed cycle, the zero dynamics and the required inputs are computed at initialisation."
     ),
     variables=(*INVERSE.variables[:3], *sp_parameter_vars(params_type=FPParams),
-               *_inverse_outputs(FP_INVERSE_OUTPUTS)),
+               *_output_vars(FP_INVERSE_OUTPUTS), _CYCLE_DURATION),
     default_experiment=(0.0, NEDC_DURATION, 0.1),
 )
 """``FlexiblePowertrainInverse``: cycle in, required inputs and the four states out."""

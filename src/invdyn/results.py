@@ -6,6 +6,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+#: CO2 per kg of petrol burnt: carbon mass fraction 0.865 (EN 228 petrol, about CH1.86)
+#: times 44.01/12.011 (complete combustion). [kg/kg]
+CO2_PER_KG_FUEL = 3.17
+#: CO2 outputs and the fuel output each is CO2_PER_KG_FUEL times
+CO2_FROM_FUEL = {"co2_rate": "fuel_rate", "co2_mass": "fuel_mass"}
+
+
+def with_co2(values: dict) -> dict:
+    """``values`` (outputs at one instant, with fuel_rate [kg/s] and fuel_mass [kg]) plus
+    co2_rate [kg/s] and co2_mass [kg]."""
+    return {**values, **{co2: values[fuel] * CO2_PER_KG_FUEL for co2, fuel in CO2_FROM_FUEL.items()}}
+
+
 @dataclass(frozen=True)
 class Interval:
     """A time interval with the largest deviation inside it.
@@ -49,14 +62,19 @@ class SimulationResult:
     notes: list[str] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
 
+    @property
+    def co2_rate(self) -> np.ndarray:
+        """CO2 mass flow from the fuel flow. [kg/s]"""
+        return self.fuel_rate * CO2_PER_KG_FUEL
+
+    @property
+    def co2_mass(self) -> np.ndarray:
+        """CO2 emitted since the start. [kg]"""
+        return self.fuel_mass * CO2_PER_KG_FUEL
+
     def fuel_l_per_100km(self, fuel_density: float) -> float:
         """Fuel consumption over the run. [L/100 km]"""
         return fuel_per_100km(self.fuel_mass[-1], self.distance[-1], fuel_density)
-
-
-#: CO2 per kg of petrol burnt: carbon mass fraction 0.865 (EN 228 petrol, about CH1.86)
-#: times 44.01/12.011 (complete combustion). [kg/kg]
-CO2_PER_KG_FUEL = 3.17
 
 
 def co2_per_km(fuel_mass: float, distance: float) -> float:
@@ -88,6 +106,8 @@ INVERSE_OUTPUTS = (
     ("F_wheel", "N", "Tractive force at the wheels, > 0 when propelling"),
     ("fuel_rate", "kg/s", "Fuel mass flow floored at the idle flow: the integrand of the fuel figure"),
     ("fuel_mass", "kg", "Fuel burnt since the start"),
+    ("co2_rate", "kg/s", "CO2 mass flow from the fuel flow above (3.17 kg CO2 per kg petrol)"),
+    ("co2_mass", "kg", "CO2 emitted since the start (3.17 kg CO2 per kg petrol)"),
     ("distance", "m", "Distance travelled since the start"),
 )
 
@@ -134,6 +154,8 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
     w = min(max((t - grid[k]) / (grid[k + 1] - grid[k]), 0.0), 1.0) if k + 1 < len(grid) else 0.0
     out = {}
     for name, _, _ in outputs:
+        if name in CO2_FROM_FUEL:          # from the fuel, below: no whole-array product per call
+            continue
         arr = getattr(result, name)
         if name == "gear":
             out[name] = int(arr[k])
@@ -141,4 +163,4 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
             out[name] = float(arr[k])
         else:
             out[name] = float(arr[k] + w * (arr[k + 1] - arr[k]))
-    return out
+    return with_co2(out) if any(name in CO2_FROM_FUEL for name, _, _ in outputs) else out
