@@ -104,18 +104,19 @@ class Instance:
 
     # ------------------------------------------------------------------ logging
 
-    def log(self, status, message, category=None):
+    def log(self, status, message, category=None, stderr=True):
         """Hand `message` to the host's logger: everything while debug logging is on (debug
         messages in the categories the host asked for); with it off, warnings and errors
         only, and in a Python host not even those: they go to stderr, as with pythonfmu.
         (fmpy's logger proxy keeps one global pointer to the last Python logger it wrapped,
         which may be freed by then: calling the host's logger with logging off crashes fmpy
-        processes that never asked for messages.)"""
+        processes that never asked for messages.) ``stderr=False``: not on stderr (a traceback
+        after the slave's own one-line reason; the host's logger still gets it)."""
         if category is None:
             category = {WARNING: "logStatusWarning", DISCARD: "logStatusDiscard",
                         ERROR: "logStatusError", FATAL: "logStatusFatal"}.get(status, "logAll")
         if not self.logging_on and (status < WARNING or _python_host):
-            if status >= WARNING:
+            if status >= WARNING and stderr:
                 print(f"[{category}] {self.name}: {message}", file=sys.stderr, flush=True)
             return
         if status == OK and self.categories is not None and category not in self.categories \
@@ -142,8 +143,12 @@ class Instance:
             status = action()
             return OK if status is None else status
         except BaseException:
+            queue = getattr(self.slave, "log_queue", None) or ()
+            explained = any(int(msg.status) >= ERROR for msg in queue)
             self._flush_slave_log()  # the slave's own account of the failure comes first
-            self.log(ERROR, f"{where} failed:\n" + traceback.format_exc())
+            # on stderr (a Python host, logging off) the slave's one-line reason is enough; the
+            # logger gets the traceback too (debug logging on, or a C host)
+            self.log(ERROR, f"{where} failed:\n" + traceback.format_exc(), stderr=not explained)
             if fails_instance:
                 self.state = FAILED
             return ERROR
