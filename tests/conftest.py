@@ -17,6 +17,14 @@ def _load_build_fmus():
     return module
 
 
+def pytest_terminal_summary(terminalreporter, config):
+    """Name the random order's seed (pytest-randomly, in the test extra) even under ``-q``, so a
+    failure that only one order shows can be run again in that order."""
+    if config.pluginmanager.hasplugin("randomly"):
+        seed = config.getoption("randomly_seed")
+        terminalreporter.write_line(f"tests ran in random order: repeat it with -p randomly --randomly-seed={seed}")
+
+
 @pytest.fixture(scope="session")
 def build_fmus():
     """The ``build_fmus`` module."""

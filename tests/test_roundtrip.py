@@ -17,6 +17,8 @@ from invdyn.forward import simulate_forward_pid
 from invdyn.inverse import simulate_inverse
 from invdyn.sp import SPParams
 
+import test_physics_oracles as oracles   # the textbook oracles (tests/ is on sys.path under pytest)
+
 STEP = 0.1  # [s] communication step: the inverse grid, so every gear change lands on a step
 # A quarter of the +-2 km/h tracking band. The replay differs from the inverse only through the
 # zero-order hold of smooth inputs over 0.1 s (an O(h) error per step that telescopes) and the
@@ -67,7 +69,9 @@ def test_round_trip_fails_when_braking_is_dropped(fmu_paths):
 
 def test_inverse_and_pid_forward_agree_on_fuel_and_distance():
     """Two independent paths, the same model: the PID driver tracks the raw cycle, the inverse
-    the smoothed one, so fuel differs by their driving styles only (a few percent)."""
+    the smoothed one, so fuel differs by their driving styles only. Each run's fuel must be the
+    textbook energy balance along its own speed and gear trace (test_physics_oracles), and so
+    the difference between the runs is the difference the balance gives their two traces."""
     params = SPParams()
     cycle = load_cycle("NEDC")
     inverse = simulate_inverse(cycle, params)
@@ -77,8 +81,19 @@ def test_inverse_and_pid_forward_agree_on_fuel_and_distance():
     assert forward.distance[-1] == pytest.approx(cycle.distance, rel=1e-2)
     fuel_inverse = inverse.fuel_l_per_100km(params.fuel_density)
     fuel_forward = forward.fuel_l_per_100km(params.fuel_density)
-    assert 6.0 < fuel_inverse < 10.0          # DESIGN.md: a 1500 kg, 2 L sedan on NEDC
-    assert fuel_forward == pytest.approx(fuel_inverse, rel=0.08)
+    # parameter plausibility, not physics: DESIGN.md's 1500 kg, 2 L sedan on NEDC
+    assert 6.0 < fuel_inverse < 10.0
+    # was: the PID within 8 % of the inverse. Measured: inverse 0.13 % below its estimate, the PID
+    # 0.01 % below, the PID 3.2 % above the inverse (2.2 % of it from holding part throttle against
+    # the brake at standstill, which the estimate takes from the engine state, the rest from its
+    # lag behind the raw cycle); FUEL_ESTIMATE_RTOL gives the sources of the estimate's error
+    estimate_inverse = oracles.drive_cycle_fuel_estimate(inverse, params)
+    estimate_forward = oracles.drive_cycle_fuel_estimate(forward, params)
+    assert inverse.fuel_mass[-1] == pytest.approx(estimate_inverse, rel=oracles.FUEL_ESTIMATE_RTOL)
+    assert forward.fuel_mass[-1] == pytest.approx(estimate_forward, rel=oracles.FUEL_ESTIMATE_RTOL)
+    # the L/100 km of the two runs then differ as the estimates do, within both errors
+    expected_ratio = (estimate_forward / forward.distance[-1]) / (estimate_inverse / inverse.distance[-1])
+    assert fuel_forward / fuel_inverse == pytest.approx(expected_ratio, abs=2.0 * oracles.FUEL_ESTIMATE_RTOL)
 
 
 def test_lighter_car_smaller_engine_keeps_inverse_tracking_identical():

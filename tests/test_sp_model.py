@@ -13,6 +13,8 @@ from invdyn import sp
 from invdyn.generated import sp_inverse
 from invdyn.sp import SPParams
 
+import test_physics_oracles as oracles   # the textbook oracles (tests/ is on sys.path under pytest)
+
 P = SPParams()
 KMH = 1.0 / 3.6
 
@@ -193,19 +195,33 @@ def _wot_pressure(omega):
 
 
 def test_wot_torque_plausible_for_2l_engine():
-    # a 2.0 L NA petrol engine gives 150-200 N m at 3000 rpm (BMEP ~ 10-12 bar); 120-220 N m
     omega = 3000.0 * np.pi / 30.0
     p = _wot_pressure(omega)
-    assert 0.8 * P.ambient_pressure < p < P.ambient_pressure
-    assert 120.0 < sp.engine_torque(omega, p, P) < 220.0
+    # Psi is regularised above psi_linear_ratio by a chord that lies below the concave isentropic
+    # Psi, so the wide-open pressure lies between psi_linear_ratio p_a and the isentropic balance,
+    # exactly at the balance with the chord (both solved in the test; brentq to 1e-10 relative)
+    isentropic = oracles.equilibrium_pressure(P.throttle_area_max, omega, P)
+    assert P.psi_linear_ratio * P.ambient_pressure <= p <= isentropic
+    assert p == pytest.approx(oracles.equilibrium_pressure(P.throttle_area_max, omega, P, oracles.psi_regularised), rel=1e-9)
+    torque = sp.engine_torque(omega, p, P)
+    # the mean-value work balance at that pressure (round-off of ~300 N m terms: 1e-12)
+    assert torque == pytest.approx(oracles.mean_value_torque(omega, p, P), rel=1e-12)
+    # a 2.0 L NA petrol engine gives 150-200 N m at 3000 rpm (BMEP 9.4-12.6 bar); was 120-220
+    assert 150.0 < torque < 200.0
 
 
 def test_fuel_flow_at_50_kmh_plausible():
-    # a mid-size petrol sedan at a steady 50 km/h burns about 4-6 L/100 km, i.e. 0.4-0.6 g/s;
-    # 0.4-1.0 g/s accepts the model's constant indicated efficiency
+    # The textbook chain at steady 50 km/h in 3rd: road load -> engine torque F r / (i eta) ->
+    # p_i from the mean-value torque -> speed-density fuel (oracles.steady_sp_point). The
+    # generated inverse solves the same balance: round-off of an affine solve, 1e-10 relative.
+    # (This was a 0.4-1.0 g/s plausibility window; the model gives 0.63 g/s, 6.1 L/100 km.)
     r = traction_inverse(50.0 * KMH, 0.0, 0.0, 3)
+    steady = oracles.steady_sp_point(50.0 * KMH, 3, P)
+    assert r["p_i"] == pytest.approx(steady["p_i"], rel=1e-10)
     fuel = sp.fuel_rate(r["omega_e"], r["p_i"], P)
-    assert 0.4e-3 < fuel < 1.0e-3
+    assert fuel == pytest.approx(oracles.fuel_flow(steady["omega"], steady["p_i"], P), rel=1e-10)
+    assert fuel > P.idle_fuel_rate
+    assert r["A_eff"] == pytest.approx(steady["A_eff"], rel=1e-9)
     assert P.throttle_area_min < r["A_eff"] < P.throttle_area_max
 
 
