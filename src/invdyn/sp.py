@@ -59,7 +59,7 @@ class SPParams:
     declutch_speed: float = _p(10.0, "km/h", "Below this speed a braking driver opens the clutch (neutral) to avoid stalling.", 0.0, 50.0)
     launch_slip_width: float = _p(20.0, "rad/s", "Width of the smooth maximum between wheel-side engine speed and idle (clutch slip at launch).", 1.0, 100.0)
     # --- engine
-    engine_displacement: float = _p(2.0e-3, "m3", "2.0 L four-cylinder naturally aspirated petrol engine (paper: 2.3 and 1.6 L).", 0.5e-3, 8e-3)
+    engine_displacement: float = _p(2.0e-3, "m3", "2.0 L four-cylinder naturally aspirated petrol engine (paper: 2.3 and 1.6 L). Below 1.6 L lower throttle_area_min with it (about 3e-6 m2 per litre): the default closed throttle passes more air than a smaller engine idles on.", 0.5e-3, 8e-3)
     engine_inertia: float = _p(0.15, "kg.m2", "Crankshaft, flywheel and clutch of a 2 L engine.", 0.01, 2.0)
     idle_speed: float = _p(83.8, "rad/s", "Idle speed 800 rpm.", 40.0, 150.0)
     intake_manifold_volume: float = _p(2.5e-3, "m3", "Intake manifold and plenum, about 1.25 times the displacement.", 0.2e-3, 20e-3)
@@ -76,7 +76,7 @@ class SPParams:
     friction_mep_0: float = _p(45e3, "Pa", "Friction mean effective pressure, constant part (modern 2 L SI engine).", 0.0, 3e5)
     friction_mep_1: float = _p(95.5, "Pa.s/rad", "FMEP linear in engine speed: 0.1 bar per 1000 rpm.", 0.0, 1e4)
     friction_mep_2: float = _p(0.365, "Pa.s2/rad2", "FMEP quadratic in engine speed: 0.04 bar per (1000 rpm)^2.", 0.0, 100.0)
-    throttle_area_min: float = _p(6.0e-6, "m2", "Effective area of the closed throttle (leakage and idle bypass).", 1e-7, 1e-3)
+    throttle_area_min: float = _p(6.0e-6, "m2", "Effective area of the closed throttle (leakage and idle bypass), sized for the 2.0 L engine: 79 % of the area that holds its idle; scale it with engine_displacement.", 1e-7, 1e-3)
     throttle_area_max: float = _p(8.0e-4, "m2", "Effective area of the wide-open throttle (about 32 mm effective diameter).", 1e-5, 1e-2)
     psi_linear_ratio: float = _p(0.9, "1", "Pressure ratio above which Psi is linearised to 0 at p_i = p_a (removes Psi' -> -inf).", 0.6, 0.999)
     idle_fuel_rate: float = _p(1.2e-4, "kg/s", "Idle fuel flow, floor of the fuel integrand (0.58 L/h, the model's own idle flow).", 0.0, 1e-2)
@@ -284,7 +284,8 @@ def idle_state(P: SPParams):
     area = cylinder_air_flow(omega, p, P) / throttle_flow(1.0, p, P)
     if area <= P.throttle_area_min:
         raise ValueError(f"throttle_area_min = {P.throttle_area_min:g} m2 lets more air through than the engine "
-                         f"needs at idle ({area:g} m2 holds idle): choose a smaller closed-throttle area")
+                         f"needs at idle ({area:g} m2 holds idle): choose a smaller closed-throttle area, e.g. "
+                         f"throttle_area_min={0.79 * area:.2g} (79 % of it, as the default for 2.0 L)")
     return float(omega), float(p), float(area)
 
 
