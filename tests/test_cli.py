@@ -202,3 +202,17 @@ def test_simulate_de_writes_states_inputs_and_the_forward_check(tmp_path, capsys
     lines = capsys.readouterr().out.splitlines()
     assert any(line.split()[:2] == ["engine_speed", "rad/s"] for line in lines)
     assert any(line.split()[:2] == ["a", "s"] for line in lines)
+
+
+def test_fmu_run_covers_the_idle_the_fmu_prepends(fmu_paths, tmp_path, capsys):
+    """A cycle that rests 1 s: the FMU prepends 4 s of idle (a = 5 s); fmu-run runs to the end of
+    the FMU's cycle_duration and checks tracking against the cycle as the FMU simulates it."""
+    cycle = tmp_path / "shortrest.csv"
+    cycle.write_text("time,speed\n0,0\n1,0\n10,30\n20,30\n30,0\n40,0\n")
+    out = tmp_path / "run.csv"
+    assert main(["fmu-run", "--cycle", str(cycle), "--csv", str(out),
+                 "--fmu-dir", str(next(iter(fmu_paths.values())).parent)]) == 0
+    text = capsys.readouterr().out
+    assert "4.0 s of idle prepended" in text and "tracking: inside the tolerance band" in text
+    rows = list(csv.DictReader(open(out)))
+    assert float(rows[-1]["time [s]"]) == pytest.approx(44.0, abs=1e-9)

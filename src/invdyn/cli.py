@@ -178,8 +178,7 @@ def _cmd_simulate_de(args) -> int:
     fwd = simulate_de_forward(inv.t, inv.inputs["u_egr"], inv.inputs["A_vgt"], P)
     replay = time.perf_counter() - started
     errors = {k: float(np.max(np.abs(fwd[k] - inv.reference[k]))) for k in ("lambda", "x_egr")}
-    print(f"DE inverse {table.name} (a = {a:g} s, dt = {dt:g} s): {inv.iterations} Picard iterations, "
-          f"residual {inv.residual:.2g}; run time {inv.seconds * 1e3:.0f} ms")
+    print(f"DE inverse {table.name} (a = {a:g} s, dt = {dt:g} s): run time {inv.seconds * 1e3:.0f} ms")
     print(f"  forward replay of the inputs ({replay * 1e3:.0f} ms): max |lambda - desired| = {errors['lambda']:.3g}, "
           f"max |x_egr - desired| = {errors['x_egr']:.3g}")
     for note in inv.notes:
@@ -370,9 +369,12 @@ def _cmd_fmu_run(args) -> int:
         raise FileNotFoundError(f"{inverse_fmu} not found: run `python build_fmus.py` in the project folder, or "
                                 f"point --fmu-dir at the folder that holds the FMUs")
     cycle = load_cycle(args.cycle)
-    with_rest_lead_in(cycle, 0.0)        # a cycle that cannot be simulated fails here, in one line
+    # a cycle that cannot be simulated fails here, in one line; the FMU simulates the cycle with
+    # idle prepended where it rests less than a at the start (its cycle_duration); an a out of
+    # range is the FMU's to report
+    simulated = with_rest_lead_in(cycle, max(args.a, 0.0))
     started = time.perf_counter()
-    inv = _run_fmu(inverse_fmu, cycle.duration, args.step, start_values={"cycle": args.cycle, "a": args.a},
+    inv = _run_fmu(inverse_fmu, float(simulated.time[-1]), args.step, start_values={"cycle": args.cycle, "a": args.a},
                    output=[n for n, _, _ in INVERSE_OUTPUTS])
     elapsed = time.perf_counter() - started
     fuel_mass, distance = float(inv["fuel_mass"][-1]), float(inv["distance"][-1])
@@ -380,7 +382,10 @@ def _cmd_fmu_run(args) -> int:
     print(f"{inverse_fmu.name} on {cycle.name} (a = {args.a:g} s, step {args.step:g} s) through fmpy: "
           f"{fuel:.3f} L/100 km ({co2_per_km(fuel_mass, distance):.1f} g CO2/km), {distance / 1000:.3f} km, "
           f"{elapsed:.2f} s")
-    print("  tracking: " + check_tracking(cycle, inv["time"], inv["v"]).summary())
+    if simulated.idle_prepended > 0.0:
+        print(f"  {simulated.idle_prepended:.1f} s of idle prepended so that the cycle rests for a = {args.a:g} s "
+              "at the start (the FMU's time axis includes it)")
+    print("  tracking: " + check_tracking(simulated, inv["time"], inv["v"]).summary())
     columns = {"time": inv["time"], **{n: inv[n] for n, _, _ in INVERSE_OUTPUTS}}
     units = {"time": "s", **{n: u for n, u, _ in INVERSE_OUTPUTS}}
     series = [("reference", inv["time"], inv["v_ref"] * KMH, "-"), ("inverse FMU", inv["time"], inv["v"] * KMH, "--")]
