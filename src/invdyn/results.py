@@ -152,9 +152,10 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
     # one search for all outputs (an FMU calls this at every step): the weight of grid point
     # k + 1, clamped so that the end values are held outside the grid
     w = min(max((t - grid[k]) / (grid[k + 1] - grid[k]), 0.0), 1.0) if k + 1 < len(grid) else 0.0
-    out = {}
+    out, co2 = {}, False
     for name, _, _ in outputs:
         if name in CO2_FROM_FUEL:          # from the fuel, below: no whole-array product per call
+            co2 = True
             continue
         arr = getattr(result, name)
         if name == "gear":
@@ -163,4 +164,4 @@ def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
             out[name] = float(arr[k])
         else:
             out[name] = float(arr[k] + w * (arr[k + 1] - arr[k]))
-    return with_co2(out) if any(name in CO2_FROM_FUEL for name, _, _ in outputs) else out
+    return with_co2(out) if co2 else out
