@@ -91,3 +91,22 @@ def test_fp_runs_are_checked_with_their_own_forward_model():
     check = check_run(simulate_inverse(CYCLE, Pf), CYCLE, Pf)
     assert check.ok, check.summary()
     assert check.model == "FP" and "lockups" in check.figures
+
+
+def test_an_engine_below_idle_is_found(run):
+    k = int(np.flatnonzero(run.gear == 1)[3])
+    omega = run.omega_e.copy()
+    omega[k:k + 3] = 0.9 * P.idle_speed        # an engine dragged below idle in gear
+    findings = _found(check_run(_with(run, omega_e=omega), CYCLE, P, replay=False), "engine")
+    assert findings and findings[0].t == pytest.approx(run.t[k])
+
+
+def test_a_clutch_that_slips_and_locks_again_at_once_is_chatter():
+    Pf = fp.FPParams()
+    run = simulate_inverse(CYCLE, Pf)
+    first = float(run.stats["lockup_times"][0])
+    # locked at `first`, slipping 2.5 s later (no chatter), locked again 0.5 s after that
+    stats = dict(run.stats, slip_times=[first + 2.5], lockup_times=[first, first + 3.0])
+    findings = _found(check_run(dataclasses.replace(run, stats=stats), CYCLE, Pf, replay=False), "chatter")
+    assert findings and "locked -> slipping -> locked within 0.5 s" in findings[0].message
+    assert findings[0].t == pytest.approx(first + 2.5)

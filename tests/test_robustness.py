@@ -30,8 +30,7 @@ from invdyn.properties import check_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CORPUS = sorted((ROOT / "cycles" / "corpus").glob("*.csv"))
-REGRESSIONS = sorted(p for p in (Path(__file__).parent / "regression_cycles").glob("*.csv")
-                     if not p.name.startswith("known-"))
+REGRESSIONS = sorted((Path(__file__).parent / "regression_cycles").glob("*.csv"))
 MODELS = {"SP": sp.SPParams(), "FP": fp.FPParams()}
 #: generated cycles per power train: Markov seeds plus hypothesis examples (300 in all)
 MARKOV_SEEDS = 200
@@ -41,31 +40,13 @@ HYPOTHESIS_EXAMPLES = 100
 MARKOV_DURATION = 60.0
 
 
-#: the one failure class found and not fixed: FP braking into a crawl in first declutches below
-#: declutch_speed and the cycle's demand re-engages first within 2 s (gear 1 -> 0 -> 1; FP has no
-#: locked -> slipping clutch rule that would keep the gear). Held strictly by
-#: test_known_fp_crawl_reengage_chatter on its shrunk cycle; everything else must pass.
-KNOWN = ("FP", "chatter", "gear 1 -> 0 -> 1")
-
-
-def _verdict(cycle, model, allow_known=False):
+def _verdict(cycle, model):
     P = MODELS[model]
-    check = check_run(simulate_inverse(cycle, P), cycle, P)
-    if allow_known:
-        check.findings = [f for f in check.findings
-                          if not (model == KNOWN[0] and f.property == KNOWN[1] and f.message.startswith(KNOWN[2]))]
-    return check
-
-
-@pytest.mark.xfail(strict=True, reason="known: FP declutches braking into a crawl in first and re-engages within 2 s")
-def test_known_fp_crawl_reengage_chatter():
-    cycle = read_cycle_csv(Path(__file__).parent / "regression_cycles" / "known-fp-crawl-reengage.csv")
-    check = _verdict(cycle, "FP")
-    assert check.ok, check.summary()
+    return check_run(simulate_inverse(cycle, P), cycle, P)
 
 
 def test_the_corpus_is_there():
-    assert len(CORPUS) >= 20 and len(REGRESSIONS) >= 8
+    assert len(CORPUS) >= 20 and len(REGRESSIONS) >= 10
 
 
 @pytest.mark.parametrize("model", MODELS)
@@ -82,7 +63,7 @@ def test_generated_markov_cycles_are_trustworthy(model):
     failed = []
     for seed in range(MARKOV_SEEDS):
         cycle = generate_cycle(seed, MARKOV_DURATION, profile=PROFILES[seed % len(PROFILES)])
-        check = _verdict(cycle, model, allow_known=True)
+        check = _verdict(cycle, model)
         if not check.ok:
             failed.append(check.summary())
     assert not failed, f"{len(failed)} of {MARKOV_SEEDS} generated cycles fail:\n" + "\n".join(failed)
@@ -94,7 +75,7 @@ def test_hypothesis_cycles_are_trustworthy(model):
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
     @given(cycles(max_size=3))
     def trustworthy(cycle):
-        check = _verdict(cycle, model, allow_known=True)
+        check = _verdict(cycle, model)
         assert check.ok, check.summary()
 
     trustworthy()

@@ -94,6 +94,8 @@ FLAG_NAMES = {OK: "ok", FALLBACK: "fallback", INVALID: "invalid"}
 _RELEASE = 1e-3         # [N] as the solo walker: brake force below -_RELEASE releases the brake
 _TINY = 1e-9            # as the solo walker: output mismatch below which no blend starts
 _SP_REJOIN = 2.0        # [s] SP's rejoin time (invdyn.inverse._PowertrainRules.rejoin_time)
+_STOP_SPEED = sp.STOP_SPEED  # [m/s] sp.brakes_to_a_stop: the smoothed speed that is a stop
+_SHORTEST_NEUTRAL = sp.SHORTEST_NEUTRAL   # [s] sp.brakes_to_a_stop and the walker's stops_at
 
 # scalar parameters in the order the kernel reads them from a case row
 _SCALARS = ("vehicle_mass", "wheel_radius", "drag_coefficient", "frontal_area", "air_density",
@@ -262,7 +264,7 @@ def _hermite(s, dt, a0, a1, b0, b1):
 
 
 @_njit(cache=True, fastmath=True)
-def _select_gear(gear, kmh, braking, wants, ng, up, down, declutch):
+def _select_gear(gear, kmh, braking, wants, stopping, ng, up, down, declutch):
     """sp.select_gear on arrays of shift speeds [km/h]."""
     if gear == 0:
         if not wants:
@@ -271,7 +273,7 @@ def _select_gear(gear, kmh, braking, wants, ng, up, down, declutch):
         while g < ng and kmh > up[g - 1]:
             g += 1
         return g
-    if braking and not wants and (kmh < declutch or (gear == 2 and kmh < down[0])):
+    if braking and stopping and (kmh < declutch or (gear == 2 and kmh < down[0])):
         return 0
     if gear < ng and kmh > up[gear - 1]:
         return gear + 1
@@ -401,6 +403,22 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
         a_min, a_max, pa = P[31], P[32], P[19]
         m0 = P[0] + P[9] / (P[1] * P[1])
         sat_sub = 8 * substeps
+        # the driver's wish from v_d, not a blend, and whether he brakes to a stop (as
+        # sp.brakes_to_a_stop: v_d comes to rest before he wants drive again)
+        wants = np.empty(n, dtype=np.bool_)
+        stopping = np.empty(n, dtype=np.bool_)
+        ahead = False
+        k_want = n + n                  # the next grid point where he wants drive
+        for k in range(n - 1, -1, -1):
+            road0, _ = _road(vd0[k], P)
+            wants[k] = m0 * vd1[k] + road0 > 0.0
+            if wants[k]:
+                ahead = False
+                k_want = k
+            elif vd0[k] <= _STOP_SPEED:
+                ahead = True
+            stopping[k] = ahead and (k_want - k) * dt >= _SHORTEST_NEUTRAL - 1e-9
+        engaged_at = -1e300
         # state
         gear = 0
         braking = True                  # BRAKE phase (closed throttle or idle area in neutral)
@@ -547,10 +565,11 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
             if not sat:
                 v = y0
             # (b) the gear decision at t_k
-            road0, _ = _road(vd0[k], P)              # the driver's wish: v_d, not a blend
-            wants = m0 * vd1[k] + road0 > 0.0
-            new = _select_gear(gear, 3.6 * v, braking, wants, ng, up, down, declutch)
+            stops = stopping[k] and k * dt >= engaged_at + _SHORTEST_NEUTRAL - 1e-9
+            new = _select_gear(gear, 3.6 * v, braking, wants[k], stops, ng, up, down, declutch)
             if new != gear:
+                if gear == 0:
+                    engaged_at = k * dt
                 old = gear
                 gear = new
                 ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]

@@ -192,7 +192,7 @@ def generate_compiled_source(model: ModelDefinition) -> str:
              f"STATES = {model.state_names!r}\n", f"INPUTS = {model.input_names!r}\n",
              f"PARAMS = {tuple(names)!r}\n", f"DRIVELINE = {tuple(states)!r}\n",
              f"N_STATES = {len(model.states)}\n",
-             f"LOCKS_TO = {tuple(states.index(d.locks_to) if d.locks_to else -1 for d in model.driveline)!r}\n",
+             f"SWITCHES_TO = {tuple(states.index(d.switches_to) if d.switches_to else -1 for d in model.driveline)!r}\n",
              f"RELEASE_MARGIN = {forward_kernel.RELEASE_MARGIN!r}\n", f"BISECTIONS = {forward_kernel.BISECTIONS!r}\n",
              f"STABLE_LAMBDA_H = {forward_kernel.STABLE_LAMBDA_H!r}\n"]
     for i, n in enumerate(model.state_names):
@@ -205,21 +205,22 @@ def generate_compiled_source(model: ModelDefinition) -> str:
     for d in model.driveline:
         rates = d.rhs(x, u, P, SYMBOLIC)
         exprs = [rates[n] for n in model.state_names] + [d.fuel_rate(x, u, P, SYMBOLIC)]
-        margin = d.lock_margin(x, u, P, SYMBOLIC) if d.lock_margin else sp.Float(-1.0)
-        after = d.lock_up(x, P, SYMBOLIC) if d.lock_up else x
+        margin = d.switch_margin(x, u, P, SYMBOLIC) if d.switch_margin else sp.Float(-1.0)
+        after = d.on_switch(x, P, SYMBOLIC) if d.on_switch else x
         parts += ["\n\n" + _scalar_function(f"rates_{d.name}", f"dx/dt while moving, then the fuel flow, in {d.name}.",
                                              exprs, model, arrays + ("_out",), False),
                   "\n\n" + _scalar_function(f"drive_force_{d.name}", f"Drive force from rest net of the road load in {d.name}. [N]",
                                              [d.drive_force(x, u, P, SYMBOLIC)], model, arrays, True),
-                  "\n\n" + _scalar_function(f"lock_margin_{d.name}", f"The clutch locks where this rises through 0 in {d.name}"
-                                             + ("." if d.lock_margin else " (never: -1)."), [margin], model, arrays, True),
-                  "\n\n" + _scalar_function(f"lock_{d.name}", f"The state after the lock-up in {d.name}"
-                                             + ("." if d.lock_up else " (unchanged)."),
+                  "\n\n" + _scalar_function(f"switch_margin_{d.name}", f"{d.name} switches to {d.switches_to} where this rises through 0."
+                                             if d.switches_to else f"{d.name} never switches by itself (-1).",
+                                             [margin], model, arrays, True),
+                  "\n\n" + _scalar_function(f"on_switch_{d.name}", f"The state as {d.name} switches"
+                                             + (f" to {d.switches_to}." if d.on_switch else " (unchanged)."),
                                              [after[n] for n in model.state_names], model, ("_x", "_P", "_out"), False)]
     parts += ["\n\n" + _by_state("rates", "_x, _u, _P, _out", states, False),
               "\n\n" + _by_state("drive_force", "_x, _u, _P", states, True),
-              "\n\n" + _by_state("lock_margin", "_x, _u, _P", states, True),
-              "\n\n" + _by_state("lock", "_x, _P, _out", states, False)]
+              "\n\n" + _by_state("switch_margin", "_x, _u, _P", states, True),
+              "\n\n" + _by_state("on_switch", "_x, _P, _out", states, False)]
     parts.append("\n\n# the kernel of invdyn.forward_kernel, verbatim\n")
     for fn in forward_kernel.KERNEL:
         parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))

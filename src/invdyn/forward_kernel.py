@@ -3,10 +3,10 @@
 One algorithm for every model with a :attr:`~invdyn.modeldef.ModelDefinition.driveline`.
 ``python -m invdyn.codegen`` prints each driveline state's equations as scalar numba code into
 ``generated/<model>_compiled.py`` (``rates_<state>``, ``drive_force_<state>``,
-``lock_margin_<state>``, ``lock_<state>``, and ``rates(state, ...)`` etc. choosing by the
-state's index) and instantiates this module's kernel there: :data:`KERNEL` are plain Python
-functions whose free names (``rates``, ``drive_force``, ``lock_margin``, ``lock``,
-``N_STATES``, ``LOCKS_TO``, ``RELEASE_MARGIN``, ``BISECTIONS``) the generated module binds.
+``switch_margin_<state>``, ``on_switch_<state>``, and ``rates(state, ...)`` etc. choosing by
+the state's index) and instantiates this module's kernel there: :data:`KERNEL` are plain Python
+functions whose free names (``rates``, ``drive_force``, ``switch_margin``, ``on_switch``,
+``N_STATES``, ``SWITCHES_TO``, ``RELEASE_MARGIN``, ``BISECTIONS``) the generated module binds.
 Written once, compiled per model with the model's functions as globals: numba can cache that
 (with the functions passed in as arguments it cannot, and each call from Python would cost
 about 1 ms).
@@ -17,15 +17,18 @@ short enough for the fastest mode where it starts: |lambda| h <= ``STABLE_LAMBDA
 parameter set (a driveshaft 100 times stiffer) or a stiff region (the manifold near ambient at
 wide open, where RK4 at 10 ms settled at 78 kPa instead of 98 kPa) takes more sub-steps
 instead of blowing up or settling on a false equilibrium.
-No error controller chooses steps, so the step path does not hang on round-off. Two events
+No error controller chooses steps, so the step path does not hang on round-off. Three events
 are located inside a sub-step by bisection on the RK4 step itself:
 
 * stop: the speed (state 0) falls through 0 while moving; the dry-friction brake then holds
   the vehicle (speed and its rate 0) while the drive force from rest does not exceed the brake
   force by ``RELEASE_MARGIN``;
 * release: at rest, that drive force rises past the brake force; the vehicle moves off;
-* lock-up: the driveline state's lock margin rises through 0 (a slipping clutch reaching idle
-  speed); the state is reset by ``lock`` and the step goes on in the state it locks into.
+* switch: the driveline state's switch margin rises through 0 (a slipping clutch reaching idle
+  speed locks; a locked one slips as the engine falls to idle); the state is reset by
+  ``on_switch`` and the step goes on in the state it switches to. A switch is armed only where
+  its margin is negative at a sub-step's start, so a state just entered cannot switch back at
+  the same instant.
 
 The state vector z is the model's states, then fuel mass [kg] and distance [m].
 """
@@ -123,22 +126,22 @@ def _held(state, z, u, P, brake_force):
     return drive_force(state, x, u, P) <= brake_force + RELEASE_MARGIN
 
 
-def _fires(state, z, u, P, at_rest, can_lock, brake_force):
+def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     """Whether an event has happened at z: a stop while moving, a release at rest, or the
-    lock-up."""
+    driveline's switch."""
     if at_rest:
         if not _held(state, z, u, P, brake_force):
             return True
     elif z[0] < 0.0:
         return True
-    return can_lock and lock_margin(state, z[:N_STATES], u, P) >= 0.0
+    return can_switch and switch_margin(state, z[:N_STATES], u, P) >= 0.0
 
 
 def advance(state, z, u, P, h, brake_force, max_substep):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
     ``state``; ``brake_force`` [N]: the brake input (the standstill hold).
 
-    Returns (driveline state index at the end, stops, rhs evaluations, time of the lock-up
+    Returns (driveline state index at the end, stops, rhs evaluations, time of the last switch
     after the step's start [s] or -1 without one).
     """
     steps = max(1, int(np.ceil(h / max_substep - 1e-9)))
@@ -146,14 +149,14 @@ def advance(state, z, u, P, h, brake_force, max_substep):
     k = np.empty((4, N_STATES + 2))
     trial = np.empty(N_STATES + 2)
     reset = np.empty(N_STATES)
-    stops, evals, t_lock = 0, 0, -1.0
+    stops, evals, t_switch = 0, 0, -1.0
     at_rest = z[0] <= 0.0 and _held(state, z, u, P, brake_force)
     if at_rest:
         z[0] = 0.0
     for j in range(steps):
         left = hs
         while left > 0.0:
-            can_lock = LOCKS_TO[state] >= 0 and lock_margin(state, z[:N_STATES], u, P) < 0.0
+            can_switch = SWITCHES_TO[state] >= 0 and switch_margin(state, z[:N_STATES], u, P) < 0.0
             # no longer than the fastest mode here allows (the modes speed up along a step: a
             # manifold filling towards wide open, say)
             rho = _spectral_radius(state, z, u, P)
@@ -163,7 +166,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 h_try = max(STABLE_LAMBDA_H / rho, 1e-9 * hs)
             _rk4(state, z, u, P, h_try, at_rest, k, trial)
             evals += 4
-            if not _fires(state, trial, u, P, at_rest, can_lock, brake_force):
+            if not _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                 z[:] = trial
                 left -= h_try
                 if left <= 1e-12 * hs:
@@ -174,7 +177,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 mid = 0.5 * (lo + hi)
                 _rk4(state, z, u, P, mid * h_try, at_rest, k, trial)
                 evals += 4
-                if _fires(state, trial, u, P, at_rest, can_lock, brake_force):
+                if _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                     hi = mid
                 else:
                     lo = mid
@@ -185,25 +188,25 @@ def advance(state, z, u, P, h, brake_force, max_substep):
             if at_rest:
                 if not _held(state, z, u, P, brake_force):
                     at_rest = False                 # released: moves off from here
-                elif can_lock:
-                    lock(state, z[:N_STATES], P, reset)
+                elif can_switch:
+                    on_switch(state, z[:N_STATES], P, reset)
                     z[:N_STATES] = reset
-                    state = LOCKS_TO[state]
-                    t_lock = (j + 1) * hs - left
+                    state = SWITCHES_TO[state]
+                    t_switch = (j + 1) * hs - left
             elif z[0] <= 0.0:
                 z[0] = 0.0
                 stops += 1
                 at_rest = _held(state, z, u, P, brake_force)
-            elif can_lock:
-                lock(state, z[:N_STATES], P, reset)
+            elif can_switch:
+                on_switch(state, z[:N_STATES], P, reset)
                 z[:N_STATES] = reset
-                state = LOCKS_TO[state]
-                t_lock = (j + 1) * hs - left
+                state = SWITCHES_TO[state]
+                t_switch = (j + 1) * hs - left
             if left <= 1e-12 * hs:
                 break
     if z[0] < 0.0:
         z[0] = 0.0
-    return state, stops, evals, t_lock
+    return state, stops, evals, t_switch
 
 
 #: the kernel's functions, in the order codegen writes them
@@ -235,9 +238,9 @@ class DrivelineStepper:
     def advance(self, z: np.ndarray, state: str, u: np.ndarray, h: float) -> tuple[str, int]:
         """Advance ``z`` (model states, fuel mass [kg], distance [m]; in place) over ``h`` [s] with
         ``u`` (the model's inputs, in order) held, from driveline state ``state``.
-        Returns (the driveline state at the end, stops, time of a lock-up after the step's start
-        [s] or None)."""
-        end, stops, evals, t_lock = self._gen.advance(self._states.index(state), z, u, self.P, float(h),
+        Returns (the driveline state at the end, stops, time of the last switch after the step's
+        start [s] or None)."""
+        end, stops, evals, t_switch = self._gen.advance(self._states.index(state), z, u, self.P, float(h),
                                               float(u[self._brake]), self.max_substep)
         self.evaluations += evals
-        return self._states[end], stops, (t_lock if t_lock >= 0.0 else None)
+        return self._states[end], stops, (t_switch if t_switch >= 0.0 else None)

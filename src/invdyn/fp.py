@@ -29,7 +29,11 @@ the clutch passes the engine torque)::
 Both are affine in A_eff and brake_force and use only ``ops`` and arithmetic, so the inversion
 engine evaluates them with sympy. The clutch rules shared by the forward stepper
 (:mod:`invdyn.fp_forward`) and the inverse are :func:`change_gear` (gear changes),
-:func:`clutch_output_speed` (the lock-up event while slipping) and :func:`lock_up`.
+:func:`clutch_output_speed` with :func:`lock_up` (a slipping clutch locks where its output
+speed rises to idle) and :func:`slip_margin` with :func:`slip` (a locked clutch slips where
+the engine speed falls to ``clutch_slip_speed_ratio`` times idle: the driver's clutch and the
+idle controller keep the engine from stalling, so a crawl after a locked phase is driven as a
+launch is, not with the engine dragged below idle).
 The dry-friction brake at standstill is :func:`acceleration`.
 """
 from __future__ import annotations
@@ -71,6 +75,11 @@ class FPParams(SPParams):
         85.0, "N.m.s/rad",
         "Torsional damping c of the driveshafts, wheel side: shuffle damping ratio 0.17 in 1st gear "
         "(modest, so shuffle shows); zero dynamics eigenvalue -k/c = -42 1/s.", 1.0, 1e5)
+    clutch_slip_speed_ratio: float = param_field(
+        0.95, "1",
+        "A locked clutch starts to slip (the driver's clutch and the idle controller keep the engine from "
+        "stalling) where the engine speed falls to this fraction of idle_speed. Below 1, so that a clutch "
+        "that has just locked at idle speed does not slip again at once.", 0.5, 0.999)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -268,6 +277,18 @@ def lock_up(x, P: FPParams, ops=NUMERIC) -> dict:
     return {**x, "omega_e": P.idle_speed + 0.0 * x["omega_e"]}
 
 
+def slip_margin(x, P: FPParams):
+    """Slip speed minus engine speed with the clutch locked: the clutch slips where it rises
+    through 0, at ``clutch_slip_speed_ratio`` times idle (the lock-up is at idle). [rad/s]"""
+    return P.clutch_slip_speed_ratio * P.idle_speed - x["omega_e"]
+
+
+def slip(x, P: FPParams, ops=NUMERIC) -> dict:
+    """The state where the locked clutch starts to slip: the idle controller takes the engine
+    to idle (omega_e := idle, a held state while slipping); v, theta_d and p_i go on."""
+    return {**x, "omega_e": P.idle_speed + 0.0 * x["omega_e"]}
+
+
 def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams):
     """Apply a gear change (total ratios, 0 = neutral) to the state and the clutch state.
 
@@ -278,10 +299,12 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
     * locked, g -> g' > 0: stay locked; the clutch re-engages without a jerk: T_s and dT_s/dt
       stay continuous (so v, v' and v'' do), which sets omega_e near the synchronous
       omega_e i'/i (the clutch's slip while it closes) and theta_d (the shaft unwinding while
-      it is open), see :func:`_locked_shift`;
+      it is open), see :func:`_locked_shift`; where that omega_e is below the slip speed the
+      clutch slips instead (:func:`slip`), as it does where the engine falls to it in gear;
     * open (neutral) -> g > 0: if i v / r >= idle, lock at once with
       omega_e := i (theta_d'_now + v / r), theta_d'_now the twist rate just before (open mode:
-      (T_s - k theta_d) / c with T_s = 0), so T_s is continuous; else slip;
+      (T_s - k theta_d) / c with T_s = 0), so T_s is continuous, unless that omega_e is below
+      the slip speed; else slip;
     * slipping, g -> g' > 0: stay slipping with the new ratio;
     * slipping with i > 0 and the clutch output speed omega_c (:func:`clutch_output_speed`,
       new ratio) already at or above idle: lock at once with omega_e := omega_c, which keeps
@@ -300,11 +323,14 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
     if clutch == "locked":
         if ratio_old == 0.0:
             raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
-        return _locked_shift(x, ratio_old, ratio_new, P), "locked"
+        shifted = _locked_shift(x, ratio_old, ratio_new, P)
+        return (shifted, "locked") if slip_margin(shifted, P) < 0.0 else (slip(shifted, P), "slipping")
     if clutch == "open" or ratio_old == 0.0:
         if ratio_new * x["v"] / P.wheel_radius >= idle:
             rate_now = float(twist_rate_slipping(x, ratio_old, P))
-            return {**x, "omega_e": ratio_new * (rate_now + x["v"] / P.wheel_radius)}, "locked"
+            locked = {**x, "omega_e": ratio_new * (rate_now + x["v"] / P.wheel_radius)}
+            if slip_margin(locked, P) < 0.0:
+                return locked, "locked"
     x = {**x, "omega_e": idle}
     omega_c = float(clutch_output_speed(x, ratio_new, P))
     if omega_c >= idle:
@@ -368,6 +394,10 @@ def _lock_margin(x, u, P: FPParams, ops=NUMERIC):
     return clutch_output_speed(x, u["drive_ratio"], P, ops) - P.idle_speed
 
 
+def _slip_margin(x, u, P: FPParams, ops=NUMERIC):
+    return slip_margin(x, P)
+
+
 MODEL = ModelDefinition(
     name="FP",
     description="Flexible power train: vehicle speed, engine speed, driveshaft twist and intake manifold "
@@ -394,7 +424,8 @@ MODEL = ModelDefinition(
     # the forward stepper's clutch states (CLUTCH_STATES); gear changes between steps: change_gear
     driveline=(DrivelineState("open", rhs=rhs_slipping, fuel_rate=_fuel_rate_at_idle, drive_force=_drive_force_slipping),
                DrivelineState("slipping", rhs=rhs_slipping, fuel_rate=_fuel_rate_at_idle,
-                              drive_force=_drive_force_slipping, lock_margin=_lock_margin, locks_to="locked",
-                              lock_up=lock_up),
-               DrivelineState("locked", rhs=rhs_locked, fuel_rate=_fuel_rate_locked, drive_force=_drive_force_locked)),
+                              drive_force=_drive_force_slipping, switch_margin=_lock_margin, switches_to="locked",
+                              on_switch=lock_up),
+               DrivelineState("locked", rhs=rhs_locked, fuel_rate=_fuel_rate_locked, drive_force=_drive_force_locked,
+                              switch_margin=_slip_margin, switches_to="slipping", on_switch=slip)),
 )

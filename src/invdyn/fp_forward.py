@@ -8,14 +8,17 @@ The same two users as :mod:`invdyn.forward` has for SP, on FP's equations (:mod:
 * :func:`simulate_forward_pid_fp` closes the loop with the paper's PID driver
   (:class:`invdyn.forward.PIDDriver`) tracking the raw cycle, for the Fig. 7/8 comparison.
 
-Both integrate with :func:`integrate_fp`: LSODA between events, with three terminal events
-that switch the hybrid state exactly where it changes instead of chattering on a kink:
+The stepper runs on the compiled kernel (:mod:`invdyn.forward_kernel`); the PID simulation
+integrates with :func:`integrate_fp`: LSODA between events, with the kernel's terminal events,
+which switch the hybrid state exactly where it changes instead of chattering on a kink:
 
 * stop: the speed reaches 0 while moving; the dry-friction brake then holds the vehicle
   (speed rate 0) while the drive force does not exceed the brake force;
 * release: at rest, the drive force T_s / r - F_road(0) rises past the brake force;
-* lock-up: while the clutch slips in gear, its output speed omega_c reaches idle
-  (:func:`invdyn.fp.clutch_output_speed`); the clutch locks with omega_e = idle = omega_c.
+* the driveline's switch (:attr:`invdyn.fp.MODEL` ``.driveline``): while the clutch slips in
+  gear, its output speed omega_c reaches idle (:func:`invdyn.fp.clutch_output_speed`) and the
+  clutch locks with omega_e = idle = omega_c; while it is locked, the engine speed falls to
+  idle and the clutch slips (:func:`invdyn.fp.slip`).
 
 Gear changes happen at the start of a step with the rules of :func:`invdyn.fp.change_gear`.
 """
@@ -37,6 +40,7 @@ from .tracking import check_tracking
 ATOL = (1e-7, 1e-5, 1e-9, 1e-2, 1e-10, 1e-6)
 _STATES = ("v", "omega_e", "theta_d", "p_i")
 _MAX_EVENTS = 1000
+_DRIVELINE = {d.name: d for d in fp.MODEL.driveline}
 _RELEASE_MARGIN = 0.1       # [N]: the drive force must exceed the brake force by this to start moving
 # (smaller margins let round-off of a zero net force at rest chatter between stop and release)
 
@@ -82,10 +86,11 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
 
     Returns
     -------
-    (z at t1, clutch at t1, dict of counters: nfev, steps, stops, releases, lockups, lockup_times)
+    (z at t1, clutch at t1, dict of counters: nfev, steps, stops, releases, lockups, slips,
+    lockup_times)
     """
     z = np.array(z, dtype=float)
-    stats = {"nfev": 0, "steps": 0, "stops": 0, "releases": 0, "lockups": 0, "lockup_times": []}
+    stats = {"nfev": 0, "steps": 0, "stops": 0, "releases": 0, "lockups": 0, "slips": 0, "lockup_times": []}
 
     def rhs(t, y, clutch, at_rest):
         A_eff, brake, extra = controls(t, y, clutch, at_rest)
@@ -104,12 +109,12 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
         _, brake, _ = controls(t, y, clutch, True)
         return drive_force(y, ratio, clutch, P) - brake - _RELEASE_MARGIN
 
-    def lockup(t, y, clutch, at_rest):
-        return float(fp.clutch_output_speed(_x(y, at_rest), ratio, P)) - P.idle_speed
+    def switch(t, y, clutch, at_rest):
+        return float(_DRIVELINE[clutch].switch_margin(_x(y, at_rest), _u(0.0, 0.0, ratio), P))
 
     stop.terminal, stop.direction = True, -1.0
     release.terminal, release.direction = True, 1.0
-    lockup.terminal, lockup.direction = True, 1.0
+    switch.terminal, switch.direction = True, 1.0
 
     at_rest = z[0] <= 0.0 and held(t0, z, clutch)
     if at_rest:
@@ -118,8 +123,8 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
         if t0 >= t1:
             break
         events = [release if at_rest else stop]
-        if clutch == "slipping" and ratio > 0.0:
-            events.append(lockup)
+        if _DRIVELINE[clutch].switches_to is not None and ratio > 0.0:
+            events.append(switch)
         try:
             sol = solve_ivp(rhs, (t0, t1), z, method="LSODA", rtol=rtol, atol=atol, args=(clutch, at_rest),
                             events=events)
@@ -144,12 +149,15 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
         if release in fired:
             stats["releases"] += 1
             at_rest = False
-        if lockup in fired:
-            stats["lockups"] += 1
-            stats["lockup_times"].append(t0)
-            x = fp.lock_up(_x(z, at_rest), P)
-            z[1] = x["omega_e"]
-            clutch = "locked"
+        if switch in fired:
+            d = _DRIVELINE[clutch]
+            z[1] = d.on_switch(_x(z, at_rest), P)["omega_e"]
+            clutch = d.switches_to
+            if clutch == "locked":
+                stats["lockups"] += 1
+                stats["lockup_times"].append(t0)
+            else:
+                stats["slips"] += 1
     else:
         raise RuntimeError(f"FP forward model: more than {_MAX_EVENTS} events in one step ending at t = {t1:.3f} s")
     z[0] = max(z[0], 0.0)
@@ -196,9 +204,9 @@ class FPForwardStepper:
         self.inputs = (float(A_eff), float(brake_force), gear)
         if h > 0.0:
             u = np.array([A_eff, brake_force, float(sp.total_ratio(gear, P))], dtype=float)
-            self.clutch, _, t_lock = self.kernel.advance(self.x, self.clutch, u, h)
-            if t_lock is not None:
-                self.lockup_times.append(t + t_lock)
+            self.clutch, _, t_switch = self.kernel.advance(self.x, self.clutch, u, h)
+            if t_switch is not None and self.clutch == "locked":
+                self.lockup_times.append(t + t_switch)
         self.t = t + h
 
     def outputs(self) -> dict:
@@ -276,7 +284,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
                                           "shaft_torque", "fuel_mass", "distance")}
     gears = np.zeros(n, dtype=int)
     clutches = np.empty(n, dtype=object)
-    totals = {"nfev": 0, "steps": 0, "stops": 0, "releases": 0, "lockups": 0, "lockup_times": []}
+    totals = {"nfev": 0, "steps": 0, "stops": 0, "releases": 0, "lockups": 0, "slips": 0, "lockup_times": []}
     atol = list(ATOL) + [1e-6]
     for k in range(n):
         v = max(float(z[0]), 0.0)
@@ -306,7 +314,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
             return area, brake, (0.0 if winding else err,)
 
         z, clutch, stats = integrate_fp(t[k], t[k + 1], z, clutch, ratio, controls, P, rtol, atol)
-        for key in ("nfev", "steps", "stops", "releases", "lockups"):
+        for key in ("nfev", "steps", "stops", "releases", "lockups", "slips"):
             totals[key] += stats[key]
         totals["lockup_times"].extend(stats["lockup_times"])
     fuel = sp.fuel_rate(out["omega_e"], out["p_i"], P)

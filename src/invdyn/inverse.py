@@ -307,8 +307,9 @@ class _GridZeroDynamics:
 
     def solve(self, t_cur, z0, major, release=None):
         """From z0 at t_cur through the major nodes (t_cur first, then grid points); stops at
-        the first downward zero of ``release(t, eta)`` (checked at every node, then located
-        by brentq on the dense output). Sets t_end, z_end, ended."""
+        the first downward zero of ``release(t, eta)`` (checked at every node with
+        ``release.nodes(x, Y)``, then located by brentq on the dense output). Sets t_end,
+        z_end, ended."""
         z0 = np.asarray(z0, dtype=float)
         self.scale = np.maximum(np.abs(z0), 1e3 * self.atol)
         self.X, self.Zmaj, self.Zmid, self.aug, self.h = [], [], [], [], []
@@ -324,9 +325,9 @@ class _GridZeroDynamics:
             z0 = Z[M]
             if release is not None:
                 x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
-                F = np.broadcast_to(np.asarray(self.mode.input(x, Y, self.held), dtype=float), (len(T),))
+                G = np.broadcast_to(np.asarray(release.nodes(x, Y), dtype=float), (len(T),))
                 g = np.empty(2 * M + 1)                          # in time order: X0, mid0, X1, ...
-                g[0::2], g[1::2] = F[:M + 1] + _RELEASE, F[M + 1:] + _RELEASE
+                g[0::2], g[1::2] = G[:M + 1], G[M + 1:]
                 down = np.flatnonzero((g[:-1] >= 0.0) & (g[1:] <= 0.0))
                 if len(down):
                     q = np.empty(2 * M + 1)
@@ -433,6 +434,7 @@ class _PowertrainRules:
         gen = importlib.import_module(model.generated)
         self.modes = {name: _Mode(gen, name, P) for name in gen.MODES}
         self.omega_idle, self.p_idle, self.A_idle = sp.idle_state(P)
+        self.driveline = {d.name: d for d in model.driveline}
 
     def initial_state(self) -> dict:
         return {"v": 0.0, "p_i": self.p_idle}
@@ -447,11 +449,25 @@ class _PowertrainRules:
         """State and clutch state after a gear change (total ratios, 0 = neutral)."""
         return dict(x), "open" if new_ratio == 0.0 else "locked"
 
-    def lock_margin(self, x, held):
-        return None
+    def closed_area(self, clutch):
+        """The closed throttle [m2]: ``throttle_area_min`` with the clutch locked; the idle area
+        where it slips or is open, because the idle controller holds the engine at idle there
+        (below it the engine would have to be driven through the clutch, which a slipping
+        friction clutch cannot do while the engine turns faster than the gearbox)."""
+        return self.P.throttle_area_min if clutch == "locked" else self.A_idle
 
-    def lock_up(self, x):
-        return dict(x), "locked"
+    def switch_margin(self, x, held, clutch):
+        """Where the driveline state ``clutch`` switches by itself (where this rises through 0),
+        the model's ``DrivelineState.switch_margin``; None if it never does."""
+        d = self.driveline.get(clutch)
+        if d is None or d.switch_margin is None:
+            return None
+        return d.switch_margin(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}, self.P)
+
+    def switch(self, x, clutch):
+        """The state and the clutch state after that switch."""
+        d = self.driveline[clutch]
+        return {key: float(val) for key, val in d.on_switch(x, self.P).items()}, d.switches_to
 
 
 class _FPRules(_PowertrainRules):
@@ -482,13 +498,6 @@ class _FPRules(_PowertrainRules):
     def change_gear(self, x, clutch, old_ratio, new_ratio):
         return fp.change_gear(x, clutch, old_ratio, new_ratio, self.P)
 
-    def lock_up(self, x):
-        return fp.lock_up(x, self.P), "locked"
-
-    def lock_margin(self, x, held):
-        """Clutch output speed minus idle: the clutch locks where it reaches zero. [rad/s]"""
-        return fp.clutch_output_speed(x, held["drive_ratio"], self.P) - self.omega_idle
-
 
 def _rules_for(params):
     """The model whose parameter type ``params`` is, with its hybrid rules."""
@@ -516,6 +525,7 @@ class _Walker:
         self.vd = self.vd_all[0]
         self.out = {name: np.zeros(n) for name in rules.outputs}
         self.out["gear"] = np.zeros(n, dtype=int)
+        self.out["closed_area"] = np.zeros(n)
         # the integrals of the inputs over each step [t_k, t_k + dt], summed phase by phase over
         # their parts of the step, and how much of each step they cover
         self.integral = {"A_eff": np.zeros(n), "brake_force": np.zeros(n)}
@@ -527,8 +537,11 @@ class _Walker:
         self.stats = {"ode_rhs_evaluations": 0, "ode_steps": 0, "ode_solves": 0, "blends": 0,
                       "exponential_steps": 0, "grid_solver_windows": 0, "grid_solver_sweeps": 0,
                       "grid_solver_steps": 0, "grid_solver_rhs_evaluations": 0, "grid_solver_fallbacks": 0,
-                      "lockup_times": [], "rejoins": [], "closed_throttle_entries": 0}
+                      "lockup_times": [], "slip_times": [], "rejoins": [], "closed_throttle_entries": 0}
         self.m0 = self.P.vehicle_mass + self.P.wheel_inertia / self.P.wheel_radius**2
+        self.wants = self.wants_drive(slice(None))
+        self.stopping = sp.brakes_to_a_stop(self.wants, self.vd, self.dt)
+        self.engaged_at = -np.inf       # when the driver last engaged from neutral [s]
 
     # -- reference y = v_d + blend
     def ref(self, t, order=None):
@@ -562,6 +575,13 @@ class _Walker:
         self.stats["rejoins"].append((float(t0), float(t0 + self.rejoin_time)))
 
     # -- helpers
+    def _switch_clutch(self, t_sw, x, clutch):
+        """The driveline's own switch at t_sw (omega_e = idle there: a lock-up or the clutch
+        starting to slip), recorded in the stats."""
+        x, clutch = self.rules.switch(x, clutch)
+        self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t_sw))
+        return x, clutch
+
     def ratio(self, gear):
         return float(sp.total_ratio(gear, self.P))
 
@@ -569,11 +589,12 @@ class _Walker:
         return {"brake_force": 0.0, "drive_ratio": self.ratio(gear), **self.rules.held_states(clutch)}
 
     def brake_held(self, gear, clutch):
-        area = self.rules.A_idle if gear == 0 else self.P.throttle_area_min
+        area = self.rules.closed_area(clutch)
         return {"A_eff": area, "drive_ratio": self.ratio(gear), **self.rules.held_states(clutch)}
 
-    def fill(self, idx, phase, gear, x, A, Fb, accel):
+    def fill(self, idx, phase, gear, clutch, x, A, Fb, accel):
         o, P = self.out, self.P
+        o["closed_area"][idx] = self.rules.closed_area(clutch)
         o["v"][idx], o["A_eff"][idx], o["brake_force"][idx] = x["v"], A, Fb
         o["p_i"][idx], o["gear"][idx], o["accel"][idx] = x["p_i"], gear, accel
         o["omega_e"][idx] = self.rules.engine_speed(x, self.ratio(gear))
@@ -617,14 +638,20 @@ class _Walker:
         road, _ = sp.road_load(self.vd_all[0][idx], self.P)
         return self.m0 * self.vd_all[1][idx] + road > 0.0
 
+    def stops_at(self, k):
+        """The driver brakes to a stop at grid point k (the ``stopping`` of sp.select_gear), and
+        engaged at least sp.SHORTEST_NEUTRAL before."""
+        return bool(self.stopping[k]) and self.t[k] >= self.engaged_at + sp.SHORTEST_NEUTRAL - 1e-9
+
     def first_grid_at_or_after(self, t):
         return int(np.searchsorted(self.t, t - 1e-9 * self.dt, side="left"))
 
-    def scan_gear(self, k_from, k_to, gear, speeds, braking, wants_drive=None):
-        """First grid index in [k_from, k_to) where the selector leaves ``gear`` (else k_to)."""
+    def scan_gear(self, k_from, k_to, gear, speeds, braking):
+        """First grid index in [k_from, k_to) where the selector leaves ``gear`` (else k_to);
+        the driver wants drive in a throttle phase, and as the cycle asks in a brake phase."""
         for j in range(k_from, k_to):
-            want = True if wants_drive is None else bool(wants_drive[j - k_from])
-            if sp.select_gear(gear, speeds[j - k_from], braking, want, self.P) != gear:
+            want = bool(self.wants[j]) if braking else True
+            if sp.select_gear(gear, speeds[j - k_from], braking, want, self.P, self.stops_at(j)) != gear:
                 return j
         return k_to
 
@@ -784,11 +811,13 @@ class _Walker:
                                     np.broadcast_to(An, tn.shape)[None, :], 0.0)
 
             above = self._above_wide_open(x, A)
-            bad = (A < P.throttle_area_min) | above
-            margin = rules.lock_margin(x, held) if clutch == "slipping" else None
-            lock = np.asarray(margin) >= 0.0 if margin is not None else np.zeros(len(A), bool)
-            lock_idx = np.flatnonzero(lock)
-            j_lock = k + lock_idx[0] if len(lock_idx) else hi
+            closed = rules.closed_area(clutch)
+            bad = (A < closed) | above
+            margin = rules.switch_margin(x, held, clutch)     # the clutch locks or slips
+            switches = (np.broadcast_to(np.asarray(margin) >= 0.0, A.shape) if margin is not None
+                        else np.zeros(len(A), bool))
+            switch_idx = np.flatnonzero(switches)
+            j_lock = k + switch_idx[0] if len(switch_idx) else hi
             bad_idx = np.flatnonzero(bad)
             j_bad = k + bad_idx[0] if len(bad_idx) else hi
             # the throttle can leave its range between grid points and be back at the next one:
@@ -796,7 +825,7 @@ class _Walker:
             # i -> i + 1 ends the phase inside that step, bracketed by that part's start and it)
             x_node = {key: np.broadcast_to(val, times.shape)[node_pos] for key, val in x_all.items()}
             above_node = self._above_wide_open(x_node, A_node)
-            bad_node = (A_node < P.throttle_area_min) | above_node
+            bad_node = (A_node < closed) | above_node
             t_bracket = None
             if np.any(bad_node):
                 first = int(np.flatnonzero(bad_node)[0])
@@ -807,22 +836,21 @@ class _Walker:
             j_gear = min(j_shift, j_bad, j_lock)
             j_end = min(j_bad, j_gear, j_lock)
             m = j_end - k
-            self.fill(slice(k, j_end), THROTTLE, gear, {key: np.broadcast_to(val, Y[0].shape)[:m] for key, val in x.items()},
+            self.fill(slice(k, j_end), THROTTLE, gear, clutch, {key: np.broadcast_to(val, Y[0].shape)[:m] for key, val in x.items()},
                       A[:m], 0.0, Y[1][:m])
 
             if j_end == j_gear and j_gear < min(j_bad, j_lock):     # a gear change: decide it on arrival
                 keep(self.t[j_gear])
                 return self.t[j_gear], j_gear, THROTTLE, gear, clutch, at(j_gear - k)
-            if j_lock <= j_bad and j_lock < hi:                     # clutch lock-up
+            if j_lock <= j_bad and j_lock < hi:                     # the clutch locks up or slips
                 def margin_at(xt, At):
-                    return float(rules.lock_margin(xt, held))
+                    return float(rules.switch_margin(xt, held, clutch))
 
-                t_lock, xs = self._crossing(mode, held, t_cur, x_start, k, j_lock, at, margin_at)
-                keep(t_lock)
-                xs, clutch = rules.lock_up(xs)                       # omega_e = idle = omega_c there
-                self.stats["lockup_times"].append(t_lock)
-                self.start_blend(t_lock, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
-                return t_lock, j_lock, THROTTLE, gear, clutch, xs
+                t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_lock, at, margin_at)
+                keep(t_sw)
+                xs, clutch = self._switch_clutch(t_sw, xs, clutch)
+                self.start_blend(t_sw, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
+                return t_sw, j_lock, THROTTLE, gear, clutch, xs
             if j_bad < hi:
                 jj = j_bad - k
                 too_low = not above[jj]
@@ -832,7 +860,7 @@ class _Walker:
                 else:
                     def bound(xt, At):
                         if too_low:
-                            return At - P.throttle_area_min
+                            return At - closed
                         return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
 
                     t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound, t_bracket)
@@ -857,8 +885,7 @@ class _Walker:
         y, y1 = Yg[0], Yg[1]
         start = k + 1 if decided else k
         off = start - k
-        wants = self.wants_drive(slice(k, hi))
-        j_gear = self.scan_gear(start, hi, gear, y[off:], braking=True, wants_drive=wants[off:])
+        j_gear = self.scan_gear(start, hi, gear, y[off:], braking=True)
         t_stop = self.t[j_gear] if j_gear < n else self.t[-1]
 
         # the reference between grid points (the release located inside a step, the step
@@ -891,12 +918,20 @@ class _Walker:
             Y = [[yy, yy1]]
             return mode.state(dict(zip(names, z)), Y, held), Y
 
+        def going_on(xx, Y):
+            # > 0 while the phase goes on. The brake is released where the force it must give
+            # falls below -_RELEASE: the margin makes a release right at the start of the phase
+            # (the throttle demand only grazed the closed throttle) an event, which a crossing
+            # at exactly 0 is not. The clutch locks or slips where its switch margin rises
+            # through 0.
+            g = np.asarray(mode.input(xx, Y, held), dtype=float) + _RELEASE
+            margin = rules.switch_margin(xx, held, clutch)
+            return g if margin is None else np.minimum(g, -np.asarray(margin, dtype=float))
+
         def released(tt, z):
-            # the brake is released where the force it must give falls below -_RELEASE: the
-            # margin makes a release right at the start of the phase (the throttle demand only
-            # grazed the closed throttle) an event, which a crossing at exactly 0 is not
             xx, Y = full(tt, z)
-            return float(mode.input(xx, Y, held)) + _RELEASE
+            return float(going_on(xx, Y))
+        released.nodes = going_on
 
         z0 = [x0[name] for name in names]
         grid_eval = self.t[k:j_gear]
@@ -932,9 +967,18 @@ class _Walker:
             Fb = np.asarray(mode.input(xx, Y, held), dtype=float)
             if neutral:
                 Fb = np.where(yy <= 0.0, np.maximum(Fb, P.brake_hold_force), Fb)
-            self.fill(idx, BRAKE, gear, xx, held["A_eff"], np.maximum(Fb, 0.0), yy1)
+            self.fill(idx, BRAKE, gear, clutch, xx, held["A_eff"], np.maximum(Fb, 0.0), yy1)
         x_end, Y_end = full(t_end, z_end)
         x_end = {key: float(val) for key, val in x_end.items()}
+        margin = rules.switch_margin(x_end, held, clutch)
+        if ended and margin is not None and -float(margin) <= float(mode.input(x_end, Y_end, held)) + _RELEASE:
+            x_end, clutch = self._switch_clutch(t_end, x_end, clutch)
+            # the brake phase goes on, unless the new clutch state brakes harder than the
+            # reference asks (a clutch that slips: the engine braking at idle): then drive
+            bm, b_held = rules.modes[rules.brake_modes[clutch]], self.brake_held(gear, clutch)
+            if float(bm.input(x_end, Y_end, b_held)) >= 0.0:
+                return t_end, k_first + m, BRAKE, gear, clutch, x_end
+            ended = True
         if ended:
             tm = rules.modes[rules.throttle_modes[clutch]]
             self.start_blend(t_end, tm.xi(x_end, self.throttle_held(gear, clutch)))
@@ -989,7 +1033,7 @@ class _Walker:
         held = self.throttle_held(gear, clutch)
         names = [s for s in mode.solved + mode.eta]
         rhs_fn = rules.model.mode(mode.name).rhs or rules.model.rhs
-        area = P.throttle_area_min if low else P.throttle_area_max
+        area = rules.closed_area(clutch) if low else P.throttle_area_max
         u = {"A_eff": area, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}
         phase = CLOSED if low else SATURATED
 
@@ -1000,7 +1044,7 @@ class _Walker:
 
         if t_cur >= self.t[k] - 1e-9 * self.dt:         # at a grid point: try to rejoin, else record it
             xi = mode.xi(x, held)
-            verdict = self._rejoin(k, mode, held, x, xi, low)
+            verdict = self._rejoin(k, mode, held, x, xi, area if low else None)
             if verdict == "rejoins":
                 return self.t[k], k, THROTTLE, gear, clutch, x
             if low and verdict == "above":              # fell behind: catch up at wide open
@@ -1013,30 +1057,41 @@ class _Walker:
                 if float(bm.input(x, [[float(a[0]) for a in self.ref([self.t[k]], 1)]], b_held)) > 0.0:
                     return self.t[k], k, BRAKE, gear, clutch, x
                 self._drop_blend(old)
-            self.fill(k, phase, gear, x, area, 0.0, xi[1] if len(xi) > 1 else rates(0, [x[s] for s in names])[0])
+            self.fill(k, phase, gear, clutch, x, area, 0.0, xi[1] if len(xi) > 1 else rates(0, [x[s] for s in names])[0])
             self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
             t_cur, k = self.t[k], k + 1
         if k >= n:
             return self.t[-1], n, phase, gear, clutch, x
-        steps, pa, pb, _ = self.pieces(t_cur, self.t[k])
+        events = None
+        if rules.switch_margin(x, held, clutch) is not None:      # the clutch locks or slips
+            def switch(tt, z):
+                return float(rules.switch_margin(dict(zip(names, z), **rules.held_states(clutch)), held, clutch))
+            switch.terminal, switch.direction = True, 1.0
+            events = [switch]
+        sol = self.ode(rates, t_cur, self.t[k], [x[s] for s in names], None, events=events, atol=self._atol(names))
+        t_end = float(sol.t[-1])
+        steps, pa, pb, _ = self.pieces(t_cur, t_end)
         self.accumulate(steps, pa, pb, area, 0.0)
-        sol = self.ode(rates, t_cur, self.t[k], [x[s] for s in names], None, atol=self._atol(names))
         x = dict(x)
         x.update({s: float(sol.y[i][-1]) for i, s in enumerate(names)})
+        if events is not None and len(sol.t_events[0]):
+            x, clutch = self._switch_clutch(t_end, x, clutch)
+            return t_end, k, phase, gear, clutch, x
         return self.t[k], k, phase, gear, clutch, x
 
-    def _rejoin(self, k, mode, held, x, xi, low):
+    def _rejoin(self, k, mode, held, x, xi, closed):
         """Whether the throttle can take over at grid point k: ``"rejoins"`` if with the blend
         from the achieved state its path over the rejoin time stays below wide open (and, from a
-        closed-throttle interval, at or above closed; the blend is kept then), else ``"above"``
-        or ``"below"``: where it leaves its range first.
+        closed-throttle interval, at or above closed over at least its first interval; the blend
+        is kept then), else ``"above"`` or ``"below"``: where it leaves its range first.
 
         The blend matches xi; if that is refused it also matches the output derivative y^(r)
         that the clamped throttle gives, so the throttle takes over from the clamp continuously
         (from closed this is the only way: matching xi alone asks for the cycle's own y^(r) at
         once, out of reach; from wide open it is the way when that is just beyond wide open)."""
         old = self.blend
-        area = self.P.throttle_area_min if low else self.P.throttle_area_max
+        low = closed is not None
+        area = closed if low else self.P.throttle_area_max
         tries = ([list(xi) + [self._output_rate_at(mode, held, x, xi, area)]] if low else
                  [list(xi), list(xi) + [self._output_rate_at(mode, held, x, xi, area)]])
         hi = min(len(self.t), k + int(np.ceil(self.rejoin_time / self.dt)) + 1)
@@ -1048,8 +1103,10 @@ class _Walker:
                                          self.t[k:hi], Y)
             Aw = np.broadcast_to(Aw, Y[0].shape)
             above = np.flatnonzero(self._above_wide_open(xw, Aw))
-            below = np.flatnonzero(Aw < self.P.throttle_area_min * (1.0 - 1e-9)) if low else np.zeros(0, dtype=int)
-            if not len(above) and not len(below):
+            below = np.flatnonzero(Aw < closed * (1.0 - 1e-9)) if low else np.zeros(0, dtype=int)
+            # from closed, a path that falls below closed only after its first interval (the end
+            # of a blend that catches up) hands over too: the throttle phase meets that itself
+            if not len(above) and (not len(below) or below[0] >= 2):
                 return "rejoins"
             self._drop_blend(old)
             verdict = "above" if len(above) and (not len(below) or above[0] < below[0]) else "below"
@@ -1103,8 +1160,10 @@ class _Walker:
             at_grid = abs(t_cur - self.t[k]) <= 1e-9 * self.dt
             decided = False
             if at_grid:
-                new = sp.select_gear(gear, x["v"], phase == BRAKE, bool(self.wants_drive(k)), P)
+                new = sp.select_gear(gear, x["v"], phase == BRAKE, bool(self.wants[k]), P, self.stops_at(k))
                 if new != gear:
+                    if gear == 0:
+                        self.engaged_at = self.t[k]
                     phase, clutch, x = self.switch_gear(k, gear, new, phase, clutch, x)
                     gear = new
                 decided = True
@@ -1175,6 +1234,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
                  step_mean_coverage=float(np.max(np.abs(walker.covered[:-1] / dt - 1.0))) if n > 1 else 0.0,
                  switch_steps=np.flatnonzero(walker.parts[:-1] > 1),
                  modes={m: int(np.sum(walker.phase_of == m)) for m in (THROTTLE, BRAKE, SATURATED, CLOSED)},
+                 closed_area=o["closed_area"],
                  tracking=tracking)
     return SimulationResult(t=t, v_ref=walker.vd, v=o["v"], A_eff=o["A_eff"], brake_force=o["brake_force"],
                             gear=o["gear"], omega_e=o["omega_e"], p_i=o["p_i"], F_wheel=o["F_wheel"],

@@ -84,10 +84,11 @@ class DrivelineState:
         ``(x, u, P, ops) -> force`` that would move the vehicle from rest, net of the road load
         at rest, evaluated with the speed at 0 (the dry-friction brake holds the vehicle while
         it does not exceed the brake force). [N]
-    lock_margin
-        ``(x, u, P, ops) -> value`` whose rise through zero locks the clutch (``None``: this
-        state does not lock).
-    locks_to, lock_up
+    switch_margin
+        ``(x, u, P, ops) -> value`` whose rise through zero switches the driveline to another
+        state (a slipping clutch that locks at idle speed, a locked one that starts to slip as
+        the engine falls to idle); ``None``: this state is left only by a gear change.
+    switches_to, on_switch
         The state entered at that event and ``(x, P, ops) -> x`` there.
     """
 
@@ -95,9 +96,9 @@ class DrivelineState:
     rhs: Callable
     fuel_rate: Callable
     drive_force: Callable
-    lock_margin: Callable | None = None
-    locks_to: str | None = None
-    lock_up: Callable | None = None
+    switch_margin: Callable | None = None
+    switches_to: str | None = None
+    on_switch: Callable | None = None
 
 
 @dataclass(frozen=True)
@@ -162,10 +163,10 @@ class ModelDefinition:
                 raise ValueError(f"{self.name}/{m.name}: unknown state in eta or held_states")
         driveline = [d.name for d in self.driveline]
         for d in self.driveline:
-            if (d.lock_margin is None) != (d.locks_to is None) or (d.locks_to is None) != (d.lock_up is None):
-                raise ValueError(f"{self.name}/{d.name}: lock_margin, locks_to and lock_up go together")
-            if d.locks_to is not None and d.locks_to not in driveline:
-                raise ValueError(f"{self.name}/{d.name}: locks to an unknown driveline state {d.locks_to!r}")
+            if (d.switch_margin is None) != (d.switches_to is None) or (d.switches_to is None) != (d.on_switch is None):
+                raise ValueError(f"{self.name}/{d.name}: switch_margin, switches_to and on_switch go together")
+            if d.switches_to is not None and d.switches_to not in driveline:
+                raise ValueError(f"{self.name}/{d.name}: switches to an unknown driveline state {d.switches_to!r}")
         if self.driveline and self.speed_state not in states:
             raise ValueError(f"{self.name}: speed_state {self.speed_state!r} is not a state")
 

@@ -6,11 +6,15 @@ check`` use it. Each property failed is a :class:`Finding` with the time it happ
 
 * ``inputs``: physical inputs at every grid point and in every step mean (the values a host
   holds over the step): throttle area within [closed, ``throttle_area_max``] (closed is
-  ``throttle_area_min`` in gear, the idle area in neutral), brake force >= 0, gear within
+  ``throttle_area_min`` with the clutch locked, the idle area where it slips or is open: the
+  result's ``stats["closed_area"]``, else by gear), brake force >= 0, gear within
   0..``n_gears``, and never the brake applied while the throttle is open beyond closed (a step
   whose two ends lie in different phases carries the means of both: allowed there only);
-* ``chatter``: no gear sequence A -> B -> A within :data:`CHATTER_WINDOW`, and no more clutch
-  lock-ups than engagements from neutral;
+* ``engine``: the engine speed at or above idle (a clutch that slips to keep the engine from
+  stalling: at or above its slip speed, FP's ``clutch_slip_speed_ratio`` times idle);
+* ``chatter``: no gear sequence A -> B -> A within :data:`CHATTER_WINDOW`, no clutch that slips
+  and locks again (or locks and slips again) within it, and no more clutch lock-ups than
+  engagements from neutral and slips of a locked clutch;
 * ``departure``: every departure of the speed from the smoothed reference beyond
   :data:`DEPARTURE` lies in a reported saturation interval or the recovery after it (the
   rejoin, and any rejoin that restarts the blend before the previous one ended), or in a
@@ -37,8 +41,10 @@ from .fp_forward import FPForwardStepper
 from .forward import SPForwardStepper
 from .results import SimulationResult
 
-#: [s] a gear that comes back within this time after leaving is chatter
+#: [s] a gear that comes back within this time after leaving is chatter (one that comes back
+#: after exactly this time, to round-off of the grid's times, is not)
 CHATTER_WINDOW = 2.0
+_WITHIN = CHATTER_WINDOW - 1e-9
 #: [m/s] largest speed departure from the reference outside saturations and rejoins (what is
 #: left there is the inverse's discretisation: measured below 0.03 km/h on the corpus)
 DEPARTURE = 0.2 * KMH
@@ -118,11 +124,17 @@ def _first(mask, t):
 
 def _check_inputs(r: SimulationResult, P, out: list):
     t, gear = r.t, np.asarray(r.gear)
+    # the lowest engine speed a model runs: idle, or the slip speed of a clutch that slips there
+    floor = P.idle_speed * getattr(P, "clutch_slip_speed_ratio", 1.0)
+    n, at = _first(np.asarray(r.omega_e) < floor * (1.0 - 1e-6), t)
+    if n:
+        out.append(Finding("engine", f"engine speed below {floor:.1f} rad/s at {n} grid points (down to "
+                                     f"{float(np.min(r.omega_e)):.1f} rad/s)", at))
     idle_area = (fp.idle_state(P) if isinstance(P, fp.FPParams) else sp.idle_state(P))[2]
     n, at = _first((gear < 0) | (gear > P.n_gears), t)
     if n:
         out.append(Finding("inputs", f"gear outside 0..{P.n_gears} at {n} grid points", at))
-    closed = np.where(gear == 0, idle_area, P.throttle_area_min)
+    closed = np.asarray(r.stats["closed_area"]) if "closed_area" in r.stats else np.where(gear == 0, idle_area, P.throttle_area_min)
     lo, hi = closed * (1.0 - _SLACK), P.throttle_area_max * (1.0 + _SLACK)
     for name, A, F, low in (("grid point", r.A_eff, r.brake_force, lo),
                             ("step mean", r.A_eff_hold, r.brake_force_hold, np.minimum(lo[:-1], lo[1:]))):
@@ -154,19 +166,25 @@ def _check_chatter(r: SimulationResult, out: list):
     changes = np.flatnonzero(np.diff(gear) != 0) + 1
     figures = {"gear_changes": len(changes)}
     for a, b in zip(changes[:-1], changes[1:]):
-        if gear[b] == gear[a - 1] and t[b] - t[a] < CHATTER_WINDOW:
+        if gear[b] == gear[a - 1] and t[b] - t[a] < _WITHIN:
             n = sum(1 for x, y in zip(changes[:-1], changes[1:])
-                    if gear[y] == gear[x - 1] and t[y] - t[x] < CHATTER_WINDOW)
+                    if gear[y] == gear[x - 1] and t[y] - t[x] < _WITHIN)
             out.append(Finding("chatter", f"gear {gear[a - 1]} -> {gear[a]} -> {gear[b]} within {t[b] - t[a]:.1f} s "
                                           f"({n} such returns in the run)", float(t[a])))
             break
     lockups = r.stats.get("lockup_times")
     if lockups is not None:
+        slips = r.stats.get("slip_times", [])
         engagements = int(np.sum((gear[:-1] == 0) & (gear[1:] > 0)))
-        figures["lockups"] = len(lockups)
-        if len(lockups) > engagements:
-            out.append(Finding("chatter", f"{len(lockups)} clutch lock-ups for {engagements} engagements from neutral",
-                               float(lockups[engagements])))
+        figures["lockups"], figures["slips"] = len(lockups), len(slips)
+        if len(lockups) > engagements + len(slips):
+            out.append(Finding("chatter", f"{len(lockups)} clutch lock-ups for {engagements} engagements from neutral "
+                                          f"and {len(slips)} slips", float(lockups[engagements + len(slips)])))
+        switches = sorted([(float(x), "locked") for x in lockups] + [(float(x), "slipping") for x in slips])
+        for (t0, a), (t1, b) in zip(switches[:-1], switches[1:]):
+            if a != b and t1 - t0 < _WITHIN:
+                out.append(Finding("chatter", f"clutch {b} -> {a} -> {b} within {t1 - t0:.1f} s", t0))
+                break
     return figures
 
 

@@ -56,7 +56,7 @@ class SPParams:
     driveline_efficiency: float = _p(0.94, "1", "Gearbox and final drive mechanical efficiency (constant, both directions).", 0.5, 1.0)
     upshift_speeds: tuple = _p((17.0, 34.0, 53.0, 73.0), "km/h", "Upshift speed from gear n to n+1; 1->2 above 15 km/h so NEDC's 15 km/h cruise is in 1st.")
     downshift_speeds: tuple = _p((11.0, 27.0, 45.0, 62.0), "km/h", "Downshift speed from gear n+1 to n (hysteresis below the upshift speeds).")
-    declutch_speed: float = _p(10.0, "km/h", "Below this speed a braking driver opens the clutch (neutral) to avoid stalling.", 0.0, 50.0)
+    declutch_speed: float = _p(10.0, "km/h", "Below this speed a driver braking to a stop opens the clutch (neutral); one who drives on keeps his gear.", 0.0, 50.0)
     launch_slip_width: float = _p(20.0, "rad/s", "Width of the smooth maximum between wheel-side engine speed and idle (clutch slip at launch).", 1.0, 100.0)
     # --- engine
     engine_displacement: float = _p(2.0e-3, "m3", "2.0 L four-cylinder naturally aspirated petrol engine (paper: 2.3 and 1.6 L). Below 1.6 L lower throttle_area_min with it (about 3e-6 m2 per litre): the default closed throttle passes more air than a smaller engine idles on.", 0.5e-3, 8e-3)
@@ -299,7 +299,16 @@ def gear_for_speed(v: float, P: SPParams) -> int:
     return gear
 
 
-def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPParams) -> int:
+#: [m/s] the smoothed speed at which a driver braking towards it has come to a stop
+STOP_SPEED = 0.1 / 3.6
+#: [s] a driver shifts to neutral only for a stop that lasts this long before he drives on, and
+#: not this soon after engaging; for a shorter one he holds the clutch (FP's clutch slips with
+#: the engine at idle, SP's launch slip), which at the idle throttle passes almost no torque
+SHORTEST_NEUTRAL = 2.0
+
+
+def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPParams,
+                stopping: bool | None = None) -> int:
     """Speed-based gear selector, sampled on the simulation grid (both inverse and forward use it).
 
     Parameters
@@ -308,22 +317,46 @@ def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPPara
     v : vehicle speed [m/s]
     braking : the driver is braking (closed throttle, brake pedal)
     wants_drive : the driver wants propulsion (the cycle asks for a positive force at the
-        wheels): in neutral he engages, in gear he does not declutch
+        wheels): in neutral he engages
+    stopping : the driver brakes to a stop: the cycle comes to rest before he wants drive again
+        (:func:`brakes_to_a_stop`, the inverse's look-ahead); default ``not wants_drive``
+        (a driver who does not look ahead)
     """
     kmh = 3.6 * v
     if gear == 0:
         return gear_for_speed(v, P) if wants_drive else 0
-    # a driver braking towards a stop (the cycle asks for no drive) opens the clutch below
-    # declutch_speed, and instead of shifting down into first (the engine braking would jump,
-    # and he declutches right after: first, neutral, then first again when he drives on); one
-    # who only checks his speed in a crawl keeps his gear
-    if braking and not wants_drive and (kmh < P.declutch_speed or (gear == 2 and kmh < P.downshift_speeds[0])):
+    # a driver braking to a stop opens the clutch below declutch_speed, and instead of shifting
+    # down into first (the engine braking would jump, and he declutches right after: first,
+    # neutral, then first again when he drives on); one who only checks his speed in a crawl
+    # and drives on keeps his gear (in first, the clutch slips if the engine would stall)
+    if stopping is None:
+        stopping = not wants_drive
+    if braking and stopping and (kmh < P.declutch_speed or (gear == 2 and kmh < P.downshift_speeds[0])):
         return 0
     if gear < P.n_gears and kmh > P.upshift_speeds[gear - 1]:
         return gear + 1
     if gear > 1 and kmh < P.downshift_speeds[gear - 2]:
         return gear - 1
     return gear
+
+
+def brakes_to_a_stop(wants_drive: np.ndarray, v_d: np.ndarray, dt: float) -> np.ndarray:
+    """At every point of a grid of step ``dt`` [s]: whether the smoothed speed ``v_d`` [m/s]
+    comes down to :data:`STOP_SPEED` before the driver wants drive again (``wants_drive``, same
+    grid) and he does not for :data:`SHORTEST_NEUTRAL` from here: the ``stopping`` of
+    :func:`select_gear`."""
+    wants_drive, v_d = np.asarray(wants_drive, dtype=bool), np.asarray(v_d, dtype=float)
+    k = np.arange(len(v_d))
+    marks = np.flatnonzero(wants_drive | (v_d <= STOP_SPEED))     # the next decisive grid point
+    nxt = np.searchsorted(marks, k)
+    out = np.zeros(len(v_d), dtype=bool)
+    ahead = nxt < len(marks)
+    out[ahead] = ~wants_drive[marks[nxt[ahead]]]
+    wanted = np.flatnonzero(wants_drive)                            # the next grid point he wants drive
+    nxt_want = np.searchsorted(wanted, k)
+    soon = nxt_want < len(wanted)
+    out[soon] &= (wanted[nxt_want[soon]] - k[soon]) * dt >= SHORTEST_NEUTRAL - 1e-9
+    return out
 
 
 # ----------------------------------------------------------------------------- model definition

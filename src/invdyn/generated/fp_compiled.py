@@ -11,10 +11,10 @@ import numpy as np
 
 STATES = ('v', 'omega_e', 'theta_d', 'p_i')
 INPUTS = ('A_eff', 'brake_force', 'drive_ratio')
-PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'road_grade', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density', 'driveshaft_stiffness', 'driveshaft_damping')
+PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'road_grade', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density', 'driveshaft_stiffness', 'driveshaft_damping', 'clutch_slip_speed_ratio')
 DRIVELINE = ('open', 'slipping', 'locked')
 N_STATES = 4
-LOCKS_TO = (-1, 2, -1)
+SWITCHES_TO = (-1, 2, 1)
 RELEASE_MARGIN = 0.1
 BISECTIONS = 40
 STABLE_LAMBDA_H = 1.0
@@ -64,6 +64,7 @@ P_idle_fuel_rate = 35
 P_fuel_density = 36
 P_driveshaft_stiffness = 37
 P_driveshaft_damping = 38
+P_clutch_slip_speed_ratio = 39
 
 
 @numba.njit(cache=True)
@@ -157,14 +158,14 @@ def drive_force_open(_x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_margin_open(_x, _u, _P):
-    """The clutch locks where this rises through 0 in open (never: -1)."""
+def switch_margin_open(_x, _u, _P):
+    """open never switches by itself (-1)."""
     return float(-1.00000000000000)
 
 
 @numba.njit(cache=True)
-def lock_open(_x, _P, _out):
-    """The state after the lock-up in open (unchanged)."""
+def on_switch_open(_x, _P, _out):
+    """The state as open switches (unchanged)."""
     omega_e = _x[X_omega_e]
     p_i = _x[X_p_i]
     theta_d = _x[X_theta_d]
@@ -266,8 +267,8 @@ def drive_force_slipping(_x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_margin_slipping(_x, _u, _P):
-    """The clutch locks where this rises through 0 in slipping."""
+def switch_margin_slipping(_x, _u, _P):
+    """slipping switches to locked where this rises through 0."""
     air_fuel_ratio = _P[P_air_fuel_ratio]
     drive_ratio = _u[U_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
@@ -292,8 +293,8 @@ def lock_margin_slipping(_x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_slipping(_x, _P, _out):
-    """The state after the lock-up in slipping."""
+def on_switch_slipping(_x, _P, _out):
+    """The state as slipping switches to locked."""
     idle_speed = _P[P_idle_speed]
     p_i = _x[X_p_i]
     theta_d = _x[X_theta_d]
@@ -390,20 +391,23 @@ def drive_force_locked(_x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_margin_locked(_x, _u, _P):
-    """The clutch locks where this rises through 0 in locked (never: -1)."""
-    return float(-1.00000000000000)
+def switch_margin_locked(_x, _u, _P):
+    """locked switches to slipping where this rises through 0."""
+    clutch_slip_speed_ratio = _P[P_clutch_slip_speed_ratio]
+    idle_speed = _P[P_idle_speed]
+    omega_e = _x[X_omega_e]
+    return float(clutch_slip_speed_ratio*idle_speed - omega_e)
 
 
 @numba.njit(cache=True)
-def lock_locked(_x, _P, _out):
-    """The state after the lock-up in locked (unchanged)."""
-    omega_e = _x[X_omega_e]
+def on_switch_locked(_x, _P, _out):
+    """The state as locked switches to slipping."""
+    idle_speed = _P[P_idle_speed]
     p_i = _x[X_p_i]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
     _out[0] = v
-    _out[1] = omega_e
+    _out[1] = idle_speed
     _out[2] = theta_d
     _out[3] = p_i
 
@@ -432,26 +436,26 @@ def drive_force(state, _x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_margin(state, _x, _u, _P):
-    """lock_margin_<name> of the driveline state with index ``state``."""
+def switch_margin(state, _x, _u, _P):
+    """switch_margin_<name> of the driveline state with index ``state``."""
     if state == 0:
-        return lock_margin_open(_x, _u, _P)
+        return switch_margin_open(_x, _u, _P)
     elif state == 1:
-        return lock_margin_slipping(_x, _u, _P)
+        return switch_margin_slipping(_x, _u, _P)
     elif state == 2:
-        return lock_margin_locked(_x, _u, _P)
+        return switch_margin_locked(_x, _u, _P)
     return 0.0
 
 
 @numba.njit(cache=True)
-def lock(state, _x, _P, _out):
-    """lock_<name> of the driveline state with index ``state``."""
+def on_switch(state, _x, _P, _out):
+    """on_switch_<name> of the driveline state with index ``state``."""
     if state == 0:
-        lock_open(_x, _P, _out)
+        on_switch_open(_x, _P, _out)
     elif state == 1:
-        lock_slipping(_x, _P, _out)
+        on_switch_slipping(_x, _P, _out)
     elif state == 2:
-        lock_locked(_x, _P, _out)
+        on_switch_locked(_x, _P, _out)
 
 
 # the kernel of invdyn.forward_kernel, verbatim
@@ -530,15 +534,15 @@ def _held(state, z, u, P, brake_force):
 
 
 @numba.njit(cache=True)
-def _fires(state, z, u, P, at_rest, can_lock, brake_force):
+def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     """Whether an event has happened at z: a stop while moving, a release at rest, or the
-    lock-up."""
+    driveline's switch."""
     if at_rest:
         if not _held(state, z, u, P, brake_force):
             return True
     elif z[0] < 0.0:
         return True
-    return can_lock and lock_margin(state, z[:N_STATES], u, P) >= 0.0
+    return can_switch and switch_margin(state, z[:N_STATES], u, P) >= 0.0
 
 
 @numba.njit(cache=True)
@@ -546,7 +550,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
     ``state``; ``brake_force`` [N]: the brake input (the standstill hold).
 
-    Returns (driveline state index at the end, stops, rhs evaluations, time of the lock-up
+    Returns (driveline state index at the end, stops, rhs evaluations, time of the last switch
     after the step's start [s] or -1 without one).
     """
     steps = max(1, int(np.ceil(h / max_substep - 1e-9)))
@@ -554,14 +558,14 @@ def advance(state, z, u, P, h, brake_force, max_substep):
     k = np.empty((4, N_STATES + 2))
     trial = np.empty(N_STATES + 2)
     reset = np.empty(N_STATES)
-    stops, evals, t_lock = 0, 0, -1.0
+    stops, evals, t_switch = 0, 0, -1.0
     at_rest = z[0] <= 0.0 and _held(state, z, u, P, brake_force)
     if at_rest:
         z[0] = 0.0
     for j in range(steps):
         left = hs
         while left > 0.0:
-            can_lock = LOCKS_TO[state] >= 0 and lock_margin(state, z[:N_STATES], u, P) < 0.0
+            can_switch = SWITCHES_TO[state] >= 0 and switch_margin(state, z[:N_STATES], u, P) < 0.0
             # no longer than the fastest mode here allows (the modes speed up along a step: a
             # manifold filling towards wide open, say)
             rho = _spectral_radius(state, z, u, P)
@@ -571,7 +575,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 h_try = max(STABLE_LAMBDA_H / rho, 1e-9 * hs)
             _rk4(state, z, u, P, h_try, at_rest, k, trial)
             evals += 4
-            if not _fires(state, trial, u, P, at_rest, can_lock, brake_force):
+            if not _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                 z[:] = trial
                 left -= h_try
                 if left <= 1e-12 * hs:
@@ -582,7 +586,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 mid = 0.5 * (lo + hi)
                 _rk4(state, z, u, P, mid * h_try, at_rest, k, trial)
                 evals += 4
-                if _fires(state, trial, u, P, at_rest, can_lock, brake_force):
+                if _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                     hi = mid
                 else:
                     lo = mid
@@ -593,22 +597,22 @@ def advance(state, z, u, P, h, brake_force, max_substep):
             if at_rest:
                 if not _held(state, z, u, P, brake_force):
                     at_rest = False                 # released: moves off from here
-                elif can_lock:
-                    lock(state, z[:N_STATES], P, reset)
+                elif can_switch:
+                    on_switch(state, z[:N_STATES], P, reset)
                     z[:N_STATES] = reset
-                    state = LOCKS_TO[state]
-                    t_lock = (j + 1) * hs - left
+                    state = SWITCHES_TO[state]
+                    t_switch = (j + 1) * hs - left
             elif z[0] <= 0.0:
                 z[0] = 0.0
                 stops += 1
                 at_rest = _held(state, z, u, P, brake_force)
-            elif can_lock:
-                lock(state, z[:N_STATES], P, reset)
+            elif can_switch:
+                on_switch(state, z[:N_STATES], P, reset)
                 z[:N_STATES] = reset
-                state = LOCKS_TO[state]
-                t_lock = (j + 1) * hs - left
+                state = SWITCHES_TO[state]
+                t_switch = (j + 1) * hs - left
             if left <= 1e-12 * hs:
                 break
     if z[0] < 0.0:
         z[0] = 0.0
-    return state, stops, evals, t_lock
+    return state, stops, evals, t_switch

@@ -14,7 +14,7 @@ INPUTS = ('A_eff', 'brake_force', 'drive_ratio')
 PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'road_grade', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density')
 DRIVELINE = ('engaged',)
 N_STATES = 2
-LOCKS_TO = (-1,)
+SWITCHES_TO = (-1,)
 RELEASE_MARGIN = 0.1
 BISECTIONS = 40
 STABLE_LAMBDA_H = 1.0
@@ -157,14 +157,14 @@ def drive_force_engaged(_x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_margin_engaged(_x, _u, _P):
-    """The clutch locks where this rises through 0 in engaged (never: -1)."""
+def switch_margin_engaged(_x, _u, _P):
+    """engaged never switches by itself (-1)."""
     return float(-1.00000000000000)
 
 
 @numba.njit(cache=True)
-def lock_engaged(_x, _P, _out):
-    """The state after the lock-up in engaged (unchanged)."""
+def on_switch_engaged(_x, _P, _out):
+    """The state as engaged switches (unchanged)."""
     p_i = _x[X_p_i]
     v = _x[X_v]
     _out[0] = v
@@ -187,18 +187,18 @@ def drive_force(state, _x, _u, _P):
 
 
 @numba.njit(cache=True)
-def lock_margin(state, _x, _u, _P):
-    """lock_margin_<name> of the driveline state with index ``state``."""
+def switch_margin(state, _x, _u, _P):
+    """switch_margin_<name> of the driveline state with index ``state``."""
     if state == 0:
-        return lock_margin_engaged(_x, _u, _P)
+        return switch_margin_engaged(_x, _u, _P)
     return 0.0
 
 
 @numba.njit(cache=True)
-def lock(state, _x, _P, _out):
-    """lock_<name> of the driveline state with index ``state``."""
+def on_switch(state, _x, _P, _out):
+    """on_switch_<name> of the driveline state with index ``state``."""
     if state == 0:
-        lock_engaged(_x, _P, _out)
+        on_switch_engaged(_x, _P, _out)
 
 
 # the kernel of invdyn.forward_kernel, verbatim
@@ -277,15 +277,15 @@ def _held(state, z, u, P, brake_force):
 
 
 @numba.njit(cache=True)
-def _fires(state, z, u, P, at_rest, can_lock, brake_force):
+def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     """Whether an event has happened at z: a stop while moving, a release at rest, or the
-    lock-up."""
+    driveline's switch."""
     if at_rest:
         if not _held(state, z, u, P, brake_force):
             return True
     elif z[0] < 0.0:
         return True
-    return can_lock and lock_margin(state, z[:N_STATES], u, P) >= 0.0
+    return can_switch and switch_margin(state, z[:N_STATES], u, P) >= 0.0
 
 
 @numba.njit(cache=True)
@@ -293,7 +293,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
     ``state``; ``brake_force`` [N]: the brake input (the standstill hold).
 
-    Returns (driveline state index at the end, stops, rhs evaluations, time of the lock-up
+    Returns (driveline state index at the end, stops, rhs evaluations, time of the last switch
     after the step's start [s] or -1 without one).
     """
     steps = max(1, int(np.ceil(h / max_substep - 1e-9)))
@@ -301,14 +301,14 @@ def advance(state, z, u, P, h, brake_force, max_substep):
     k = np.empty((4, N_STATES + 2))
     trial = np.empty(N_STATES + 2)
     reset = np.empty(N_STATES)
-    stops, evals, t_lock = 0, 0, -1.0
+    stops, evals, t_switch = 0, 0, -1.0
     at_rest = z[0] <= 0.0 and _held(state, z, u, P, brake_force)
     if at_rest:
         z[0] = 0.0
     for j in range(steps):
         left = hs
         while left > 0.0:
-            can_lock = LOCKS_TO[state] >= 0 and lock_margin(state, z[:N_STATES], u, P) < 0.0
+            can_switch = SWITCHES_TO[state] >= 0 and switch_margin(state, z[:N_STATES], u, P) < 0.0
             # no longer than the fastest mode here allows (the modes speed up along a step: a
             # manifold filling towards wide open, say)
             rho = _spectral_radius(state, z, u, P)
@@ -318,7 +318,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 h_try = max(STABLE_LAMBDA_H / rho, 1e-9 * hs)
             _rk4(state, z, u, P, h_try, at_rest, k, trial)
             evals += 4
-            if not _fires(state, trial, u, P, at_rest, can_lock, brake_force):
+            if not _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                 z[:] = trial
                 left -= h_try
                 if left <= 1e-12 * hs:
@@ -329,7 +329,7 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 mid = 0.5 * (lo + hi)
                 _rk4(state, z, u, P, mid * h_try, at_rest, k, trial)
                 evals += 4
-                if _fires(state, trial, u, P, at_rest, can_lock, brake_force):
+                if _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                     hi = mid
                 else:
                     lo = mid
@@ -340,22 +340,22 @@ def advance(state, z, u, P, h, brake_force, max_substep):
             if at_rest:
                 if not _held(state, z, u, P, brake_force):
                     at_rest = False                 # released: moves off from here
-                elif can_lock:
-                    lock(state, z[:N_STATES], P, reset)
+                elif can_switch:
+                    on_switch(state, z[:N_STATES], P, reset)
                     z[:N_STATES] = reset
-                    state = LOCKS_TO[state]
-                    t_lock = (j + 1) * hs - left
+                    state = SWITCHES_TO[state]
+                    t_switch = (j + 1) * hs - left
             elif z[0] <= 0.0:
                 z[0] = 0.0
                 stops += 1
                 at_rest = _held(state, z, u, P, brake_force)
-            elif can_lock:
-                lock(state, z[:N_STATES], P, reset)
+            elif can_switch:
+                on_switch(state, z[:N_STATES], P, reset)
                 z[:N_STATES] = reset
-                state = LOCKS_TO[state]
-                t_lock = (j + 1) * hs - left
+                state = SWITCHES_TO[state]
+                t_switch = (j + 1) * hs - left
             if left <= 1e-12 * hs:
                 break
     if z[0] < 0.0:
         z[0] = 0.0
-    return state, stops, evals, t_lock
+    return state, stops, evals, t_switch
