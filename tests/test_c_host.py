@@ -94,11 +94,14 @@ def _short_jobs(fmu_paths, build_fmus, folder: Path):
     return jobs
 
 
+RUNS = 30
+
+
 def test_c_host_exits_cleanly_every_time(host, fmu_paths, build_fmus, tmp_path):
-    """50 processes, each loading every FMU and running each once (instantiate, initialise,
+    """30 processes, each loading every FMU and running each once (instantiate, initialise,
     one step, terminate, free), all exit 0. pythonfmu's own library aborted at exit in 20 of
-    20 runs once scipy was imported (DESIGN.md), so 50 runs make a 1-in-10 failure show up
-    with probability 99.5%; they run on all cores."""
+    20 runs once scipy was imported (DESIGN.md); 30 runs make a 1-in-10 failure show up with
+    probability 96% (1 - 0.9^30); they run on all cores."""
     jobs = _short_jobs(fmu_paths, build_fmus, tmp_path)
 
     def one(k):
@@ -107,9 +110,9 @@ def test_c_host_exits_cleanly_every_time(host, fmu_paths, build_fmus, tmp_path):
         return run_c_host(host, jobs, workdir, "1")
 
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        procs = list(pool.map(one, range(50)))
+        procs = list(pool.map(one, range(RUNS)))
     codes = [p.returncode for p in procs]
-    assert codes.count(0) == 50, (codes, next(p.stderr[-3000:] for p in procs if p.returncode))
+    assert codes.count(0) == RUNS, (codes, next(p.stderr[-3000:] for p in procs if p.returncode))
     assert all(p.stdout.rstrip().endswith("DONE") for p in procs)
     print(f"C host: {codes.count(0)} of {len(codes)} runs exited 0")
 

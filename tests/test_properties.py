@@ -105,8 +105,8 @@ def test_a_clutch_that_slips_and_locks_again_at_once_is_chatter():
     Pf = fp.FPParams()
     run = simulate_inverse(CYCLE, Pf)
     first = float(run.stats["lockup_times"][0])
-    # locked at `first`, slipping 2.5 s later (no chatter), locked again 0.5 s after that
-    stats = dict(run.stats, slip_times=[first + 2.5], lockup_times=[first, first + 3.0])
+    # locked at `first`, slipping 1 s later (a driver's slip: no chatter), locked again 0.3 s after that
+    stats = dict(run.stats, slip_times=[first + 1.0], lockup_times=[first, first + 1.3])
     findings = _found(check_run(dataclasses.replace(run, stats=stats), CYCLE, Pf, replay=False), "chatter")
-    assert findings and "locked -> slipping -> locked within 0.5 s" in findings[0].message
-    assert findings[0].t == pytest.approx(first + 2.5)
+    assert findings and "locked -> slipping -> locked within 0.3 s" in findings[0].message
+    assert findings[0].t == pytest.approx(first + 1.0)

@@ -817,7 +817,7 @@ class _Walker:
             switches = (np.broadcast_to(np.asarray(margin) >= 0.0, A.shape) if margin is not None
                         else np.zeros(len(A), bool))
             switch_idx = np.flatnonzero(switches)
-            j_lock = k + switch_idx[0] if len(switch_idx) else hi
+            j_switch = k + switch_idx[0] if len(switch_idx) else hi
             bad_idx = np.flatnonzero(bad)
             j_bad = k + bad_idx[0] if len(bad_idx) else hi
             # the throttle can leave its range between grid points and be back at the next one:
@@ -833,24 +833,24 @@ class _Walker:
                     j_bad, t_bracket = int(steps[first // 3]) + 1, float(nodes[first])
                     above = above.copy()
                     above[j_bad - k] = bool(above_node[first])
-            j_gear = min(j_shift, j_bad, j_lock)
-            j_end = min(j_bad, j_gear, j_lock)
+            j_gear = min(j_shift, j_bad, j_switch)
+            j_end = min(j_bad, j_gear, j_switch)
             m = j_end - k
             self.fill(slice(k, j_end), THROTTLE, gear, clutch, {key: np.broadcast_to(val, Y[0].shape)[:m] for key, val in x.items()},
                       A[:m], 0.0, Y[1][:m])
 
-            if j_end == j_gear and j_gear < min(j_bad, j_lock):     # a gear change: decide it on arrival
+            if j_end == j_gear and j_gear < min(j_bad, j_switch):     # a gear change: decide it on arrival
                 keep(self.t[j_gear])
                 return self.t[j_gear], j_gear, THROTTLE, gear, clutch, at(j_gear - k)
-            if j_lock <= j_bad and j_lock < hi:                     # the clutch locks up or slips
+            if j_switch <= j_bad and j_switch < hi:                     # the clutch locks up or slips
                 def margin_at(xt, At):
                     return float(rules.switch_margin(xt, held, clutch))
 
-                t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_lock, at, margin_at)
+                t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_switch, at, margin_at)
                 keep(t_sw)
                 xs, clutch = self._switch_clutch(t_sw, xs, clutch)
                 self.start_blend(t_sw, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
-                return t_sw, j_lock, THROTTLE, gear, clutch, xs
+                return t_sw, j_switch, THROTTLE, gear, clutch, xs
             if j_bad < hi:
                 jj = j_bad - k
                 too_low = not above[jj]

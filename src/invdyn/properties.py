@@ -13,8 +13,8 @@ check`` use it. Each property failed is a :class:`Finding` with the time it happ
 * ``engine``: the engine speed at or above idle (a clutch that slips to keep the engine from
   stalling: at or above its slip speed, FP's ``clutch_slip_speed_ratio`` times idle);
 * ``chatter``: no gear sequence A -> B -> A within :data:`CHATTER_WINDOW`, no clutch that slips
-  and locks again (or locks and slips again) within it, and no more clutch lock-ups than
-  engagements from neutral and slips of a locked clutch;
+  and locks again (or locks and slips again) within :data:`CLUTCH_CHATTER_WINDOW`, and no more
+  clutch lock-ups than engagements from neutral and slips of a locked clutch;
 * ``departure``: every departure of the speed from the smoothed reference beyond
   :data:`DEPARTURE` lies in a reported saturation interval or the recovery after it (the
   rejoin, and any rejoin that restarts the blend before the previous one ended), or in a
@@ -45,6 +45,10 @@ from .results import SimulationResult
 #: after exactly this time, to round-off of the grid's times, is not)
 CHATTER_WINDOW = 2.0
 _WITHIN = CHATTER_WINDOW - 1e-9
+#: [s] a clutch that slips and locks again (or locks and slips again) within this time chatters:
+#: faster than FP's slowest driveline oscillation (shuffle in first gear, 2.0 Hz), so no driver's
+#: doing; a longer slip is the driver holding the clutch while the engine would lug below idle
+CLUTCH_CHATTER_WINDOW = 0.5
 #: [m/s] largest speed departure from the reference outside saturations and rejoins (what is
 #: left there is the inverse's discretisation: measured below 0.03 km/h on the corpus)
 DEPARTURE = 0.2 * KMH
@@ -182,7 +186,7 @@ def _check_chatter(r: SimulationResult, out: list):
                                           f"and {len(slips)} slips", float(lockups[engagements + len(slips)])))
         switches = sorted([(float(x), "locked") for x in lockups] + [(float(x), "slipping") for x in slips])
         for (t0, a), (t1, b) in zip(switches[:-1], switches[1:]):
-            if a != b and t1 - t0 < _WITHIN:
+            if a != b and t1 - t0 < CLUTCH_CHATTER_WINDOW:
                 out.append(Finding("chatter", f"clutch {b} -> {a} -> {b} within {t1 - t0:.1f} s", t0))
                 break
     return figures
