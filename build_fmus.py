@@ -24,13 +24,14 @@ the Python recorded at build time -- ``--python``, default: the Python running t
 ``python3`` on ``PATH``), checks each with ``fmi_export/python_probe.py`` in a subprocess and
 starts the first that fits; ``resources/python_runtime.txt`` in each FMU says all of it.
 
-An FMU whose slave runs numba-compiled code (:data:`PRECOMPILE`) also carries numba's cache of
-that code, compiled here by the recorded Python in the FMU's own copy of the package.
+Every FMU also carries numba's cache of the package's compiled code (:data:`PRECOMPILE`),
+compiled here by the recorded Python in the FMU's own copy of the package.
 """
 from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import json
 import os
 import platform
@@ -57,21 +58,23 @@ from invdyn.fmu_spec import BASE_UNITS, SI_UNITS, SPECS, FmuSpec  # noqa: E402
 
 MODEL_DESCRIPTION = "modelDescription.xml"
 
-#: FMUs whose slave runs numba-compiled code -> a statement that compiles it. numba keys its
-#: on-disk cache (``__pycache__/*.nbi``, ``*.nbc`` next to the source) by the source's content
-#: hash and the CPU, not by path or time, so the cache compiled at build time in the FMU's copy
-#: of the package stays valid wherever a host extracts the FMU: on a CPU like the build
-#: machine's, the first instantiation loads the kernel (~0.2 s) instead of compiling it (~9 s).
-#: Elsewhere numba compiles once and caches in the extracted folder.
-PRECOMPILE = {
-    "StiffPowertrainInverse": "from invdyn.batch import simulate_inverse_compiled; from invdyn.cycles import "
-                              "load_cycle; simulate_inverse_compiled(load_cycle('NEDC', builtin_dir='cycles'))",
-    # the compiled forward step (invdyn.forward_kernel, generated/<model>_compiled.py): one step
-    # in every driveline state compiles all of it
-    "StiffPowertrainForward": "from invdyn.forward import SPForwardStepper; SPForwardStepper().step(0.0, 0.1, 1e-4, 0.0, 1)",
-    "FlexiblePowertrainForward": "from invdyn.fp_forward import FPForwardStepper; s = FPForwardStepper(); "
-                                 "[s.step(0.1 * k, 0.1, 3e-5, 0.0, g) for k, g in enumerate((0, 1, 1, 2))]",
-}
+#: The statement that compiles every numba kernel of the package: the SP batch inverse and the
+#: compiled forward step of SP and FP (one step in every driveline state compiles all of it).
+#: numba keys its on-disk cache (``__pycache__/*.nbi``, ``*.nbc`` next to the source) by the
+#: source's content hash and the CPU, not by path or time, so the cache compiled at build time in
+#: the FMU's copy of the package stays valid wherever a host extracts the FMU: on a CPU like the
+#: build machine's, the first instantiation loads a kernel (~0.2 s) instead of compiling it
+#: (~9 s). Elsewhere numba compiles once and caches in the extracted folder. Every FMU carries the
+#: whole cache, whatever its own slave runs: a host that loads several FMUs in one process runs
+#: them all on the package copy it imported first (Python's module cache), and that copy must
+#: not lack the others' kernels. The package copies are the same, so it is compiled once per build.
+PRECOMPILE = ("from invdyn.batch import simulate_inverse_compiled; from invdyn.cycles import load_cycle; "
+              "simulate_inverse_compiled(load_cycle('NEDC', builtin_dir='cycles')); "
+              "from invdyn.forward import SPForwardStepper; SPForwardStepper().step(0.0, 0.1, 1e-4, 0.0, 1); "
+              "from invdyn.fp_forward import FPForwardStepper; s = FPForwardStepper(); "
+              "[s.step(0.1 * k, 0.1, 3e-5, 0.0, g) for k, g in enumerate((0, 1, 1, 2))]")
+#: (the package copy's content, the Python) -> numba's cache files and their target, per build
+_COMPILED: dict = {}
 
 
 # --------------------------------------------------------------------------- discovery
@@ -510,14 +513,12 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict, pac
             so = compile_export_layer(spec.model_identifier, root.get("guid"), slave_module, runtime,
                                       Path(stage) / "layer.so")
             entries[binary] = so.read_bytes()
-    numba_target = None
-    if spec.model_identifier in PRECOMPILE:
-        cache, numba_target = _numba_cache(entries, PRECOMPILE[spec.model_identifier], runtime)
-        entries.update(cache)
-        _seed_package_cache(cache, package_dir)
-        # for the export layer: is the shipped cache valid here? (fmi2_bridge.py)
-        entries["resources/numba_cache.json"] = json.dumps(
-            dict(numba_target, packages=[package_dir.name]), indent=1).encode()
+    cache, numba_target = _numba_cache(entries, PRECOMPILE, runtime)
+    entries.update(cache)
+    _seed_package_cache(cache, package_dir)
+    # for the export layer: is the shipped cache valid here? (fmi2_bridge.py)
+    entries["resources/numba_cache.json"] = json.dumps(
+        dict(numba_target, packages=[package_dir.name]), indent=1).encode()
     if platform.system() == "Linux":
         entries["resources/python_runtime.txt"] = _runtime_note(runtime, numba_target).encode()
     tmp = fmu.with_suffix(".fmu.tmp")
@@ -529,7 +530,17 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict, pac
 
 def _numba_cache(entries: dict, statement: str, runtime: dict) -> tuple[dict, dict]:
     """numba's cache files for `statement` run by the recorded Python in the FMU's resources,
-    and what they are valid for (``python_probe.numba_target()`` of that Python)."""
+    and what they are valid for (``python_probe.numba_target()`` of that Python); compiled once
+    for the same package copy (every file in a folder of ``resources/``) and Python."""
+    key = (statement, runtime["python"], hashlib.sha256(b"".join(
+        name.encode() + b"\0" + data for name, data in sorted(entries.items())
+        if name.startswith("resources/") and name.count("/") > 1 and "__pycache__" not in name)).hexdigest())
+    if key not in _COMPILED:
+        _COMPILED[key] = _compile_numba_cache(entries, statement, runtime)
+    return _COMPILED[key]
+
+
+def _compile_numba_cache(entries: dict, statement: str, runtime: dict) -> tuple[dict, dict]:
     with tempfile.TemporaryDirectory(prefix="invdyn_numba_") as stage:
         resources = Path(stage) / "resources"
         for name, data in entries.items():
