@@ -101,6 +101,7 @@ DIMENSIONLESS: frozenset[str] = frozenset({
     # vehicle and driveline
     "drag_coefficient", "rolling_coefficient", "final_drive_ratio", "driveline_efficiency",
     "gear_ratio_1", "gear_ratio_2", "gear_ratio_3", "gear_ratio_4", "gear_ratio_5",
+    "clutch_slip_speed_ratio",         # an engine speed over idle speed
     # petrol engine: ratios and efficiencies
     "heat_capacity_ratio", "volumetric_efficiency", "air_fuel_ratio", "indicated_efficiency",
     "psi_linear_ratio",                # a pressure ratio p_i / p_a

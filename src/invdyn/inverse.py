@@ -863,7 +863,13 @@ class _Walker:
                             return At - closed
                         return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
 
-                    t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound, t_bracket)
+                    # below closed from the phase's start (right after a brake release): the phase
+                    # ends there, and the crossing search would find the way back up instead
+                    _, A_start = self._throttle_path(mode, held, t_cur, eta0, np.array([t_cur]), None, from_start=True)
+                    if too_low and float(np.ravel(A_start)[0]) < closed * (1.0 - 1e-9):
+                        t_sw, xs, j_bad = t_cur, x_start, k
+                    else:
+                        t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound, t_bracket)
                 keep(t_sw)
                 return t_sw, j_bad, new_phase, gear, clutch, xs
             keep(self.t[hi - 1])
@@ -1082,8 +1088,8 @@ class _Walker:
     def _rejoin(self, k, mode, held, x, xi, closed):
         """Whether the throttle can take over at grid point k: ``"rejoins"`` if with the blend
         from the achieved state its path over the rejoin time stays below wide open (and, from a
-        closed-throttle interval, at or above closed over at least its first interval; the blend
-        is kept then), else ``"above"`` or ``"below"``: where it leaves its range first.
+        closed-throttle interval, at or above closed, or over its first interval where the
+        vehicle is behind the cycle; the blend is kept then), else ``"above"`` or ``"below"``: where it leaves its range first.
 
         The blend matches xi; if that is refused it also matches the output derivative y^(r)
         that the clamped throttle gives, so the throttle takes over from the clamp continuously
@@ -1104,9 +1110,10 @@ class _Walker:
             Aw = np.broadcast_to(Aw, Y[0].shape)
             above = np.flatnonzero(self._above_wide_open(xw, Aw))
             below = np.flatnonzero(Aw < closed * (1.0 - 1e-9)) if low else np.zeros(0, dtype=int)
-            # from closed, a path that falls below closed only after its first interval (the end
-            # of a blend that catches up) hands over too: the throttle phase meets that itself
-            if not len(above) and (not len(below) or below[0] >= 2):
+            # from closed with the vehicle behind the cycle, a path that falls below closed only
+            # after its first interval (the end of a blend that catches up) hands over too: the
+            # throttle phase meets that itself
+            if not len(above) and (not len(below) or (below[0] >= 2 and x["v"] < self.vd[k])):
                 return "rejoins"
             self._drop_blend(old)
             verdict = "above" if len(above) and (not len(below) or above[0] < below[0]) else "below"

@@ -145,7 +145,7 @@ def _check_inputs(r: SimulationResult, P, out: list):
         A, F = np.asarray(A)[: len(low)], np.asarray(F)[: len(low)]
         n, at = _first(~np.isfinite(A) | (A < low) | (A > hi), t)
         if n:
-            worst = float(np.nanmin(A / np.where(A < low, low, np.inf))) if np.any(A < low) else None
+            worst = float(np.nanmin(A[A < low] / low[A < low])) if np.any(A < low) else None
             out.append(Finding("inputs", f"throttle area outside [closed, throttle_area_max] at {n} {name}s"
                                + (f" (down to {worst:.3g} x closed)" if worst is not None else ""), at))
         n, at = _first(~np.isfinite(F) | (F < 0.0), t)
