@@ -404,7 +404,8 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
         m0 = P[0] + P[9] / (P[1] * P[1])
         sat_sub = 8 * substeps
         # the driver's wish from v_d, not a blend, and whether he brakes to a stop (as
-        # sp.brakes_to_a_stop: v_d comes to rest before he wants drive again)
+        # sp.brakes_to_a_stop: v_d comes to rest before he wants drive again, and he does not
+        # for SHORTEST_NEUTRAL); he does not declutch that soon after engaging either (stops_at)
         wants = np.empty(n, dtype=np.bool_)
         stopping = np.empty(n, dtype=np.bool_)
         ahead = False

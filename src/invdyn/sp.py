@@ -318,9 +318,9 @@ def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPPara
     braking : the driver is braking (closed throttle, brake pedal)
     wants_drive : the driver wants propulsion (the cycle asks for a positive force at the
         wheels): in neutral he engages
-    stopping : the driver brakes to a stop: the cycle comes to rest before he wants drive again
-        (:func:`brakes_to_a_stop`, the inverse's look-ahead); default ``not wants_drive``
-        (a driver who does not look ahead)
+    stopping : the driver brakes to a stop: the cycle comes to rest before he wants drive again,
+        and he does not for :data:`SHORTEST_NEUTRAL` (:func:`brakes_to_a_stop`, the inverse's
+        look-ahead); default ``not wants_drive`` (a driver who does not look ahead)
     """
     kmh = 3.6 * v
     if gear == 0:
