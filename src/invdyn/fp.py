@@ -389,9 +389,17 @@ def _drive_force_slipping(x, u, P: FPParams, ops=NUMERIC):
     return shaft_torque_slipping(x, u["drive_ratio"], P, ops) / P.wheel_radius - sp.road_load(0.0, P, _road_ops(ops))[0]
 
 
+#: [rad/s per N] a driver who brakes does not let the clutch in: the brake force lowers the lock
+#: margin by this much (1 N keeps it 1000 rad/s from locking), so a clutch that slipped while
+#: braking does not lock again on the shaft's twist rate alone
+LOCK_MARGIN_PER_BRAKE_FORCE = 1e3
+
+
 def _lock_margin(x, u, P: FPParams, ops=NUMERIC):
-    """Clutch output speed minus idle: the slipping clutch locks where it rises through 0. [rad/s]"""
-    return clutch_output_speed(x, u["drive_ratio"], P, ops) - P.idle_speed
+    """Clutch output speed minus idle, less the brake's hold-off: the slipping clutch locks where
+    it rises through 0. [rad/s]"""
+    return (clutch_output_speed(x, u["drive_ratio"], P, ops) - P.idle_speed
+            - LOCK_MARGIN_PER_BRAKE_FORCE * u["brake_force"])
 
 
 def _slip_margin(x, u, P: FPParams, ops=NUMERIC):

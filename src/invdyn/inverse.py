@@ -456,13 +456,13 @@ class _PowertrainRules:
         friction clutch cannot do while the engine turns faster than the gearbox)."""
         return self.P.throttle_area_min if clutch == "locked" else self.A_idle
 
-    def switch_margin(self, x, held, clutch):
+    def switch_margin(self, x, held, clutch, brake_force=0.0):
         """Where the driveline state ``clutch`` switches by itself (where this rises through 0),
         the model's ``DrivelineState.switch_margin``; None if it never does."""
         d = self.driveline.get(clutch)
         if d is None or d.switch_margin is None:
             return None
-        return d.switch_margin(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}, self.P)
+        return d.switch_margin(x, {"A_eff": 0.0, "brake_force": brake_force, "drive_ratio": held["drive_ratio"]}, self.P)
 
     def switch(self, x, clutch):
         """The state and the clutch state after that switch."""
@@ -930,8 +930,9 @@ class _Walker:
             # (the throttle demand only grazed the closed throttle) an event, which a crossing
             # at exactly 0 is not. The clutch locks or slips where its switch margin rises
             # through 0.
-            g = np.asarray(mode.input(xx, Y, held), dtype=float) + _RELEASE
-            margin = rules.switch_margin(xx, held, clutch)
+            F = np.asarray(mode.input(xx, Y, held), dtype=float)
+            margin = rules.switch_margin(xx, held, clutch, np.maximum(F, 0.0))
+            g = F + _RELEASE
             return g if margin is None else np.minimum(g, -np.asarray(margin, dtype=float))
 
         def released(tt, z):
@@ -976,8 +977,9 @@ class _Walker:
             self.fill(idx, BRAKE, gear, clutch, xx, held["A_eff"], np.maximum(Fb, 0.0), yy1)
         x_end, Y_end = full(t_end, z_end)
         x_end = {key: float(val) for key, val in x_end.items()}
-        margin = rules.switch_margin(x_end, held, clutch)
-        if ended and margin is not None and -float(margin) <= float(mode.input(x_end, Y_end, held)) + _RELEASE:
+        F_end = float(mode.input(x_end, Y_end, held))
+        margin = rules.switch_margin(x_end, held, clutch, max(F_end, 0.0))
+        if ended and margin is not None and -float(margin) <= F_end + _RELEASE:
             x_end, clutch = self._switch_clutch(t_end, x_end, clutch)
             # the brake phase goes on, unless the new clutch state brakes harder than the
             # reference asks (a clutch that slips: the engine braking at idle): then drive
