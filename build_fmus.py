@@ -34,6 +34,7 @@ import functools
 import hashlib
 import json
 import os
+import pickle
 import platform
 import shutil
 import subprocess
@@ -513,9 +514,8 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict, pac
             so = compile_export_layer(spec.model_identifier, root.get("guid"), slave_module, runtime,
                                       Path(stage) / "layer.so")
             entries[binary] = so.read_bytes()
-    cache, numba_target = _numba_cache(entries, PRECOMPILE, runtime)
+    cache, numba_target = _numba_cache(entries, PRECOMPILE, runtime, package_dir)
     entries.update(cache)
-    _seed_package_cache(cache, package_dir)
     # for the export layer: is the shipped cache valid here? (fmi2_bridge.py)
     entries["resources/numba_cache.json"] = json.dumps(
         dict(numba_target, packages=[package_dir.name]), indent=1).encode()
@@ -528,7 +528,7 @@ def _rewrite_fmu(fmu: Path, spec: FmuSpec, slave_module: str, runtime: dict, pac
     tmp.replace(fmu)
 
 
-def _numba_cache(entries: dict, statement: str, runtime: dict) -> tuple[dict, dict]:
+def _numba_cache(entries: dict, statement: str, runtime: dict, package_dir: Path) -> tuple[dict, dict]:
     """numba's cache files for `statement` run by the recorded Python in the FMU's resources,
     and what they are valid for (``python_probe.numba_target()`` of that Python); compiled once
     for the same package copy (every file in a folder of ``resources/``) and Python."""
@@ -536,17 +536,47 @@ def _numba_cache(entries: dict, statement: str, runtime: dict) -> tuple[dict, di
         name.encode() + b"\0" + data for name, data in sorted(entries.items())
         if name.startswith("resources/") and name.count("/") > 1 and "__pycache__" not in name)).hexdigest())
     if key not in _COMPILED:
-        _COMPILED[key] = _compile_numba_cache(entries, statement, runtime)
+        with _build_lock(package_dir):
+            _COMPILED[key] = _compile_numba_cache(entries, statement, runtime, package_dir)
     return _COMPILED[key]
 
 
-def _compile_numba_cache(entries: dict, statement: str, runtime: dict) -> tuple[dict, dict]:
+@contextmanager
+def _build_lock(package_dir: Path):
+    """One numba compilation of a package at a time on this machine: a second build (another
+    test worker, a second ``build_fmus.py``) waits, then loads what the first one compiled
+    (:func:`_compile_numba_cache`) instead of compiling the same kernels again."""
+    try:
+        import fcntl                    # POSIX only; elsewhere builds do not wait for each other
+    except ImportError:
+        yield
+        return
+    digest = hashlib.sha256(str(package_dir).encode()).hexdigest()[:16]
+    with open(Path(tempfile.gettempdir()) / f"invdyn-build-{digest}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _compile_numba_cache(entries: dict, statement: str, runtime: dict, package_dir: Path) -> tuple[dict, dict]:
+    """Run `statement` in a copy of the FMU's resources whose package starts with the cache
+    that `package_dir` (the package the FMU copies) already holds for its current source: numba
+    loads what is there and compiles the rest. The fresh cache goes into the FMU and back into
+    `package_dir` (:func:`_seed_package_cache`)."""
+    prefix = f"resources/{package_dir.name}/"
     with tempfile.TemporaryDirectory(prefix="invdyn_numba_") as stage:
         resources = Path(stage) / "resources"
         for name, data in entries.items():
             if name.startswith("resources/"):
                 (Path(stage) / name).parent.mkdir(parents=True, exist_ok=True)
                 (Path(stage) / name).write_bytes(data)
+        for path in _fresh_cache_files(package_dir):
+            target = Path(stage) / prefix / path.relative_to(package_dir)
+            if target.parent.parent.is_dir():   # a module folder the FMU's copy has
+                target.parent.mkdir(exist_ok=True)
+                shutil.copyfile(path, target)
         probe = f"import invdyn; assert invdyn.__file__.startswith({str(resources)!r}), invdyn.__file__; {statement}"
         env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")}
         proc = subprocess.run([runtime["python"], "-c", probe], cwd=resources, env=dict(env, PYTHONPATH=str(resources)),
@@ -554,27 +584,54 @@ def _compile_numba_cache(entries: dict, statement: str, runtime: dict) -> tuple[
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the numba cache failed: {proc.stderr.strip()[-2000:]}")
         files = {f"resources/{path.relative_to(resources).as_posix()}": path.read_bytes()
-                 for path in sorted(resources.rglob("__pycache__/*")) if path.suffix in (".nbi", ".nbc")}
+                 for path in _fresh_cache_files(resources)}
         target = subprocess.run([runtime["python"], "-I", str(PYTHON_PROBE), "--numba-target"], env=env,
                                 capture_output=True, text=True, timeout=120)
         if target.returncode != 0:
             raise RuntimeError(f"reading numba's target failed: {target.stderr.strip()[-2000:]}")
-        return files, json.loads(target.stdout)
+    _seed_package_cache(files, package_dir)
+    return files, json.loads(target.stdout)
+
+
+def _fresh_cache_files(folder: Path) -> list[Path]:
+    """numba's cache files under `folder` that belong to the current source: each index
+    (``__pycache__/<module>.<function>-<line>.py<version>.nbi``) whose stamp is the sha256 of
+    its module's source, as numba checks it, with the data files it names. An index for an
+    older source (a developer's tree) is left out; one that cannot be read this way (another
+    numba's format) is kept, since numba checks it again when it loads it."""
+    fresh = []
+    for index in sorted(Path(folder).rglob("__pycache__/*.nbi")):
+        source = index.parent.parent / (index.name.split(".")[0] + ".py")
+        try:
+            with open(index, "rb") as f:
+                pickle.load(f)                                  # numba's version
+                stamp, overloads = pickle.loads(f.read())
+            names = set(overloads.values())
+        except Exception:                                       # noqa: BLE001  not numba's layout here
+            stamp, names = None, None
+        if names is None:
+            fresh += [index, *index.parent.glob(index.name[:-len(".nbi")] + ".*.nbc")]
+        elif source.is_file() and stamp == hashlib.sha256(source.read_bytes()).digest():
+            fresh += [index, *(index.parent / name for name in sorted(names) if (index.parent / name).is_file())]
+    return fresh
 
 
 def _seed_package_cache(cache: dict, package_dir: Path) -> None:
     """The same cache files into the package the FMUs were built from. A host that imported
     that package already (``invdyn fmu-run``, a test harness) runs the FMU on it, not on the
     FMU's copy (Python's module cache wins), and would otherwise compile the kernel on its
-    first run. numba checks each index against the source's content hash, so a file that does
-    not match its source is ignored and rewritten, never used."""
+    first run; the next build starts from them. numba checks each index against the source's
+    content hash, so a file that does not match its source is ignored and rewritten, never used."""
     prefix = f"resources/{package_dir.name}/"
     for name, data in cache.items():
         target = package_dir / name.removeprefix(prefix)
+        partial = target.with_name(f"{target.name}.{os.getpid()}.tmp")
         try:
             target.parent.mkdir(exist_ok=True)
-            target.write_bytes(data)
+            partial.write_bytes(data)
+            partial.replace(target)  # whole: a process loading the cache meanwhile sees old or new
         except OSError:          # a read-only install: numba compiles there on first use
+            partial.unlink(missing_ok=True)
             return
 
 

@@ -528,3 +528,41 @@ def test_co2_outputs_are_the_fuel_outputs_times_3_17(fmu_paths, model):
     # the factor is stated to 3 digits (3.17 against 3.1696...): 2e-4 relative
     np.testing.assert_allclose(res["co2_rate"], factor * res["fuel_rate"], rtol=2e-4)
     np.testing.assert_allclose(res["co2_mass"], factor * res["fuel_mass"], rtol=2e-4)
+
+
+def _cache_files(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("__pycache__/*.nb[ic]"))}
+
+
+def test_shipped_numba_cache_covers_every_kernel(fmu_paths, build_fmus, tmp_path):
+    """The cache an FMU carries is complete for this machine: the statement that compiles every
+    kernel (build_fmus.PRECOMPILE), run on the FMU's own package copy, only loads it. numba
+    writes an index and a data file for whatever it compiles, so any kernel missing from the
+    cache (or stale for the source shipped) changes the files."""
+    with zipfile.ZipFile(fmu_paths["FlexiblePowertrainForward"]) as zf:
+        zf.extractall(tmp_path)
+    resources = tmp_path / "resources"
+    before = _cache_files(resources)
+    assert before
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")}
+    proc = subprocess.run([sys.executable, "-c", build_fmus.PRECOMPILE], cwd=resources,
+                          env=dict(env, PYTHONPATH=str(resources)), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert _cache_files(resources) == before
+
+
+def test_a_stale_numba_index_is_not_shipped(build_fmus, tmp_path):
+    """A build starts from the cache in the package it copies (so a second build loads instead
+    of compiling) but takes only the index files numba would accept for the current source:
+    after an edit of the module the old index is left out."""
+    package = tmp_path / "kernels"
+    package.mkdir()
+    module = package / "twice.py"
+    module.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return 2.0 * x\n")
+    proc = subprocess.run([sys.executable, "-c", "import twice; twice.twice(1.0)"], cwd=package,
+                          env=dict(os.environ, PYTHONPATH=str(package)), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    fresh = build_fmus._fresh_cache_files(package)
+    assert {p.suffix for p in fresh} == {".nbi", ".nbc"}
+    module.write_text(module.read_text().replace("2.0 * x", "3.0 * x"))
+    assert build_fmus._fresh_cache_files(package) == []
