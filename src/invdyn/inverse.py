@@ -373,9 +373,11 @@ class _GridZeroDynamics:
         at_mid = ~at_node & (np.abs(s - 0.5 * h) <= tol)
         out = self.Za[j].T.copy()
         out[:, at_mid] = self.Zma[j[at_mid]].T
-        for c in np.flatnonzero(~at_node & ~at_mid):
-            E = _expm_stack(s[c] / self.ha[j[c]] * self.auga[j[c]])
-            out[:, c] = (E[:d, :d] @ (self.Za[j[c]] / self.scale) + E[:d, d + 2]) * self.scale
+        c = np.flatnonzero(~at_node & ~at_mid)
+        if c.size:                      # the exact solution from the step's start, all at once
+            E = _expm_stack((s[c] / self.ha[j[c]])[:, None, None] * self.auga[j[c]])
+            w = np.einsum("kij,kj->ki", E[:, :d, :d], self.Za[j[c]] / self.scale) + E[:, :d, d + 2]
+            out[:, c] = (w * self.scale).T
         return out
 
 
