@@ -115,7 +115,7 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
     rows.append(_row(case, "inverse", times, st["ode_steps"] + st["exponential_steps"] + st["grid_solver_steps"],
                      st["ode_rhs_evaluations"] + st["grid_solver_rhs_evaluations"],
                      "static on the grid; exponential steps (throttle zero dynamics); grid solver (brake "
-                     "zero dynamics); LSODA (wide open)",
+                     "zero dynamics); compiled forward step, RK4 on 1 ms sub-steps (wide open, closed)",
                      {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
                       "grid_points": st["grid_points"], **_tracking(r, cycle)}))
     if model == "SP":

@@ -137,9 +137,10 @@ def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     return can_switch and switch_margin(state, z[:N_STATES], u, P) >= 0.0
 
 
-def advance(state, z, u, P, h, brake_force, max_substep):
+def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
-    ``state``; ``brake_force`` [N]: the brake input (the standstill hold).
+    ``state``; ``brake_force`` [N]: the brake input (the standstill hold); ``stop_at_switch``:
+    end the step at the first switch (z is the state just after it).
 
     Returns (driveline state index at the end, stops, rhs evaluations, time of the last switch
     after the step's start [s] or -1 without one).
@@ -193,6 +194,8 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                     z[:N_STATES] = reset
                     state = SWITCHES_TO[state]
                     t_switch = (j + 1) * hs - left
+                    if stop_at_switch:
+                        return state, stops, evals, t_switch
             elif z[0] <= 0.0:
                 z[0] = 0.0
                 stops += 1
@@ -202,6 +205,8 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 z[:N_STATES] = reset
                 state = SWITCHES_TO[state]
                 t_switch = (j + 1) * hs - left
+                if stop_at_switch:
+                    return state, stops, evals, t_switch
             if left <= 1e-12 * hs:
                 break
     if z[0] < 0.0:
@@ -232,15 +237,19 @@ class DrivelineStepper:
         self.P = param_vector(P, self._gen.PARAMS)
         self.max_substep = float(max_substep)
         self._states = self._gen.DRIVELINE
-        self._brake = self._gen.INPUTS.index("brake_force")
+        #: the order of z's model states and of u's inputs
+        self.states, self.inputs = self._gen.STATES, self._gen.INPUTS
+        self._brake = self.inputs.index("brake_force")
         self.evaluations = 0
 
-    def advance(self, z: np.ndarray, state: str, u: np.ndarray, h: float) -> tuple[str, int]:
+    def advance(self, z: np.ndarray, state: str, u: np.ndarray, h: float,
+                stop_at_switch: bool = False) -> tuple[str, int, float | None]:
         """Advance ``z`` (model states, fuel mass [kg], distance [m]; in place) over ``h`` [s] with
-        ``u`` (the model's inputs, in order) held, from driveline state ``state``.
+        ``u`` (the model's inputs, in order) held, from driveline state ``state``; with
+        ``stop_at_switch`` only up to the first switch of the driveline state.
         Returns (the driveline state at the end, stops, time of the last switch after the step's
-        start [s] or None)."""
+        start [s] or None; with ``stop_at_switch`` the step ends there)."""
         end, stops, evals, t_switch = self._gen.advance(self._states.index(state), z, u, self.P, float(h),
-                                              float(u[self._brake]), self.max_substep)
+                                              float(u[self._brake]), self.max_substep, bool(stop_at_switch))
         self.evaluations += evals
         return self._states[end], stops, (t_switch if t_switch >= 0.0 else None)

@@ -16,7 +16,8 @@ state is carried across every switch:
   brake force reaches zero, where the states are those the throttle mode needs, so nothing
   jumps.
 * SATURATED: required throttle above wide open. The throttle is clamped, the model is
-  integrated forward with the achieved speed, and the run is reported.
+  integrated forward with the achieved speed (its compiled forward step, the forward FMU's,
+  on sub-steps of :data:`CLAMPED_SUBSTEP`), and the run is reported.
 * CLOSED: the same at the other end. Right after a brake release the throttle would have to
   close beyond closed (the manifold pressure, drawn down by the closed throttle, rises even
   there, or the engine brakes harder than the cycle asks), and the brake would have to push:
@@ -51,8 +52,8 @@ from . import fp, models, sp
 from .generated import fp_inverse, sp_inverse  # noqa: F401
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import ImplicitDriver, smooth_step_down
+from .forward_kernel import DrivelineStepper
 from .modeldef import ModelDefinition
-from .ops import NUMERIC
 from .results import SimulationResult, Interval
 from .tracking import check_tracking
 
@@ -447,6 +448,14 @@ class _PowertrainRules:
     def held_states(self, clutch) -> dict:
         return {}
 
+    def driveline_state(self, clutch) -> str:
+        """The model's driveline state (its compiled forward step's) for the clutch state
+        ``clutch`` ("open" only in neutral, where the drive ratio is 0)."""
+        return "engaged"
+
+    def clutch_of(self, driveline_state) -> str:
+        return "locked"
+
     def change_gear(self, x, clutch, old_ratio, new_ratio):
         """State and clutch state after a gear change (total ratios, 0 = neutral)."""
         return dict(x), "open" if new_ratio == 0.0 else "locked"
@@ -497,6 +506,12 @@ class _FPRules(_PowertrainRules):
     def held_states(self, clutch):
         return {} if clutch == "locked" else {"omega_e": self.omega_idle}
 
+    def driveline_state(self, clutch):
+        return clutch
+
+    def clutch_of(self, driveline_state):
+        return driveline_state
+
     def change_gear(self, x, clutch, old_ratio, new_ratio):
         return fp.change_gear(x, clutch, old_ratio, new_ratio, self.P)
 
@@ -514,6 +529,14 @@ _RULES = {"SP": _PowertrainRules, "FP": _FPRules}
 
 
 # ----------------------------------------------------------------------------- the walker
+#: [s] longest sub-step of the compiled forward step in the clamped phases (SATURATED, CLOSED).
+#: FP's fastest modes (driveshaft twist and shuffle, |lambda| up to about 100 1/s) then have
+#: |lambda h| <= 0.1, and RK4's error per step, about (lambda h)^5 / 120, stays below 1e-7: the
+#: accuracy of the other phases. The forward FMU's 10 ms (forward_kernel.MAX_SUBSTEP) is
+#: enough for a replay but not here: a clamped phase's end state decides whether the throttle
+#: rejoins or a clutch slips, and at 10 ms a generated stop-and-go cycle (Markov seed 144) went
+#: another way than the LSODA solution did (round trip 0.53 km/h instead of 0.04).
+CLAMPED_SUBSTEP = 1e-3
 class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
@@ -544,6 +567,7 @@ class _Walker:
         self.wants = self.wants_drive(slice(None))
         self.stopping = sp.brakes_to_a_stop(self.wants, self.vd, self.dt)
         self.engaged_at = -np.inf       # when the driver last engaged from neutral [s]
+        self.forward = DrivelineStepper(rules.model, self.P, CLAMPED_SUBSTEP)    # clamped phases run forward
 
     # -- reference y = v_d + blend
     def ref(self, t, order=None):
@@ -1036,22 +1060,16 @@ class _Walker:
 
     # -- saturated phase
     def saturated(self, t_cur, k, gear, clutch, x, low=False):
-        """One grid interval with the throttle clamped, integrating the model forward: at wide
-        open (SATURATED), or closed with the brake off (``low``: CLOSED)."""
+        """One grid interval with the throttle clamped, at wide open (SATURATED) or closed with
+        the brake off (``low``: CLOSED). The inputs are known there, so the model runs forward:
+        on its compiled forward step (:mod:`invdyn.forward_kernel`, the one the forward FMU and
+        the replay run), up to the grid point or the driveline's own switch (a clutch locking
+        or starting to slip), where the phase is decided again."""
         P, n, rules = self.P, len(self.t), self.rules
         mode = rules.modes[rules.throttle_modes[clutch]]
         held = self.throttle_held(gear, clutch)
-        names = [s for s in mode.solved + mode.eta]
-        rhs_fn = rules.model.mode(mode.name).rhs or rules.model.rhs
         area = rules.closed_area(clutch) if low else P.throttle_area_max
-        u = {"A_eff": area, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}
         phase = CLOSED if low else SATURATED
-
-        def rates(tt, z):
-            xx = dict(zip(names, z), **rules.held_states(clutch))
-            r = rhs_fn(xx, u, P, NUMERIC)
-            return [float(r[name]) for name in names]
-
         if t_cur >= self.t[k] - 1e-9 * self.dt:         # at a grid point: try to rejoin, else record it
             xi = mode.xi(x, held)
             verdict = self._rejoin(k, mode, held, x, xi, area if low else None)
@@ -1067,25 +1085,28 @@ class _Walker:
                 if float(bm.input(x, [[float(a[0]) for a in self.ref([self.t[k]], 1)]], b_held)) > 0.0:
                     return self.t[k], k, BRAKE, gear, clutch, x
                 self._drop_blend(old)
-            self.fill(k, phase, gear, clutch, x, area, 0.0, xi[1] if len(xi) > 1 else rates(0, [x[s] for s in names])[0])
+            self.fill(k, phase, gear, clutch, x, area, 0.0, xi[1])
             self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
             t_cur, k = self.t[k], k + 1
         if k >= n:
             return self.t[-1], n, phase, gear, clutch, x
-        events = None
-        if rules.switch_margin(x, held, clutch) is not None:      # the clutch locks or slips
-            def switch(tt, z):
-                return float(rules.switch_margin(dict(zip(names, z), **rules.held_states(clutch)), held, clutch))
-            switch.terminal, switch.direction = True, 1.0
-            events = [switch]
-        sol = self.ode(rates, t_cur, self.t[k], [x[s] for s in names], None, events=events, atol=self._atol(names))
-        t_end = float(sol.t[-1])
+        forward = self.forward
+        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}
+        state = dict(x, **rules.held_states(clutch))
+        z = np.array([float(state[name]) for name in forward.states] + [0.0, 0.0])
+        evaluations = forward.evaluations
+        end, _, t_switch = forward.advance(z, rules.driveline_state(clutch), np.array([inputs[name] for name in forward.inputs]),
+                                           self.t[k] - t_cur, stop_at_switch=True)
+        self.stats["ode_rhs_evaluations"] += forward.evaluations - evaluations
+        self.stats["ode_solves"] += 1
+        t_end = self.t[k] if t_switch is None else t_cur + t_switch
         steps, pa, pb, _ = self.pieces(t_cur, t_end)
         self.accumulate(steps, pa, pb, area, 0.0)
         x = dict(x)
-        x.update({s: float(sol.y[i][-1]) for i, s in enumerate(names)})
-        if events is not None and len(sol.t_events[0]):
-            x, clutch = self._switch_clutch(t_end, x, clutch)
+        x.update({name: float(z[i]) for i, name in enumerate(forward.states)})
+        if t_switch is not None:
+            clutch = rules.clutch_of(end)
+            self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t_end))
             return t_end, k, phase, gear, clutch, x
         return self.t[k], k, phase, gear, clutch, x
 
@@ -1207,9 +1228,9 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     dt : output grid step; gear decisions are taken on this grid. [s]
     rejoin_time : duration of the blend back onto the smoothed cycle after a disturbance
         (default: the model's, SP 2 s, FP 0.5 s). [s]
-    rtol : relative tolerance of the LSODA solves (saturated phases; brake phases where the
-        grid solver does not converge) and of the grid solver's iteration in brake phases
-        (its steps are fixed: see ``_GridZeroDynamics.step``).
+    rtol : relative tolerance of the grid solver's iteration in brake phases (its steps are
+        fixed: see ``_GridZeroDynamics.step``) and of the LSODA solve where that does not
+        converge; the clamped phases run on fixed sub-steps (:data:`CLAMPED_SUBSTEP`).
     """
     P = params or sp.SPParams()
     if not (np.isfinite(dt) and 0.0 < dt <= 1.0):

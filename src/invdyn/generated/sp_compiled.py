@@ -289,9 +289,10 @@ def _fires(state, z, u, P, at_rest, can_switch, brake_force):
 
 
 @numba.njit(cache=True)
-def advance(state, z, u, P, h, brake_force, max_substep):
+def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
-    ``state``; ``brake_force`` [N]: the brake input (the standstill hold).
+    ``state``; ``brake_force`` [N]: the brake input (the standstill hold); ``stop_at_switch``:
+    end the step at the first switch (z is the state just after it).
 
     Returns (driveline state index at the end, stops, rhs evaluations, time of the last switch
     after the step's start [s] or -1 without one).
@@ -345,6 +346,8 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                     z[:N_STATES] = reset
                     state = SWITCHES_TO[state]
                     t_switch = (j + 1) * hs - left
+                    if stop_at_switch:
+                        return state, stops, evals, t_switch
             elif z[0] <= 0.0:
                 z[0] = 0.0
                 stops += 1
@@ -354,6 +357,8 @@ def advance(state, z, u, P, h, brake_force, max_substep):
                 z[:N_STATES] = reset
                 state = SWITCHES_TO[state]
                 t_switch = (j + 1) * hs - left
+                if stop_at_switch:
+                    return state, stops, evals, t_switch
             if left <= 1e-12 * hs:
                 break
     if z[0] < 0.0:
