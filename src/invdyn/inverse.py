@@ -1100,6 +1100,7 @@ class _Walker:
         self.stats["ode_rhs_evaluations"] += forward.evaluations - evaluations
         self.stats["ode_solves"] += 1
         t_end = self.t[k] if t_switch is None else t_cur + t_switch
+        self.stats["ode_steps"] += max(1, int(np.ceil((t_end - t_cur) / CLAMPED_SUBSTEP - 1e-9)))  # at least
         steps, pa, pb, _ = self.pieces(t_cur, t_end)
         self.accumulate(steps, pa, pb, area, 0.0)
         x = dict(x)
