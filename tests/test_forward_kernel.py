@@ -135,3 +135,31 @@ def test_a_very_stiff_driveshaft_takes_more_substeps_instead_of_blowing_up():
     ref, _, _ = fp_forward.integrate_fp(0.0, 0.5, z, "locked", ratio, lambda *_: (2.0 * u["A_eff"], 0.0, ()), P,
                                         1e-10, fp_forward.ATOL)
     assert s.x[0] == pytest.approx(ref[0], abs=1e-5)
+
+
+def test_a_step_stopped_at_the_switch_continues_as_the_whole_step():
+    """``stop_at_switch`` (the inverse's clamped phases) ends a step where the clutch locks, in
+    the new state; the rest of the step from there gives what one whole step gives. The step
+    is two of the schedule's, so the rest runs on other sub-steps than the whole step did;
+    the two paths differ by RK4's error on 10 ms. Measured: v 2e-9 m/s, omega_e 5e-7 rad/s,
+    theta_d 4e-10 rad, p_i 1e-4 Pa; allowed v 1e-6 m/s, omega_e 1e-3 rad/s, theta_d 1e-5 rad,
+    p_i 1 Pa."""
+    s = fp_forward.FPForwardStepper(FP_P)
+    for k in range(int(SCHEDULE[-1][0] / H)):
+        A, F, g = _inputs(k * H, FP_P)
+        before, clutch_before = s.x.copy(), s.clutch
+        s.step(k * H, H, A, F, g)
+        if clutch_before == "slipping" and s.clutch == "locked":
+            break
+    else:
+        pytest.fail("the schedule has no lock-up")
+    u, h = np.array([A, F, float(sp.total_ratio(g, FP_P))]), 2 * H
+    whole = before.copy()
+    assert s.kernel.advance(whole, "slipping", u, h)[0] == "locked"
+    part = before.copy()
+    state, _, t_switch = s.kernel.advance(part, "slipping", u, h, stop_at_switch=True)
+    assert state == "locked" and 0.0 < t_switch < H
+    assert not np.allclose(part[:4], whole[:4])                         # it did stop early
+    assert s.kernel.advance(part, "locked", u, h - t_switch)[0] == "locked"
+    print("switch at", t_switch, "s; stopped there, then the rest, vs the whole step:", np.abs(part - whole)[:4])
+    assert np.all(np.abs(part - whole)[:4] < [1e-6, 1e-3, 1e-5, 1.0]), part - whole
