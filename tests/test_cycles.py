@@ -28,6 +28,7 @@ CYCLES_DIR = Path(__file__).resolve().parents[1] / "cycles"
 # maximum speed [km/h].
 FACTS = {
     "NEDC": (1180, (11.01, 11.02), 120.0),
+    "NEDC_gears": (1180, (11.01, 11.02), 120.0),
     "UDDS": (1369, (11.99, 11.99), 91.2),
     "FTP75": (1874, (17.77, 17.77), 91.2),
     "HWFET": (765, (16.51, 16.51), 96.4),
@@ -105,10 +106,54 @@ def test_nedc_generated_from_table_equals_committed_file():
     make_nedc = _load_script("make_nedc")
     points = make_nedc.build_nedc(make_nedc.read_segments())
     assert make_nedc.format_csv(points) == (CYCLES_DIR / "NEDC.csv").read_text(encoding="utf-8")
+    rows = make_nedc.with_gears(points, make_nedc.read_gears())
+    assert make_nedc.format_gears_csv(rows) == (CYCLES_DIR / "NEDC_gears.csv").read_text(encoding="utf-8")
     # 4 x 195 s ECE + 400 s EUDC, parts joined at rest
     assert points[-1][0] == 1180.0
     ece = load_cycle("NEDC")
     np.testing.assert_array_equal(ece.speed_at(np.arange(0, 195)), ece.speed_at(np.arange(585, 780)))
+
+
+def test_nedc_gears_is_nedc_with_the_regulations_shift_sequence():
+    """The same speed trace as NEDC (rows added where a shift falls between breakpoints lie on
+    its lines), with the gears of UNECE R83's operation tables: the urban part's third gear
+    from 35 km/h, the EUDC's fifth at 70 km/h and above, neutral at every standstill."""
+    plain, shifted = load_cycle("NEDC"), load_cycle("NEDC_gears")
+    assert plain.gear is None
+    np.testing.assert_allclose(shifted.speed, plain.speed_at(shifted.time), atol=1e-12)
+    assert set(plain.time) <= set(shifted.time)
+    gear_at = dict(zip(shifted.time, shifted.gear))
+    assert [gear_at[t] for t in (0, 11, 56, 135, 178, 185)] == [0, 1, 2, 3, 2, 0]     # first ECE part
+    assert [gear_at[t] for t in (800, 807, 818, 828, 841, 895, 981, 1150)] == [1, 2, 3, 4, 5, 4, 5, 0]
+    at_rest = np.flatnonzero((shifted.speed[:-1] == 0.0) & (shifted.speed[1:] == 0.0))
+    assert np.all(shifted.gear[at_rest] == 0)
+    assert set(shifted.gear) == {0, 1, 2, 3, 4, 5}
+
+
+def test_gear_column_is_read_and_held_between_samples(tmp_path):
+    path = tmp_path / "shifts.csv"
+    path.write_text("# a launch in first, then second\nTime,Speed,Gear\n0,0,0\n2,0,1\n6,20,2\n\n9,30,2\n")
+    cycle = read_cycle_csv(path)
+    assert cycle.gear.tolist() == [0, 1, 2, 2]
+    assert cycle.row_lines.tolist() == [3, 4, 5, 7]
+    assert cycle.gear_at([0.0, 1.99, 2.0, 5.9, 6.0, 20.0]).tolist() == [0, 0, 1, 1, 2, 2]
+    padded = with_rest_at_ends(cycle, 5.0)          # 3 s of idle before it, in neutral
+    assert padded.time.tolist() == [0.0, 3.0, 5.0, 9.0, 12.0]
+    assert padded.gear.tolist() == [0, 0, 1, 2, 2] and padded.row_lines.tolist() == [3, 3, 4, 5, 7]
+    assert read_cycle_csv(CYCLES_DIR / "NEDC.csv").gear is None
+
+
+@pytest.mark.parametrize("text, line, fragment", [
+    ("time,speed,gear\n0,0,0\n5,10,1.5\n", 3, "not a whole number"),
+    ("time,speed,gear\n0,0,0\n5,10,-1\n", 3, "not a whole number"),
+    ("time,speed,gear\n0,0,0\n5,10,x\n", 3, "non-numeric gear"),
+    ("time,speed,gear,gear\n0,0,0,0\n5,10,1,1\n", 1, "more than once"),
+])
+def test_bad_gear_column_names_file_and_line(tmp_path, text, line, fragment):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(CycleError, match=rf"bad\.csv:{line}: .*{fragment}"):
+        read_cycle_csv(path)
 
 
 def test_ftp75_is_udds_plus_its_first_505_s():

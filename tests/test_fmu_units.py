@@ -44,6 +44,7 @@ PHYSICAL_UNITS: dict[str, str] = {
     "engine_displacement": "m3",       # SP, FP and DE: displaced volume per cycle
     "engine_inertia": "kg.m2",
     "idle_speed": "rad/s",
+    "max_engine_speed": "rad/s",
     "intake_manifold_volume": "m3",    # SP, FP and DE
     "intake_temperature": "K",         # SP, FP and DE
     "ambient_pressure": "Pa",          # SP, FP and DE

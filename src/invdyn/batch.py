@@ -792,6 +792,9 @@ class BatchGrid:
     def __init__(self, cycle: Cycle, a: float = 5.0, dt: float = 0.1, rejoin_time: float = _SP_REJOIN):
         if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
             raise ValueError(f"dt must be in (0, 1] s, got {dt}")
+        if cycle.gear is not None:
+            raise ValueError(f"{cycle.name} prescribes its gears, and the compiled kernel has the gear selector "
+                             f"only: run it with invdyn.inverse.simulate_inverse")
         self.cycle, self.a, self.dt, self.rejoin_time = cycle, a, dt, rejoin_time
         cyc = with_rest_at_ends(cycle, a)
         self.lead_cycle = cyc
@@ -962,8 +965,9 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
     The kernel walks the walker's phases on the same grid with the fixed-step schemes of this
     module (module docstring: the differences are the switch times inside a grid step and the
     fixed-step brake and wide-open phases). A case it cannot finish (a non-finite state) or
-    whose idle is invalid is rerun by the walker; ``stats["engine"]`` says which ran
-    (``"compiled"`` or ``"walker (fallback)"``).
+    whose idle is invalid is rerun by the walker, and so is a cycle that prescribes its gears
+    (the kernel has the selector only); ``stats["engine"]`` says which ran (``"compiled"``,
+    ``"walker (fallback)"`` or ``"walker (prescribed gears)"``).
 
     Parameters
     ----------
@@ -980,6 +984,11 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
         raise TypeError(f"the compiled inverse takes SPParams only, got {type(P).__name__} "
                         f"(other power trains: invdyn.inverse.simulate_inverse)")
     started = _time.perf_counter()
+    if cycle.gear is not None:      # the kernel has the gear selector only
+        from .inverse import simulate_inverse
+        r = simulate_inverse(cycle, P, a=a, dt=dt)
+        r.stats.update(engine="walker (prescribed gears)", wall_time=_time.perf_counter() - started)
+        return r
     if grid is None:
         grid = shared_grid(cycle, a, dt)
     elif grid.cycle is not cycle or grid.a != a or grid.dt != dt or grid.rejoin_time != _SP_REJOIN:

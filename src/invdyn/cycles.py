@@ -9,6 +9,10 @@ a header line naming the columns; then one data row per sample.
 - ``time``: time [s], strictly increasing.
 - ``speed``: speed [km/h], or ``speed_mps``: speed [m/s] (exactly one of the two); finite
   and non-negative.
+- ``gear`` (optional): the gear prescribed from this sample to the next (0 = neutral, the
+  clutch disengaged), a whole number >= 0; where it is given the inverse and the forward
+  driver follow it instead of the speed-based selector (the power-train model checks it
+  against its gearbox: :func:`invdyn.sp.check_prescribed_gears`).
 - Column names are matched case-insensitively after stripping white space; other columns
   are ignored. A UTF-8 byte-order mark is tolerated.
 
@@ -80,6 +84,11 @@ class Cycle:
         Rest added after the cycle's end by :func:`with_rest_at_ends`. [s]
     first_row_line
         Line number of the first data row in `source` (0 if unknown), for error messages.
+    gear
+        The prescribed gear from each sample to the next (0 = neutral), or None where the
+        gear selector chooses.
+    row_lines
+        Line number in `source` of each sample (None if unknown), for error messages.
     """
 
     name: str
@@ -91,6 +100,8 @@ class Cycle:
     idle_prepended: float = 0.0
     idle_appended: float = 0.0
     first_row_line: int = field(default=0, repr=False)
+    gear: np.ndarray | None = field(default=None, repr=False)
+    row_lines: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         time = np.array(self.time, dtype=np.float64)
@@ -108,6 +119,17 @@ class Cycle:
             raise CycleError(f"{where}: speed must be non-negative")
         if not (self.speed_tolerance > 0.0 and self.time_tolerance >= 0.0):
             raise CycleError(f"{where}: tolerances must be positive")
+        for name in ("gear", "row_lines"):
+            column = getattr(self, name)
+            if column is None:
+                continue
+            column = np.array(column)
+            if column.shape != time.shape or not np.all(np.isfinite(column)) or np.any(column < 0) \
+                    or np.any(column != np.round(column)):
+                raise CycleError(f"{where}: {name} must be whole numbers >= 0, one per sample")
+            column = column.astype(np.int64)
+            column.flags.writeable = False
+            object.__setattr__(self, name, column)
         time.flags.writeable = False
         speed.flags.writeable = False
         object.__setattr__(self, "time", time)
@@ -145,11 +167,28 @@ class Cycle:
         t = np.asarray(t, dtype=np.float64)
         return np.interp(t, self.time, self.speed, left=0.0, right=float(self.speed[-1]))
 
+    def gear_at(self, t) -> np.ndarray | None:
+        """The prescribed gear at times `t` [s]: each sample's from its time to the next
+        sample's (to round-off of the times), neutral before the first; None without one."""
+        if self.gear is None:
+            return None
+        t = np.asarray(t, dtype=np.float64)
+        j = np.searchsorted(self.time, t + 1e-9 * max(1.0, abs(float(self.time[-1]))), side="right") - 1
+        return np.where(j >= 0, self.gear[np.clip(j, 0, len(self.gear) - 1)], 0)
+
+    def line_of(self, index: int) -> str:
+        """``"<file>:<line>"`` of sample `index` (the file or the name where unknown)."""
+        where = self.source or self.name
+        if self.source and self.row_lines is not None:
+            return f"{where}:{int(self.row_lines[index])}"
+        return f"{where} (sample {index + 1})"
+
 
 # --------------------------------------------------------------------------- built-ins
 
 BUILTIN: dict[str, tuple[str, float]] = {
     "NEDC": ("NEDC.csv", TOL_KMH2),
+    "NEDC_gears": ("NEDC_gears.csv", TOL_KMH2),
     "UDDS": ("UDDS.csv", TOL_MPH2),
     "FTP75": ("FTP75.csv", TOL_MPH2),
     "HWFET": ("HWFET.csv", TOL_MPH2),
@@ -232,6 +271,7 @@ def load_cycle(
 # --------------------------------------------------------------------------- CSV reader
 
 _TIME_COLUMN = "time"
+_GEAR_COLUMN = "gear"
 _SPEED_COLUMNS = {"speed": KMH, "speed_mps": 1.0}
 """Accepted speed column name -> factor to m/s."""
 
@@ -279,13 +319,14 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _parse_header(where: str, number: int, line: str) -> tuple[int, int, float, int]:
-    """Locate the time and speed columns in the header line.
+def _parse_header(where: str, number: int, line: str) -> tuple[int, int, float, int, int | None]:
+    """Locate the time, speed and (optional) gear columns in the header line.
 
     Returns
     -------
     tuple
-        (time column index, speed column index, speed factor to m/s, number of columns)
+        (time column index, speed column index, speed factor to m/s, number of columns,
+        gear column index or None)
     """
     names = [f.lower() for f in _split(line)]
     at = f"{where}:{number}: "
@@ -321,7 +362,10 @@ def _parse_header(where: str, number: int, line: str) -> tuple[int, int, float, 
             f"{at}missing speed column in header {line.strip()!r}: expected {_ACCEPTED_SPEED}"
         )
     speed_name = speed_cols[0]
-    return names.index(_TIME_COLUMN), names.index(speed_name), _SPEED_COLUMNS[speed_name], len(names)
+    if names.count(_GEAR_COLUMN) > 1:
+        raise CycleError(f"{at}column 'gear' appears more than once")
+    i_gear = names.index(_GEAR_COLUMN) if _GEAR_COLUMN in names else None
+    return names.index(_TIME_COLUMN), names.index(speed_name), _SPEED_COLUMNS[speed_name], len(names), i_gear
 
 
 def _parse_value(at: str, column: str, text: str) -> float:
@@ -416,10 +460,12 @@ def read_cycle_csv(
         For any fault, with the file and line number when a line is at fault.
     """
     where, header_number, header, lines = _open_table(path, CycleError)
-    i_time, i_speed, factor, n_columns = _parse_header(where, header_number, header)
+    i_time, i_speed, factor, n_columns, i_gear = _parse_header(where, header_number, header)
 
     times: list[float] = []
     speeds: list[float] = []
+    gears: list[int] = []
+    numbers: list[int] = []
     first_row_line = 0
     previous_number = header_number
     for number, line in lines:
@@ -440,10 +486,16 @@ def read_cycle_csv(
                 f"{at}time decreases: {fields[i_time]} s after {times[-1]:g} s on line "
                 f"{previous_number}"
             )
+        if i_gear is not None:
+            g = _parse_value(at, "gear", fields[i_gear])
+            if g < 0.0 or g != round(g):
+                raise CycleError(f"{at}gear {fields[i_gear]!r} is not a whole number >= 0 (0 = neutral)")
+            gears.append(int(round(g)))
         if not times:
             first_row_line = number
         times.append(t)
         speeds.append(v * factor)
+        numbers.append(number)
         previous_number = number
     if len(times) < 2:
         raise CycleError(
@@ -457,6 +509,8 @@ def read_cycle_csv(
         speed_tolerance=speed_tolerance,
         time_tolerance=time_tolerance,
         first_row_line=first_row_line,
+        gear=np.array(gears) if i_gear is not None else None,
+        row_lines=np.array(numbers),
     )
 
 
@@ -531,11 +585,15 @@ def with_rest_at_ends(cycle: Cycle, rest: float) -> Cycle:
     if lead == 0.0 and tail == 0.0:
         return cycle
     time = cycle.time - cycle.time[0] + lead
-    speed = cycle.speed
-    if lead > 0.0:
+    speed, gear, lines = cycle.speed, cycle.gear, cycle.row_lines
+    if lead > 0.0:          # the idle added in neutral; a line number of the first row
         time, speed = np.concatenate(([0.0], time)), np.concatenate(([0.0], speed))
+        gear = None if gear is None else np.concatenate(([0], gear))
+        lines = None if lines is None else np.concatenate((lines[:1], lines))
     if tail > 0.0:
         time, speed = np.concatenate((time, [time[-1] + tail])), np.concatenate((speed, [0.0]))
+        gear = None if gear is None else np.concatenate((gear, [0]))
+        lines = None if lines is None else np.concatenate((lines, lines[-1:]))
     return Cycle(
         name=cycle.name,
         time=time,
@@ -546,6 +604,8 @@ def with_rest_at_ends(cycle: Cycle, rest: float) -> Cycle:
         idle_prepended=cycle.idle_prepended + lead,
         idle_appended=cycle.idle_appended + tail,
         first_row_line=cycle.first_row_line,
+        gear=gear,
+        row_lines=lines,
     )
 
 

@@ -148,15 +148,18 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
                          dt: float = 0.1, lead_in: float = 5.0, rtol: float = 1e-6) -> SimulationResult:
     """Forward dynamic simulation of SP with the PID driver tracking the raw cycle.
 
-    The loop is integrated with LSODA between the gear-selector samples (every ``dt``).
+    The loop is integrated with LSODA between the gear-selector samples (every ``dt``); a cycle
+    that prescribes its gears (its ``gear`` column) sets the gear instead of the selector.
     ``lead_in`` [s] of rest are ensured at the start so the run compares with the inverse.
     """
     P = params or sp.SPParams()
     drv = driver or PIDDriver()
     started = _time.perf_counter()
     cyc = with_rest_at_ends(cycle, lead_in)
+    sp.check_prescribed_gears(cyc, P)
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
+    prescribed = cyc.gear_at(t)          # the cycle's gears, or None: the selector
     omega_idle, p_idle, A_idle = sp.idle_state(P)
     cyc_t, cyc_v = cyc.time, cyc.speed
 
@@ -201,7 +204,8 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     for k in range(n):
         v, p, integral = max(x[0], 0.0), x[1], x[2]
         area, brake, demand, _ = controls(t[k], v, p, integral, gear)
-        gear = sp.select_gear(gear, v, braking=demand < P.throttle_area_min, wants_drive=demand > P.throttle_area_min, P=P)
+        gear = (int(prescribed[k]) if prescribed is not None else
+                sp.select_gear(gear, v, braking=demand < P.throttle_area_min, wants_drive=demand > P.throttle_area_min, P=P))
         area, brake, _, _ = controls(t[k], v, p, integral, gear)
         accel = float(sp.acceleration(v, p, gear, brake, P))
         out["v"][k], out["A_eff"][k], out["brake_force"][k], out["p_i"][k] = v, area, brake, p

@@ -237,7 +237,8 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
 
     As :func:`invdyn.forward.simulate_forward_pid`: PID on the speed error to A_eff (clamped to
     the throttle range, anti-windup at full throttle and in neutral), brake for demand below
-    the closed throttle, the brake hold at standstill, and ``sp.select_gear`` sampled every
+    the closed throttle, the brake hold at standstill, and ``sp.select_gear`` (or the cycle's
+    prescribed gears) sampled every
     ``dt`` [s]; gear changes follow :func:`invdyn.fp.change_gear` and the clutch locks inside
     a step by the lock-up event. ``lead_in`` [s] of rest are ensured at the start.
 
@@ -249,8 +250,10 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
     drv = driver or PIDDriver()
     started = _time.perf_counter()
     cyc = with_rest_at_ends(cycle, lead_in)
+    sp.check_prescribed_gears(cyc, P)
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
+    prescribed = cyc.gear_at(t)          # the cycle's gears, or None: the selector
     omega_idle, p_idle, A_idle = fp.idle_state(P)
     cyc_t, cyc_v = cyc.time, cyc.speed
 
@@ -289,8 +292,9 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
     for k in range(n):
         v = max(float(z[0]), 0.0)
         _, _, demand, _ = driver_outputs(t[k], z, gear, clutch)
-        new_gear = sp.select_gear(gear, v, braking=demand < P.throttle_area_min,
-                                  wants_drive=demand > P.throttle_area_min, P=P)
+        new_gear = (int(prescribed[k]) if prescribed is not None else
+                    sp.select_gear(gear, v, braking=demand < P.throttle_area_min,
+                                   wants_drive=demand > P.throttle_area_min, P=P))
         if new_gear != gear or clutch == "slipping":
             x, clutch = fp.change_gear(_x(z), clutch, float(sp.total_ratio(gear, P)),
                                        float(sp.total_ratio(new_gear, P)), P)

@@ -540,8 +540,10 @@ CLAMPED_SUBSTEP = 1e-3
 class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
-    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _PowertrainRules, rejoin_time: float, rtol: float):
+    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _PowertrainRules, rejoin_time: float, rtol: float,
+                 prescribed: np.ndarray | None = None):
         self.drv, self.t, self.rules, self.P = driver, t, rules, rules.P
+        self.prescribed = prescribed        # the cycle's gear on the grid, or None: the selector
         self.rejoin_time, self.rtol = rejoin_time, rtol
         self.dt = t[1] - t[0]
         self.R = max(m.r for m in rules.modes.values())     # highest derivative any mode needs
@@ -674,7 +676,14 @@ class _Walker:
 
     def scan_gear(self, k_from, k_to, gear, speeds, braking):
         """First grid index in [k_from, k_to) where the selector leaves ``gear`` (else k_to);
-        the driver wants drive in a throttle phase, and as the cycle asks in a brake phase."""
+        the driver wants drive in a throttle phase, and as the cycle asks in a brake phase; where
+        the cycle prescribes the gears, the first where its gear is another."""
+        if self.prescribed is not None:      # in neutral also where the driver wants drive: coast
+            leaves = self.prescribed[k_from:k_to] != gear
+            if gear == 0 and braking:
+                leaves |= self.wants[k_from:k_to]
+            other = np.flatnonzero(leaves)
+            return k_from + int(other[0]) if other.size else k_to
         for j in range(k_from, k_to):
             want = bool(self.wants[j]) if braking else True
             if sp.select_gear(gear, speeds[j - k_from], braking, want, self.P, self.stops_at(j)) != gear:
@@ -1058,6 +1067,29 @@ class _Walker:
                                z_end=list(sol.y_events[0][0]) if ended else list(sol.sol(t_stop)),
                                states_at=states_at)
 
+    # -- a prescribed neutral while the driver wants drive
+    def coast(self, k, clutch, x):
+        """One grid interval in neutral where the cycle prescribes it but the reference asks for
+        drive (the smoothed cycle starts to move up to ``a`` before the gear the cycle engages
+        at its launch): the vehicle coasts, the brake off and the engine idling, and the
+        interval is reported as a saturation (recorded at closed throttle: neither input can
+        follow). The prescribed gear, once engaged, rejoins the reference from there."""
+        area = self.rules.closed_area(clutch)
+        self.fill(k, CLOSED, 0, clutch, x, area, 0.0, 0.0)
+        self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
+        if k + 1 >= len(self.t):
+            return self.t[-1], len(self.t), x
+        state = dict(x, **self.rules.held_states(clutch))
+        forward = self.forward
+        z = np.array([float(state[name]) for name in forward.states] + [0.0, 0.0])
+        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": 0.0}
+        forward.advance(z, self.rules.driveline_state(clutch), np.array([inputs[n] for n in forward.inputs]), self.dt)
+        steps, pa, pb, _ = self.pieces(self.t[k], self.t[k + 1])
+        self.accumulate(steps, pa, pb, area, 0.0)
+        x = dict(x)
+        x.update({name: float(z[i]) for i, name in enumerate(forward.states)})
+        return self.t[k + 1], k + 1, x
+
     # -- saturated phase
     def saturated(self, t_cur, k, gear, clutch, x, low=False):
         """One grid interval with the throttle clamped, at wide open (SATURATED) or closed with
@@ -1193,13 +1225,17 @@ class _Walker:
             at_grid = abs(t_cur - self.t[k]) <= 1e-9 * self.dt
             decided = False
             if at_grid:
-                new = sp.select_gear(gear, x["v"], phase == BRAKE, bool(self.wants[k]), P, self.stops_at(k))
+                new = (int(self.prescribed[k]) if self.prescribed is not None else
+                       sp.select_gear(gear, x["v"], phase == BRAKE, bool(self.wants[k]), P, self.stops_at(k)))
                 if new != gear:
                     if gear == 0:
                         self.engaged_at = self.t[k]
                     phase, clutch, x = self.switch_gear(k, gear, new, phase, clutch, x)
                     gear = new
                 decided = True
+            if at_grid and phase == BRAKE and gear == 0 and self.prescribed is not None and self.wants[k]:
+                t_cur, k, x = self.coast(k, clutch, x)
+                continue
             prev = (t_cur, k, phase)
             if phase == THROTTLE:
                 t_cur, k, phase, gear, clutch, x = self.throttle(t_cur, k, gear, clutch, x, decided)
@@ -1222,7 +1258,8 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
 
     Parameters
     ----------
-    cycle : the drive cycle (raw, piecewise linear).
+    cycle : the drive cycle (raw, piecewise linear); where it prescribes the gears (its
+        ``gear`` column) they replace the selector (checked: sp.check_prescribed_gears).
     params : power-train parameters; their type picks the model (``SPParams``: stiff,
         ``FPParams``: flexible driveshaft). Default: the stiff sedan.
     a : tracking time constant of the implicit driver. [s]
@@ -1242,10 +1279,11 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
         raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
     cyc = with_rest_at_ends(cycle, a)
+    sp.check_prescribed_gears(cyc, P)
     driver = ImplicitDriver(cyc.time, cyc.speed, a)
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
-    walker = _Walker(driver, t, rules, rejoin_time, rtol)
+    walker = _Walker(driver, t, rules, rejoin_time, rtol, prescribed=cyc.gear_at(t))
     walker.run()
     o = walker.out
     held = {name: walker.step_means(name) for name in ("A_eff", "brake_force")}

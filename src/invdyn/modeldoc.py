@@ -541,7 +541,7 @@ _SP_NOTATION = {
     "rolling_speed_scale": r"v_\mathrm{r}", "road_grade": r"\alpha", "gravity": "g",
     "wheel_inertia": r"J_\mathrm{w}", "driveline_efficiency": r"\eta_\mathrm{d}",
     "launch_slip_width": r"\Delta\omega_\mathrm{slip}",
-    "engine_displacement": r"V_\mathrm{d}", "engine_inertia": r"J_\mathrm{e}", "idle_speed": r"\omega_\mathrm{idle}",
+    "engine_displacement": r"V_\mathrm{d}", "engine_inertia": r"J_\mathrm{e}", "idle_speed": r"\omega_\mathrm{idle}", "max_engine_speed": r"\omega_\mathrm{max}",
     "intake_manifold_volume": r"V_\mathrm{i}", "intake_temperature": r"T_\mathrm{i}",
     "ambient_pressure": r"p_\mathrm{a}", "ambient_temperature": r"T_\mathrm{a}",
     "exhaust_pressure": r"p_\mathrm{ex}", "gas_constant": "R", "heat_capacity_ratio": r"\gamma",

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from .cycles import Cycle, CycleError
 from .modeldef import DrivelineState, Mode, ModelDefinition, Signal
 from .ops import NUMERIC
 
@@ -62,6 +63,7 @@ class SPParams:
     engine_displacement: float = _p(2.0e-3, "m3", "2.0 L four-cylinder naturally aspirated petrol engine (paper: 2.3 and 1.6 L). Below 1.6 L lower throttle_area_min with it (about 3e-6 m2 per litre): the default closed throttle passes more air than a smaller engine idles on.", 0.5e-3, 8e-3)
     engine_inertia: float = _p(0.15, "kg.m2", "Crankshaft, flywheel and clutch of a 2 L engine.", 0.01, 2.0)
     idle_speed: float = _p(83.8, "rad/s", "Idle speed 800 rpm.", 40.0, 150.0)
+    max_engine_speed: float = _p(680.0, "rad/s", "Highest engine speed, 6500 rpm (the rev limit): a prescribed gear (a cycle's gear column) that would turn the engine faster is refused.", 200.0, 1500.0)
     intake_manifold_volume: float = _p(2.5e-3, "m3", "Intake manifold and plenum, about 1.25 times the displacement.", 0.2e-3, 20e-3)
     intake_temperature: float = _p(300.0, "K", "Isothermal intake manifold temperature.", 230.0, 400.0)
     ambient_pressure: float = _p(101325.0, "Pa", "Standard atmosphere upstream of the throttle.", 5e4, 1.2e5)
@@ -297,6 +299,40 @@ def gear_for_speed(v: float, P: SPParams) -> int:
     while gear < P.n_gears and kmh > P.upshift_speeds[gear - 1]:
         gear += 1
     return gear
+
+
+def check_prescribed_gears(cycle: Cycle, P: SPParams) -> None:
+    """A cycle's prescribed gears (its ``gear`` column, if any) against this gearbox: every gear
+    within 0..``n_gears``, never neutral while the cycle accelerates, and no gear that would turn
+    the engine faster than ``max_engine_speed`` at the cycle's speed over its interval. There is
+    no lower limit: below idle the clutch slips, as a driver's does (the NEDC's own sequence
+    holds 2nd gear down to 10 km/h, 730 rpm here).
+
+    Raises
+    ------
+    CycleError
+        Naming the file and line of the first sample at fault.
+    """
+    gear, v = cycle.gear, cycle.speed
+    if gear is None:
+        return
+    beyond = np.flatnonzero(gear > P.n_gears)
+    if beyond.size:
+        i = beyond[0]
+        raise CycleError(f"{cycle.line_of(i)}: gear {gear[i]} is beyond the gearbox's {P.n_gears} gears "
+                         f"(gear_ratios); 0 is neutral")
+    rising = np.flatnonzero((gear[:-1] == 0) & (v[1:] > v[:-1]))
+    if rising.size:
+        i = rising[0]
+        raise CycleError(f"{cycle.line_of(i)}: neutral (gear 0) while the cycle accelerates from "
+                         f"{3.6 * v[i]:g} to {3.6 * v[i + 1]:g} km/h (t = {cycle.time[i]:g} to {cycle.time[i + 1]:g} s)")
+    omega = np.maximum(v[:-1], v[1:]) * total_ratio(gear[:-1], P) / P.wheel_radius
+    over = np.flatnonzero(omega > P.max_engine_speed)
+    if over.size:
+        i = over[0]
+        raise CycleError(f"{cycle.line_of(i)}: gear {gear[i]} at {3.6 * max(v[i], v[i + 1]):g} km/h turns the engine "
+                         f"at {omega[i] * 30 / np.pi:.0f} rpm, above max_engine_speed "
+                         f"({P.max_engine_speed * 30 / np.pi:.0f} rpm)")
 
 
 #: [m/s] the smoothed speed at which a driver braking towards it has come to a stop

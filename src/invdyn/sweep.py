@@ -301,7 +301,7 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
     ``threads`` limits the compiled batch kernel's threads (Dask workers: 1 each).
     """
     rows = {}
-    batchable = [c for c in cases if engine != "solo" and c.model == "SP" and c.method == "inverse"]
+    batchable = [c for c in cases if _batchable(c, engine)]
     in_batch = {c.index for c in batchable}
     for c in cases:
         if c.index not in in_batch:
@@ -418,7 +418,10 @@ class SweepSummary:
 
 
 def _batchable(case, engine) -> bool:
-    return engine != "solo" and case.model == "SP" and case.method == "inverse"
+    """Whether the compiled SP batch runs the case: SP inverse on a cycle whose gears the
+    selector chooses (the kernel has no prescribed gears; those cases run solo)."""
+    return (engine != "solo" and case.model == "SP" and case.method == "inverse"
+            and _cycle(case.cycle).gear is None)
 
 
 def _chunks(cases, chunk_size, solo_chunk, engine="auto"):

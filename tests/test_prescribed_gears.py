@@ -1,0 +1,96 @@
+"""Prescribed gears (a cycle's ``gear`` column): the inverse and the forward driver follow them
+instead of the speed-based selector, in process and through the FMUs, and a sequence the
+gearbox cannot drive is refused with the file and line at fault.
+
+The built-in ``NEDC_gears`` is NEDC with UNECE R83's shift sequence for a manual gearbox.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+
+from invdyn import fp, sp
+from invdyn.batch import simulate_inverse_compiled
+from invdyn.cli import forward_input_signal
+from invdyn.cycles import CycleError, load_cycle, read_cycle_csv, with_rest_at_ends
+from invdyn.forward import simulate_forward_pid
+from invdyn.fp_forward import simulate_forward_pid_fp
+from invdyn.inverse import simulate_inverse
+from invdyn.properties import check_run
+
+MODELS = {"SP": sp.SPParams(), "FP": fp.FPParams()}
+STEP = 0.1      # [s] the FMUs' communication step, the inverse grid
+A = 5.0         # [s] the implicit driver's default half-width
+#: [m/s] the round trip's bound, the checker's (properties.ROUND_TRIP): a quarter of the band
+ROUND_TRIP = 0.5 / 3.6
+
+
+def _prescribed_on(t, cycle, a=A):
+    return with_rest_at_ends(cycle, a).gear_at(t)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_inverse_follows_the_nedc_shift_sequence(model):
+    """The gear is the prescribed one at every grid point (moving or not); where the smoothed
+    cycle moves off before the cycle engages first gear (up to a earlier), the vehicle waits in
+    neutral and that is reported as a saturation; every property of the checker holds."""
+    cycle, P = load_cycle("NEDC_gears"), MODELS[model]
+    r = simulate_inverse(cycle, P)
+    np.testing.assert_array_equal(r.gear, _prescribed_on(r.t, cycle))
+    assert not np.any((r.gear == 0) & (r.v > 0.0) & (np.gradient(r.v) > 1e-9))   # no drive in neutral
+    check = check_run(r, cycle, P)
+    assert check.ok, check.summary()
+    assert 13 <= len(r.saturations) and all(s.max_deviation < 3.5 / 3.6 for s in r.saturations)
+
+
+def test_compiled_sp_runs_a_prescribed_sequence_on_the_walker():
+    cycle = load_cycle("NEDC_gears")
+    r = simulate_inverse_compiled(cycle, MODELS["SP"])
+    assert r.stats["engine"] == "walker (prescribed gears)"
+    np.testing.assert_array_equal(r.gear, _prescribed_on(r.t, cycle))
+
+
+def test_forward_pid_follows_the_prescribed_gears():
+    cycle = load_cycle("NEDC_gears")
+    r = simulate_forward_pid(cycle, MODELS["SP"])
+    np.testing.assert_array_equal(r.gear, with_rest_at_ends(cycle, 5.0).gear_at(r.t))
+
+
+@pytest.mark.parametrize("pair", [("StiffPowertrainInverse", "StiffPowertrainForward"),
+                                  ("FlexiblePowertrainInverse", "FlexiblePowertrainForward")])
+def test_fmu_round_trip_with_the_nedc_shift_sequence(fmu_paths, pair):
+    """Through the FMUs: the inverse FMU's gear is the prescribed one at every communication
+    point where the vehicle moves, and its step means and gear fed open loop to the forward
+    FMU give its speed back within the round-trip bound (measured in process: SP 0.008, FP 0.022
+    km/h)."""
+    inverse_fmu, forward_fmu = (str(fmu_paths[name]) for name in pair)
+    cycle = load_cycle("NEDC_gears")
+    stop = with_rest_at_ends(cycle, A).time[-1]
+    inv = simulate_fmu(inverse_fmu, start_time=0.0, stop_time=stop, step_size=STEP, output_interval=STEP,
+                       start_values={"cycle": "NEDC_gears"},
+                       output=["v", "gear", "A_eff_hold", "brake_force_hold", "fuel_mass"])
+    moving = inv["v"] > 0.0
+    assert moving.sum() > 5000
+    np.testing.assert_array_equal(inv["gear"][moving], _prescribed_on(inv["time"], cycle)[moving])
+    fwd = simulate_fmu(forward_fmu, start_time=0.0, stop_time=inv["time"][-1], step_size=STEP,
+                       output_interval=STEP, input=forward_input_signal(inv), output=["v"])
+    error = np.abs(fwd["v"] - inv["v"])
+    assert error.max() < ROUND_TRIP, f"round trip {error.max() * 3.6:.3f} km/h at t = {inv['time'][error.argmax()]:.1f} s"
+
+
+@pytest.mark.parametrize("rows, line, fragment", [
+    ("0,0,0\n5,20,7\n10,0,0\n", 4, "gear 7 is beyond the gearbox's 5 gears"),
+    ("0,0,0\n5,20,0\n10,0,0\n", 3, r"neutral \(gear 0\) while the cycle accelerates from 0 to 20 km/h"),
+    ("0,0,0\n5,0,1\n20,120,1\n30,0,0\n", 4, r"gear 1 at 120 km/h turns the engine at \d+ rpm, above max_engine_speed"),
+])
+@pytest.mark.parametrize("model", MODELS)
+def test_a_sequence_the_gearbox_cannot_drive_names_file_and_line(tmp_path, rows, line, fragment, model):
+    path = tmp_path / "shifts.csv"
+    path.write_text("# prescribed gears\ntime,speed,gear\n" + rows)
+    cycle = read_cycle_csv(path)
+    assert path.read_text().splitlines()[line - 1].count(",") == 2        # the line named is a data row
+    forward = {"SP": simulate_forward_pid, "FP": simulate_forward_pid_fp}[model]
+    for run in (simulate_inverse, forward):
+        with pytest.raises(CycleError, match=rf"shifts\.csv:{line}: {fragment}"):
+            run(cycle, MODELS[model])
