@@ -32,7 +32,22 @@ def test_cycles_list_show_plot(tmp_path, capsys):
     assert nedc.split()[1:4] == ["1180", "11.013", "120.0"]
     png = tmp_path / "nedc.png"
     assert main(["cycles", "NEDC", "--plot", str(png)]) == 0
-    assert "duration 1180 s" in capsys.readouterr().out and png.stat().st_size > 1000
+    out = capsys.readouterr().out
+    assert "duration 1180 s" in out and png.stat().st_size > 1000
+    assert "gears: chosen by the speed-based selector" in out
+
+
+def test_cycles_says_whether_gears_are_prescribed(tmp_path, capsys):
+    assert main(["cycles"]) == 0
+    rows = {line.split()[0]: line.split()[-1] for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows["NEDC"] == "selector" and rows["NEDC_gears"] == "prescribed"
+    assert main(["cycles", "NEDC_gears"]) == 0
+    assert "gears: prescribed (gear column), 0..5, 48 shifts; the default 5-speed gearbox can drive them" \
+        in capsys.readouterr().out
+    too_high = tmp_path / "sixth.csv"
+    too_high.write_text("time,speed,gear\n0,0,0\n5,20,6\n10,0,0\n")
+    assert main(["cycles", str(too_high)]) == 0
+    assert "not with the default gearbox: " + f"{too_high}:3: gear 6 is beyond" in capsys.readouterr().out
 
 
 def test_params_lists_units(capsys):

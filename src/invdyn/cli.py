@@ -41,11 +41,11 @@ def _cmd_cycles(args) -> int:
     if args.name is None:
         if args.plot:
             raise ValueError("--plot needs a cycle name: invdyn cycles NEDC --plot nedc.png")
-        print(f"{'name':8s} {'duration s':>10s} {'distance km':>11s} {'max km/h':>8s} {'mean km/h':>9s}")
+        print(f"{'name':10s} {'duration s':>10s} {'distance km':>11s} {'max km/h':>8s} {'mean km/h':>9s}  gears")
         for name in BUILTIN:
             c = load_cycle(name)
-            print(f"{name:8s} {c.duration:10.0f} {c.distance / 1000:11.3f} {c.max_speed * KMH:8.1f} "
-                  f"{c.distance / c.duration * KMH:9.1f}")
+            print(f"{name:10s} {c.duration:10.0f} {c.distance / 1000:11.3f} {c.max_speed * KMH:8.1f} "
+                  f"{c.distance / c.duration * KMH:9.1f}  {'prescribed' if c.gear is not None else 'selector'}")
         return 0
     c = load_cycle(args.name)
     with_rest_at_ends(c, 0.0)     # what every simulation requires of a cycle
@@ -56,9 +56,24 @@ def _cmd_cycles(args) -> int:
           f"mean {c.distance / c.duration * KMH:.1f} km/h")
     print(f"  {len(c.time)} samples, moving {moving:.0f} s ({moving / c.duration * 100:.0f} %), {stops} stops")
     print(f"  tolerance band: +-{c.speed_tolerance * KMH:.2f} km/h, +-{c.time_tolerance:.1f} s")
+    print("  " + _gears_summary(c))
     if args.plot:
         _plot_series(Path(args.plot), [("cycle", c.time, c.speed * KMH, "-")], f"{c.name}", "speed [km/h]")
     return 0
+
+
+def _gears_summary(c) -> str:
+    """Whether the cycle prescribes its gears, which, and whether the default gearbox (SP's and
+    FP's) can drive them."""
+    if c.gear is None:
+        return "gears: chosen by the speed-based selector (no gear column)"
+    shifts = int(np.sum(np.diff(c.gear) != 0))
+    try:
+        sp.check_prescribed_gears(c, sp.SPParams())
+        fits = f"the default {sp.SPParams().n_gears}-speed gearbox can drive them"
+    except ValueError as exc:
+        fits = f"not with the default gearbox: {exc}"
+    return f"gears: prescribed (gear column), {c.gear.min()}..{c.gear.max()}, {shifts} shifts; {fits}"
 
 
 def _de_parameter_table() -> list[tuple]:
