@@ -53,11 +53,13 @@ def _oracle_sp():
         def held(_, y):
             return float(sp.acceleration(0.0, y[1], g, F, SP_P)) == 0.0
 
-        # this path releases the brake hold only at the start of a call: calls of 1 ms (the
-        # kernel locates the release; 1 ms late costs at most a ~1e-5 m/s)
-        for j in range(int(round(H / 1e-3))):
-            t0 = k * H + j * 1e-3
-            x, _, _ = forward.integrate_with_stops(rhs, held, x, t0, t0 + 1e-3, 1e-11, forward._ATOL * 1e-3)
+        # this path releases the brake hold only at the start of a call: from rest, calls of 1 ms
+        # (the kernel locates the release; 1 ms late costs at most a ~1e-5 m/s); moving, whole steps
+        # (it stops by an event)
+        calls = int(round(H / 1e-3)) if x[0] <= 0.0 else 1
+        for j in range(calls):
+            t0 = k * H + j * H / calls
+            x, _, _ = forward.integrate_with_stops(rhs, held, x, t0, t0 + H / calls, 1e-11, forward._ATOL * 1e-3)
         out.append(x.copy())
     return np.array(out)
 
