@@ -146,13 +146,12 @@ def page() -> str:
         "(`python bench/shift_sequence.py`). Why they differ: the regulation drives the EUDC's 70 km/h "
         "cruises in 5th gear, where the selector, which shifts 4 -> 5 at 73 km/h, stays in 4th (about 2510 "
         "against 1970 rpm at 70 km/h): less friction and pumping work per km, about 4 % less fuel on the "
-        "extra-urban part. In the urban part the two agree closely (first gear to 15 km/h, second to 32-35, "
-        "third to 50; neutral below 10 km/h when stopping). There the inverse uses slightly more with the "
-        "sequence: the smoothed cycle (a = 5 s) moves off up to a before the cycle's launch, while the "
-        "sequence is still in neutral; the vehicle waits and catches up (13 launches, reported as "
-        "saturation, at most 2.95 km/h behind). The forward PID tracks the raw cycle, so it does not wait; "
-        "with the selector it spends 355 s in first gear against the sequence's 119 s (it keeps first gear "
-        "engaged through the stops), which costs it about 4 % in the urban part as well.",
+        "extra-urban part in the inverse. In the urban part the two agree within 0.4 % (first gear to 15 "
+        "km/h, second to 32-35, third to 50; neutral below 10 km/h when stopping; the regulation's K1 phase, "
+        "first gear engaged for the 5 s before each launch, lets the vehicle move off with the smoothed "
+        "cycle, a = 5 s early). The forward PID tracks the raw cycle; with the selector it spends 355 s in "
+        "first gear against the sequence's 199 s (it keeps first gear engaged through the stops), which "
+        "costs it about 1.5 % in the urban part as well.",
         "",
         _include(RESULTS / "shift_sequence.md", "python bench/shift_sequence.py"),
         "",

@@ -349,3 +349,27 @@ def test_raw_log_with_all_artefacts_is_rejected_at_a_line(urban, tmp_path):
     path.write_text(to_csv_text(t, v))
     with pytest.raises(CycleError, match=r"^.*raw\.csv:\d+: (negative speed|duplicate time)"):
         read_cycle_csv(path)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_shift_sequence_variant(seed):
+    """with_shift_sequence: the same speed trace; first gear over the 5 s before every launch
+    (a sample at rest added where none is); neutral elsewhere at rest; gears 0..5; every gear
+    other than the neutral of a stop held at least 2 s."""
+    from invdyn.cyclegen import with_shift_sequence
+    up, down = (17.0, 34.0, 53.0, 73.0), (11.0, 27.0, 45.0, 62.0)
+    cycle = generate_cycle(seed, 120.0, profile=PROFILES[seed % len(PROFILES)])
+    shifted = with_shift_sequence(cycle, up, down)
+    fine = np.linspace(0.0, cycle.time[-1], 4001)
+    np.testing.assert_allclose(shifted.speed_at(fine), cycle.speed_at(fine), atol=1e-12)
+    g, v, t = shifted.gear, shifted.speed, shifted.time
+    assert g.min() >= 0 and g.max() <= 5
+    launches = t[np.flatnonzero((v[:-1] == 0.0) & (v[1:] > 0.0))]
+    for launch in launches[launches > 0.0]:     # (a cycle that moves off at once has no time before)
+        assert np.all(shifted.gear_at(np.linspace(max(launch - 4.99, 0.0), launch - 1e-3, 50)) == 1)
+    rest = np.flatnonzero((v[:-1] == 0.0) & (v[1:] == 0.0))
+    lead = np.array([any(0.0 <= L - t[i] <= 5.0 + 1e-9 for L in launches) for i in rest], dtype=bool)
+    assert np.all(g[rest][~lead] == 0)
+    changes = np.flatnonzero(np.diff(g) != 0) + 1
+    for a, b in zip(changes[:-1], changes[1:]):
+        assert g[a] == 0 or t[b] - t[a] >= 2.0 - 1e-9, (t[a], t[b], g[a])

@@ -117,7 +117,8 @@ def test_nedc_generated_from_table_equals_committed_file():
 def test_nedc_gears_is_nedc_with_the_regulations_shift_sequence():
     """The same speed trace as NEDC (rows added where a shift falls between breakpoints lie on
     its lines), with the gears of UNECE R83's operation tables: the urban part's third gear
-    from 35 km/h, the EUDC's fifth at 70 km/h and above, neutral at every standstill."""
+    from 35 km/h, the EUDC's fifth at 70 km/h and above; at rest neutral, except first gear (the
+    regulation's K1) in the 5 s before each launch of the urban part and the EUDC's first 20 s."""
     plain, shifted = load_cycle("NEDC"), load_cycle("NEDC_gears")
     assert plain.gear is None
     np.testing.assert_allclose(shifted.speed, plain.speed_at(shifted.time), atol=1e-12)
@@ -125,8 +126,13 @@ def test_nedc_gears_is_nedc_with_the_regulations_shift_sequence():
     gear_at = dict(zip(shifted.time, shifted.gear))
     assert [gear_at[t] for t in (0, 11, 56, 135, 178, 185)] == [0, 1, 2, 3, 2, 0]     # first ECE part
     assert [gear_at[t] for t in (800, 807, 818, 828, 841, 895, 981, 1150)] == [1, 2, 3, 4, 5, 4, 5, 0]
+    launches = shifted.time[np.flatnonzero((shifted.speed[:-1] == 0.0) & (shifted.speed[1:] > 0.0))]
+    assert len(launches) == 13
+    for launch in launches:
+        assert shifted.gear_at(launch - 4.99) == 1 and shifted.gear_at(launch - 5.01) == (1 if launch > 780 else 0)
     at_rest = np.flatnonzero((shifted.speed[:-1] == 0.0) & (shifted.speed[1:] == 0.0))
-    assert np.all(shifted.gear[at_rest] == 0)
+    k1 = np.array([any(0.0 <= launch - shifted.time[i] <= 20.0 for launch in launches) for i in at_rest])
+    assert np.all(shifted.gear[at_rest][~k1] == 0) and np.all(shifted.gear[at_rest][k1] <= 1)
     assert set(shifted.gear) == {0, 1, 2, 3, 4, 5}
 
 

@@ -14,6 +14,7 @@ from invdyn import fp, sp
 from invdyn.batch import simulate_inverse_compiled
 from invdyn.cli import forward_input_signal
 from invdyn.cycles import CycleError, load_cycle, read_cycle_csv, with_rest_at_ends
+from invdyn.cyclegen import PROFILES, generate_cycle, with_shift_sequence
 from invdyn.forward import simulate_forward_pid
 from invdyn.fp_forward import simulate_forward_pid_fp
 from invdyn.inverse import simulate_inverse
@@ -32,16 +33,32 @@ def _prescribed_on(t, cycle, a=A):
 
 @pytest.mark.parametrize("model", MODELS)
 def test_inverse_follows_the_nedc_shift_sequence(model):
-    """The gear is the prescribed one at every grid point (moving or not); where the smoothed
-    cycle moves off before the cycle engages first gear (up to a earlier), the vehicle waits in
-    neutral and that is reported as a saturation; every property of the checker holds."""
+    """The gear is the prescribed one at every grid point (moving or not), and every property of
+    the checker holds. The sequence engages first gear 5 s before each launch (R83's K1), so the
+    vehicle moves off with the smoothed cycle: no saturation."""
     cycle, P = load_cycle("NEDC_gears"), MODELS[model]
     r = simulate_inverse(cycle, P)
     np.testing.assert_array_equal(r.gear, _prescribed_on(r.t, cycle))
-    assert not np.any((r.gear == 0) & (r.v > 0.0) & (np.gradient(r.v) > 1e-9))   # no drive in neutral
     check = check_run(r, cycle, P)
     assert check.ok, check.summary()
-    assert 13 <= len(r.saturations) and all(s.max_deviation < 3.5 / 3.6 for s in r.saturations)
+    assert not r.saturations
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_a_launch_prescribed_late_waits_in_neutral(tmp_path, model):
+    """First gear prescribed only where the cycle itself moves off: the smoothed cycle moves up
+    to a earlier, the vehicle cannot (neutral), so it waits at rest, brake off, reported as a
+    saturation, and catches up once the gear is in; the run is trustworthy all the same."""
+    path = tmp_path / "late.csv"
+    path.write_text("time,speed,gear\n0,0,0\n10,0,1\n16,20,1\n30,20,1\n36,0,0\n50,0,0\n")
+    cycle, P = read_cycle_csv(path), MODELS[model]
+    r = simulate_inverse(cycle, P)
+    np.testing.assert_array_equal(r.gear, _prescribed_on(r.t, cycle))
+    waiting = (r.gear == 0) & (r.v_ref > 0.0) & (r.t < 12.0)
+    assert waiting.sum() > 30 and np.all(r.v[waiting] < 1e-6) and np.all(r.brake_force[waiting] == 0.0)   # at rest
+    assert r.saturations and r.saturations[0].start <= r.t[waiting][0] + 0.1
+    check = check_run(r, cycle, P)
+    assert check.ok, check.summary()
 
 
 def test_compiled_sp_runs_a_prescribed_sequence_on_the_walker():
@@ -94,3 +111,25 @@ def test_a_sequence_the_gearbox_cannot_drive_names_file_and_line(tmp_path, rows,
     for run in (simulate_inverse, forward):
         with pytest.raises(CycleError, match=rf"shifts\.csv:{line}: {fragment}"):
             run(cycle, MODELS[model])
+
+
+GENERATED = 100
+"""Markov cycles per power train run with a generated shift sequence (100 x 60 s, a few seconds)."""
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_generated_shift_sequences_are_trustworthy(model):
+    """The robustness corpus's gear-prescribed variants: Markov cycles of every profile with the
+    sequence a shift table gives them (cyclegen.with_shift_sequence at the selector's shift
+    speeds: K1 before each launch, neutral in the last 10 km/h of a stop, gears held 2 s);
+    every property of the checker holds and the gear is the prescribed one."""
+    P, failed = MODELS[model], []
+    for seed in range(GENERATED):
+        cycle = with_shift_sequence(generate_cycle(seed, 60.0, profile=PROFILES[seed % len(PROFILES)]),
+                                    P.upshift_speeds, P.downshift_speeds)
+        r = simulate_inverse(cycle, P)
+        assert np.array_equal(r.gear, _prescribed_on(r.t, cycle)), cycle.name
+        check = check_run(r, cycle, P)
+        if not check.ok:
+            failed.append(check.summary())
+    assert not failed, f"{len(failed)} of {GENERATED} fail:\n" + "\n".join(failed)

@@ -567,3 +567,57 @@ def to_csv_text(time, speed_kmh, *, comment: str | None = None) -> str:
     lines.append("time,speed")
     lines.extend(f"{float(t)!r},{float(v)!r}" for t, v in zip(time, speed_kmh))
     return "\n".join(lines) + "\n"
+
+
+def with_shift_sequence(cycle: Cycle, upshift_kmh, downshift_kmh, *, stop_kmh: float = 10.0,
+                        shortest_hold: float = 2.0, launch_lead: float = 5.0) -> Cycle:
+    """`cycle` with a gear column (prescribed gears) as a shift table would give it, from its
+    own speed: neutral at rest and in the last `stop_kmh` [km/h] of a stop (the regulation's
+    clutch-disengaged phase); first gear from `launch_lead` [s] before each launch (the
+    regulation's K1: in gear at rest, the clutch slips with the engine at idle, so the smoothed
+    cycle, which moves off up to the driver's half-width before the cycle does, can be
+    followed; a sample at rest is added where none is); up a gear where the speed over the
+    next interval passes ``upshift_kmh[g - 1]``, down where it falls below
+    ``downshift_kmh[g - 1]`` (one gear per sample), every gear held at least `shortest_hold`
+    [s] except for the neutral at a stop. A variant of any cycle for the tests of prescribed
+    gears (with the selector's shift speeds a plausible sequence).
+    """
+    up, down = np.asarray(upshift_kmh, dtype=float), np.asarray(downshift_kmh, dtype=float)
+    time, v = cycle.time, cycle.speed / KMH
+    launches = np.flatnonzero((v[:-1] == 0.0) & (v[1:] > 0.0))
+    leads = [time[i] - launch_lead for i in launches]
+    extra = [t for t, i in zip(leads, launches) if t > 0.0 and not np.any(np.isclose(time, t))
+             and (i == 0 or np.all(v[np.searchsorted(time, t) - 1: i + 1] == 0.0))]
+    if extra:           # at rest there: the speed trace does not change
+        time = np.sort(np.concatenate([time, extra]))
+        v = np.interp(time, cycle.time, cycle.speed / KMH)
+        launches = np.flatnonzero((v[:-1] == 0.0) & (v[1:] > 0.0))
+    n_gears = len(up) + 1
+    gear = np.zeros(len(v), dtype=int)
+    g, since = 0, -np.inf
+    for i in range(len(v) - 1):
+        t, top = time[i], max(v[i], v[i + 1])
+        j = i + 1
+        while j < len(v) - 1 and v[j + 1] < v[j]:
+            j += 1
+        stop_ahead = v[i + 1] < v[i] and v[i] <= stop_kmh and v[j] == 0.0     # slows down to rest
+        # ... for longer than the launch lead (a shorter stop keeps the gear: no neutral for a moment)
+        stop_ahead = stop_ahead and not any(time[j] <= time[k] < time[j] + launch_lead for k in launches)
+        launching = any(time[k] - launch_lead - 1e-9 <= t <= time[k] and np.all(v[i:k + 1] == 0.0) for k in launches)
+        held = t - since >= shortest_hold
+        if launching:
+            new = 1
+        elif top == 0.0 or stop_ahead:
+            new = 0
+        elif g == 0:
+            new = 1
+        elif held and g < n_gears and top > up[g - 1]:
+            new = g + 1
+        elif held and g > 1 and top < down[g - 2]:
+            new = g - 1
+        else:
+            new = g
+        if new != g:
+            g, since = new, t
+        gear[i] = g
+    return replace(cycle, name=f"{cycle.name}-shifts", time=time, speed=v * KMH, gear=gear, row_lines=None)

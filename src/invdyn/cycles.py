@@ -586,13 +586,15 @@ def with_rest_at_ends(cycle: Cycle, rest: float) -> Cycle:
         return cycle
     time = cycle.time - cycle.time[0] + lead
     speed, gear, lines = cycle.speed, cycle.gear, cycle.row_lines
-    if lead > 0.0:          # the idle added in neutral; a line number of the first row
+    # the idle added keeps the gear of the rest it extends (neutral, or first gear engaged before a
+    # launch), and the line number of the row next to it
+    if lead > 0.0:
         time, speed = np.concatenate(([0.0], time)), np.concatenate(([0.0], speed))
-        gear = None if gear is None else np.concatenate(([0], gear))
+        gear = None if gear is None else np.concatenate((gear[:1], gear))
         lines = None if lines is None else np.concatenate((lines[:1], lines))
     if tail > 0.0:
         time, speed = np.concatenate((time, [time[-1] + tail])), np.concatenate((speed, [0.0]))
-        gear = None if gear is None else np.concatenate((gear, [0]))
+        gear = None if gear is None else np.concatenate((gear, gear[-1:]))
         lines = None if lines is None else np.concatenate((lines, lines[-1:]))
     return Cycle(
         name=cycle.name,

@@ -1202,7 +1202,10 @@ class _Walker:
     def switch_gear(self, k, old, new, phase, clutch, x):
         """Apply a gear change at grid point k with the rules' state continuity; returns (phase, clutch, x)."""
         rules, tk = self.rules, self.t[k]
+        before = clutch
         x, clutch = rules.change_gear(x, clutch, self.ratio(old), self.ratio(new))
+        if before == "locked" and clutch == "slipping":     # a shift that leaves the engine below slip speed
+            self.stats["slip_times"].append(float(tk))
         if new == 0:
             return BRAKE, clutch, x
         if phase == SATURATED:

@@ -179,7 +179,8 @@ def _check_chatter(r: SimulationResult, out: list):
     lockups = r.stats.get("lockup_times")
     if lockups is not None:
         slips = r.stats.get("slip_times", [])
-        engagements = int(np.sum((gear[:-1] == 0) & (gear[1:] > 0)))
+        # a run that starts in gear (a cycle that prescribes first gear at rest) engaged at its start
+        engagements = int(np.sum((gear[:-1] == 0) & (gear[1:] > 0))) + int(len(gear) > 0 and gear[0] > 0)
         figures["lockups"], figures["slips"] = len(lockups), len(slips)
         if len(lockups) > engagements + len(slips):
             out.append(Finding("chatter", f"{len(lockups)} clutch lock-ups for {engagements} engagements from neutral "
