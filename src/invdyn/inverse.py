@@ -537,6 +537,8 @@ _RULES = {"SP": _PowertrainRules, "FP": _FPRules}
 #: rejoins or a clutch slips, and at 10 ms a generated stop-and-go cycle (Markov seed 144) went
 #: another way than the LSODA solution did (round trip 0.53 km/h instead of 0.04).
 CLAMPED_SUBSTEP = 1e-3
+
+
 class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
@@ -1079,16 +1081,32 @@ class _Walker:
         self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
         if k + 1 >= len(self.t):
             return self.t[-1], len(self.t), x
-        state = dict(x, **self.rules.held_states(clutch))
+        x, _, _ = self._forward(self.t[k], self.t[k + 1], x, clutch, area, 0.0, stop_at_switch=False)
+        return self.t[k + 1], k + 1, x
+
+    def _forward(self, t0, t1, x, clutch, area, ratio, stop_at_switch):
+        """The model run forward from x at t0 to t1 with the brake off and the throttle held at
+        ``area`` [m2] (drive ratio ``ratio``), on the compiled forward step; the inputs' step
+        means accumulated. Returns (the state, the clutch state at the end, the time of its
+        last switch or None); with ``stop_at_switch`` the run ends at the first switch."""
         forward = self.forward
+        state = dict(x, **self.rules.held_states(clutch))
         z = np.array([float(state[name]) for name in forward.states] + [0.0, 0.0])
-        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": 0.0}
-        forward.advance(z, self.rules.driveline_state(clutch), np.array([inputs[n] for n in forward.inputs]), self.dt)
-        steps, pa, pb, _ = self.pieces(self.t[k], self.t[k + 1])
+        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": ratio}
+        evaluations = forward.evaluations
+        end, _, t_switch = forward.advance(z, self.rules.driveline_state(clutch),
+                                           np.array([inputs[name] for name in forward.inputs]), t1 - t0,
+                                           stop_at_switch=stop_at_switch)
+        switched_at = None if t_switch is None else t0 + t_switch     # the last switch
+        t_end = switched_at if stop_at_switch and switched_at is not None else t1
+        self.stats["ode_rhs_evaluations"] += forward.evaluations - evaluations
+        self.stats["ode_solves"] += 1
+        self.stats["ode_steps"] += max(1, int(np.ceil((t_end - t0) / CLAMPED_SUBSTEP - 1e-9)))    # at least
+        steps, pa, pb, _ = self.pieces(t0, t_end)
         self.accumulate(steps, pa, pb, area, 0.0)
         x = dict(x)
         x.update({name: float(z[i]) for i, name in enumerate(forward.states)})
-        return self.t[k + 1], k + 1, x
+        return x, self.rules.clutch_of(end), switched_at
 
     # -- saturated phase
     def saturated(self, t_cur, k, gear, clutch, x, low=False):
@@ -1122,25 +1140,10 @@ class _Walker:
             t_cur, k = self.t[k], k + 1
         if k >= n:
             return self.t[-1], n, phase, gear, clutch, x
-        forward = self.forward
-        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": held["drive_ratio"]}
-        state = dict(x, **rules.held_states(clutch))
-        z = np.array([float(state[name]) for name in forward.states] + [0.0, 0.0])
-        evaluations = forward.evaluations
-        end, _, t_switch = forward.advance(z, rules.driveline_state(clutch), np.array([inputs[name] for name in forward.inputs]),
-                                           self.t[k] - t_cur, stop_at_switch=True)
-        self.stats["ode_rhs_evaluations"] += forward.evaluations - evaluations
-        self.stats["ode_solves"] += 1
-        t_end = self.t[k] if t_switch is None else t_cur + t_switch
-        self.stats["ode_steps"] += max(1, int(np.ceil((t_end - t_cur) / CLAMPED_SUBSTEP - 1e-9)))  # at least
-        steps, pa, pb, _ = self.pieces(t_cur, t_end)
-        self.accumulate(steps, pa, pb, area, 0.0)
-        x = dict(x)
-        x.update({name: float(z[i]) for i, name in enumerate(forward.states)})
-        if t_switch is not None:
-            clutch = rules.clutch_of(end)
-            self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t_end))
-            return t_end, k, phase, gear, clutch, x
+        x, clutch, t_switch = self._forward(t_cur, self.t[k], x, clutch, area, held["drive_ratio"], stop_at_switch=True)
+        if t_switch is not None:        # the driveline's own switch: record it, decide again there
+            self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t_switch))
+            return t_switch, k, phase, gear, clutch, x
         return self.t[k], k, phase, gear, clutch, x
 
     def _rejoin(self, k, mode, held, x, xi, closed):
