@@ -133,3 +133,17 @@ def test_generated_shift_sequences_are_trustworthy(model):
         if not check.ok:
             failed.append(check.summary())
     assert not failed, f"{len(failed)} of {GENERATED} fail:\n" + "\n".join(failed)
+
+
+def test_a_launch_that_reaches_wide_open_before_the_lock_up_keeps_its_step_means_in_range():
+    """US06 with first gear engaged only at each launch (no K1 lead): FP waits, then launches
+    hard through the slipping clutch and reaches wide open in the step where the clutch locks,
+    just before it does. The throttle phase ends at whichever comes first; before, it ended at
+    the lock-up and the step mean took the throttle path past wide open (A_eff = -159 x closed
+    at 135.5 s)."""
+    P = MODELS["FP"]
+    cycle = with_shift_sequence(load_cycle("US06"), P.upshift_speeds, P.downshift_speeds, launch_lead=0.0)
+    r = simulate_inverse(cycle, P)
+    check = check_run(r, cycle, P, replay=False)
+    assert not [f for f in check.findings if f.property == "inputs"], check.summary()
+    assert np.all(r.A_eff_hold >= P.throttle_area_min * (1 - 1e-9))

@@ -879,27 +879,31 @@ class _Walker:
             if j_end == j_gear and j_gear < min(j_bad, j_switch):     # a gear change: decide it on arrival
                 keep(self.t[j_gear])
                 return self.t[j_gear], j_gear, THROTTLE, gear, clutch, at(j_gear - k)
+            too_low = j_bad < hi and not above[j_bad - k]
+
+            def bound(xt, At):          # > 0 where the throttle has left its range
+                if too_low:
+                    return At - closed
+                return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
+
             if j_switch <= j_bad and j_switch < hi:                     # the clutch locks up or slips
                 def margin_at(xt, At):
                     return float(rules.switch_margin(xt, held, clutch))
 
                 t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_switch, at, margin_at)
-                keep(t_sw)
-                xs, clutch = self._switch_clutch(t_sw, xs, clutch)
-                self.start_blend(t_sw, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
-                return t_sw, j_switch, THROTTLE, gear, clutch, xs
+                # in the same step as a bound: the throttle may leave its range before the clutch
+                # switches (a launch reaching wide open just before the lock-up); then that ends it
+                if j_switch < j_bad or self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound,
+                                                      t_bracket)[0] >= t_sw:
+                    keep(t_sw)
+                    xs, clutch = self._switch_clutch(t_sw, xs, clutch)
+                    self.start_blend(t_sw, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
+                    return t_sw, j_switch, THROTTLE, gear, clutch, xs
             if j_bad < hi:
-                jj = j_bad - k
-                too_low = not above[jj]
                 new_phase = BRAKE if too_low else SATURATED
                 if j_bad == k and (decided or t_cur >= self.t[k] - 1e-9 * self.dt):
                     t_sw, xs = t_cur, x_start
                 else:
-                    def bound(xt, At):
-                        if too_low:
-                            return At - closed
-                        return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
-
                     # below closed from the phase's start (right after a brake release): the phase
                     # ends there, and the crossing search would find the way back up instead
                     _, A_start = self._throttle_path(mode, held, t_cur, eta0, np.array([t_cur]), None, from_start=True)
