@@ -135,7 +135,61 @@ def numba_target():
             "triple": triple, "cpu": cpu, "features": features}
 
 
+def _verdict_file(versions_text, needs_text):
+    """Where a fit verdict for this interpreter and these needs is kept, or None where there is
+    no such key. The key holds the interpreter (path, build, file stamp), its libpython's stamp
+    and each needed package's installed metadata (dist-info path and stamp), so an upgrade, a
+    removal or another interpreter at the same path probes again; found without importing any
+    of the packages (their import is what the probe costs: about 0.6 s for numba)."""
+    import hashlib
+    import importlib.metadata
+
+    parts = [sys.executable, sys.version, versions_text, needs_text]
+    try:
+        for path in (os.path.realpath(sys.executable), libpython()):
+            st = os.stat(path)
+            parts += [path, str(st.st_mtime_ns), str(st.st_size)]
+        for name, _ in parse_needs(needs_text):
+            where = getattr(importlib.metadata.distribution(name), "_path", None)
+            if where is None:
+                return None
+            parts += [str(where), str(os.stat(where).st_mtime_ns)]
+    except (OSError, importlib.metadata.PackageNotFoundError):
+        return None
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    digest = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:32]
+    return os.path.join(home, "invdyn", "probe", digest + ".txt")
+
+
 def main(versions_text, needs_text):
+    """Print the facts and the verdict. A fit verdict is kept (:func:`_verdict_file`) and
+    printed again without importing the packages; an unfit one is probed every time, so a
+    fixed installation counts at once."""
+    kept = _verdict_file(versions_text, needs_text)
+    try:
+        with open(kept, encoding="utf-8") as fh:
+            sys.stdout.write(fh.read())
+        sys.stdout.flush()
+        return
+    except (OSError, TypeError):
+        pass
+    lines = _probe(versions_text, needs_text)
+    text = "".join(line + "\n" for line in lines)
+    sys.stdout.write(text)
+    sys.stdout.flush()
+    if kept and lines and lines[-1] == "fit":
+        try:
+            os.makedirs(os.path.dirname(kept), exist_ok=True)
+            partial = f"{kept}.{os.getpid()}.tmp"
+            with open(partial, "w", encoding="utf-8") as fh:
+                fh.write(text)
+            os.replace(partial, kept)
+        except OSError:          # a read-only home: probe every time
+            pass
+
+
+def _probe(versions_text, needs_text):
+    """The facts and the verdict, one line each (the verdict last but for tracebacks)."""
     lowest, highest = (version_tuple(v) for v in versions_text.split("-"))
     facts = [("executable", sys.executable), ("version", sys.version.split()[0]),
              ("libpython", libpython()), ("prefix", sys.prefix), ("base_prefix", sys.base_prefix)]
@@ -161,9 +215,7 @@ def main(versions_text, needs_text):
     facts.append(("unfit" if rejects else "fit", ""))
     # last, so that a reader that keeps only the first kilobytes keeps the verdict
     facts += [("detail", line) for *_, detail in problems for line in detail.splitlines()]
-    for key, value in facts:
-        print(f"{key} {value}".rstrip().replace("\n", " "))
-    sys.stdout.flush()
+    return [f"{key} {value}".rstrip().replace("\n", " ") for key, value in facts]
 
 
 if __name__ == "__main__":

@@ -467,3 +467,40 @@ def test_python_children_exit_cleanly(fmu_paths, build_fmus, tmp_path):
         procs = list(pool.map(one, range(6)))
     assert [p.returncode for p in procs] == [0] * 6, next(p.stderr[-2000:] for p in procs if p.returncode)
     assert all("DONE" in p.stdout for p in procs)
+
+
+def test_a_fit_python_is_probed_once_until_its_packages_change(build_fmus, tmp_path):
+    """The probe keeps a fit verdict (it imports numpy, scipy and numba to give it: about 0.6 s
+    of every C host's start) and prints it again from the kept file; a change of a needed
+    package's installed metadata (an upgrade, here its stamp) makes it probe again. An unfit
+    verdict is never kept."""
+    import importlib.metadata
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+
+    def probe():
+        proc = subprocess.run([sys.executable, "-I", str(build_fmus.PYTHON_PROBE), *build_fmus._probe_arguments()],
+                              env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
+
+    first = probe()
+    assert first.splitlines()[-1] == "fit"
+    kept = list((tmp_path / "cache" / "invdyn" / "probe").glob("*.txt"))
+    assert len(kept) == 1 and kept[0].read_text() == first
+    kept[0].write_text(first + "marker\n")             # what a second probe prints comes from there
+    assert probe() == first + "marker\n"
+    numpy_info = importlib.metadata.distribution("numpy")._path
+    stamp = os.stat(numpy_info)
+    try:
+        os.utime(numpy_info, ns=(stamp.st_atime_ns, stamp.st_mtime_ns + 1_000_000_000))
+        assert probe() == first                         # probed again, not the kept file
+    finally:
+        os.utime(numpy_info, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    before = sorted((tmp_path / "cache" / "invdyn" / "probe").glob("*.txt"))
+    unfit = subprocess.run([sys.executable, "-I", str(build_fmus.PYTHON_PROBE), "3.10-3.13", "numpy>=999"],
+                           env=env, capture_output=True, text=True, timeout=300).stdout
+    assert "unfit" in unfit.splitlines() and "fit" not in unfit.splitlines()
+    assert sorted((tmp_path / "cache" / "invdyn" / "probe").glob("*.txt")) == before      # not kept
