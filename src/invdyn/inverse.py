@@ -609,8 +609,13 @@ class _Walker:
         """The driveline's own switch at t_sw (omega_e = idle there: a lock-up or the clutch
         starting to slip), recorded in the stats."""
         x, clutch = self.rules.switch(x, clutch)
-        self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t_sw))
+        self._note_switch(t_sw, clutch)
         return x, clutch
+
+    def _note_switch(self, t, clutch):
+        """A clutch that became ``clutch`` at t [s], in the stats the checker reads: a lock-up, or
+        a slip of a locked clutch (by itself or after a shift)."""
+        self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t))
 
     def ratio(self, gear):
         return float(sp.total_ratio(gear, self.P))
@@ -1110,7 +1115,7 @@ class _Walker:
         self.accumulate(steps, pa, pb, area, 0.0)
         x = dict(x)
         x.update({name: float(z[i]) for i, name in enumerate(forward.states)})
-        return x, self.rules.clutch_of(end), switched_at
+        return x, (clutch if switched_at is None else self.rules.clutch_of(end)), switched_at
 
     # -- saturated phase
     def saturated(self, t_cur, k, gear, clutch, x, low=False):
@@ -1146,7 +1151,7 @@ class _Walker:
             return self.t[-1], n, phase, gear, clutch, x
         x, clutch, t_switch = self._forward(t_cur, self.t[k], x, clutch, area, held["drive_ratio"], stop_at_switch=True)
         if t_switch is not None:        # the driveline's own switch: record it, decide again there
-            self.stats["lockup_times" if clutch == "locked" else "slip_times"].append(float(t_switch))
+            self._note_switch(t_switch, clutch)
             return t_switch, k, phase, gear, clutch, x
         return self.t[k], k, phase, gear, clutch, x
 
@@ -1212,7 +1217,7 @@ class _Walker:
         before = clutch
         x, clutch = rules.change_gear(x, clutch, self.ratio(old), self.ratio(new))
         if before == "locked" and clutch == "slipping":     # a shift that leaves the engine below slip speed
-            self.stats["slip_times"].append(float(tk))
+            self._note_switch(tk, clutch)
         if new == 0:
             return BRAKE, clutch, x
         if phase == SATURATED:
