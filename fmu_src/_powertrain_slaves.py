@@ -68,5 +68,5 @@ class PowertrainForwardSlave(SpecSlave):
         self.set_outputs(with_co2(self.stepper.outputs()))
 
     def step(self, t, h):
-        self.stepper.step(t, h, self.A_eff, self.brake_force, self.gear)
+        self.stepper.step(t, h, self.A_eff, self.brake_force, self.gear, self.road_grade)
         self.set_outputs(with_co2(self.stepper.outputs()))

@@ -32,6 +32,7 @@ PHYSICAL_UNITS: dict[str, str] = {
     "air_density": "kg/m3",
     "rolling_speed_scale": "m/s",      # speed scale of the tanh sign of rolling resistance
     "road_grade": "rad",               # an angle (the CSV's grade column is in %, not this)
+    "road_grade_hold": "rad",          # its mean over the step
     "gravity": "m/s2",
     "wheel_inertia": "kg.m2",
     "brake_hold_force": "N",

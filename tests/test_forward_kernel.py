@@ -155,7 +155,7 @@ def test_a_step_stopped_at_the_switch_continues_as_the_whole_step():
             break
     else:
         pytest.fail("the schedule has no lock-up")
-    u, h = np.array([A, F, float(sp.total_ratio(g, FP_P))]), 2 * H
+    u, h = np.array([A, F, float(sp.total_ratio(g, FP_P)), 0.0]), 2 * H      # level road
     whole = before.copy()
     assert s.kernel.advance(whole, "slipping", u, h)[0] == "locked"
     part = before.copy()

@@ -31,7 +31,7 @@ def test_nominal_is_stationary():
     assert abs(r["omega_e"]) < 1e-9
     assert r["theta_d"] == 0.0
     assert abs(r["p_i"]) < 1e-6
-    assert x["theta_d"] * P.driveshaft_stiffness == pytest.approx(P.wheel_radius * float(sp.road_load(x["v"], P)[0]))
+    assert x["theta_d"] * P.driveshaft_stiffness == pytest.approx(P.wheel_radius * float(sp.road_load(x["v"], 0.0, P)[0]))
 
 
 def test_idle_in_neutral_is_stationary():

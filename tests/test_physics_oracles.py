@@ -25,6 +25,7 @@ million times above round-off and far below every physical effect checked.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -55,8 +56,8 @@ GEAR_SPEEDS = [(1, 8.0), (1, 15.0), (2, 20.0), (2, 30.0), (3, 35.0), (3, 50.0),
 
 
 # ----------------------------------------------------------------------------- textbook physics
-def road_load(v, P):
-    """Air drag, rolling resistance and grade force at speed v >= 0. [N]
+def road_load(v, P, grade=0.0):
+    """Air drag, rolling resistance and grade force at speed v >= 0 on grade angle ``grade``. [N]
 
     The sign of the rolling resistance is the model's smooth tanh(v / rolling_speed_scale)
     (DESIGN.md: it makes standstill an equilibrium); above 2 m/s it is 1.0 in floating point,
@@ -65,8 +66,8 @@ def road_load(v, P):
     v = np.asarray(v, dtype=float)
     weight = P.vehicle_mass * P.gravity
     return (0.5 * P.air_density * P.drag_coefficient * P.frontal_area * v**2
-            + P.rolling_coefficient * weight * math.cos(P.road_grade) * np.tanh(v / P.rolling_speed_scale)
-            + weight * math.sin(P.road_grade))
+            + P.rolling_coefficient * weight * math.cos(grade) * np.tanh(v / P.rolling_speed_scale)
+            + weight * math.sin(grade))
 
 
 def drive_ratio(gear, P):
@@ -169,10 +170,11 @@ def psi_regularised(ratio, P):
     return np.where(ratio > lin, psi_isentropic(lin, P) * (1.0 - ratio) / (1.0 - lin), psi_isentropic(ratio, P))
 
 
-def steady_sp_point(v, gear, P):
-    """Constant speed v in ``gear``: wheel force, engine speed, torque, p_i and throttle area."""
+def steady_sp_point(v, gear, P, grade=0.0):
+    """Constant speed v in ``gear`` on grade angle ``grade``: wheel force, engine speed, torque,
+    p_i and throttle area."""
     ratio = float(drive_ratio(gear, P))
-    force = float(road_load(v, P))
+    force = float(road_load(v, P, grade))
     omega = float(sp_engine_speed(v, ratio, P)[0])
     torque = float(engine_torque_for(force, ratio, P))
     p = float(pressure_for_torque(omega, torque, P))
@@ -225,11 +227,13 @@ _RUNS = {}
 
 
 def inverse_run(model: str, grade: float):
-    """Inverse run of SP or FP on the staircase at ``grade``, computed once per session."""
+    """Inverse run of SP or FP on the staircase on a road of constant grade angle ``grade`` (the
+    cycle's road grade), computed once per session."""
     key = (model, grade)
     if key not in _RUNS:
-        params = (SPParams if model == "SP" else FPParams)(road_grade=grade)
-        _RUNS[key] = (params, simulate_inverse(STAIRCASE, params))
+        params = SPParams() if model == "SP" else FPParams()
+        cycle = replace(STAIRCASE, road_grade=np.full(len(STAIRCASE.time), grade)) if grade else STAIRCASE
+        _RUNS[key] = (params, simulate_inverse(cycle, params))
     return _RUNS[key]
 
 
@@ -269,30 +273,30 @@ def test_fuel_flow_is_speed_density_at_the_air_fuel_ratio(omega):
 @pytest.mark.parametrize("gear, kmh", GEAR_SPEEDS)
 def test_sp_constant_speed_traction_balance(grade, gear, kmh):
     """The engine torque the oracle says holds v on the grade gives zero acceleration forward."""
-    params = P.replace(road_grade=grade)
+    params = P
     v = kmh * KMH
-    s = steady_sp_point(v, gear, params)
+    s = steady_sp_point(v, gear, params, grade)
     assert 0.0 < s["p_i"] < params.ambient_pressure, "test point beyond wide-open throttle"
     assert s["torque"] > s["force"] * params.wheel_radius / s["ratio"]   # traction: the engine delivers more
     assert sp.engine_torque(s["omega"], s["p_i"], params) == pytest.approx(s["torque"], rel=1e-12)
     # the forward model, both entry points: dv/dt = 0 at the oracle's torque
-    assert sp.acceleration(v, s["p_i"], gear, 0.0, params) == pytest.approx(0.0, abs=ACCEL_ATOL)
+    assert sp.acceleration(v, s["p_i"], gear, 0.0, params, grade) == pytest.approx(0.0, abs=ACCEL_ATOL)
     rates = sp.MODEL.rhs({"v": v, "p_i": s["p_i"]}, {"A_eff": s["A_eff"], "brake_force": 0.0,
-                                                    "drive_ratio": s["ratio"]}, params)
+                                                    "drive_ratio": s["ratio"], "road_grade": grade}, params)
     assert rates["v"] == pytest.approx(0.0, abs=ACCEL_ATOL)
     # the wheel force the engine torque produces is the road load (1e-12: round-off of ~1e3 N)
     assert sp.traction_force(v, s["p_i"], gear, params) == pytest.approx(s["force"], rel=1e-12)
-    assert sp.road_load(v, params)[0] == pytest.approx(s["force"], rel=1e-12)
+    assert sp.road_load(v, grade, params)[0] == pytest.approx(s["force"], rel=1e-12)
 
 
 @pytest.mark.parametrize("grade", [0.0, UPHILL], ids=["level", "uphill8%"])
 @pytest.mark.parametrize("gear, kmh", GEAR_SPEEDS)
 def test_sp_generated_inverse_at_constant_speed(grade, gear, kmh):
     """The generated traction inverse (what the inverse simulation runs) at y' = y'' = 0."""
-    params = P.replace(road_grade=grade)
+    params = P
     v = kmh * KMH
-    s = steady_sp_point(v, gear, params)
-    held = {"brake_force": 0.0, "drive_ratio": s["ratio"]}
+    s = steady_sp_point(v, gear, params, grade)
+    held = {"brake_force": 0.0, "drive_ratio": s["ratio"], "road_grade": grade, "road_grade_d1": 0.0}
     Y = [[v, 0.0, 0.0]]
     x = dict(zip(sp_inverse.MODES["traction"]["solved"], sp_inverse.traction_state({}, Y, held, params)))
     # p_i ~ 1e4..1e5 Pa from an affine torque balance: round-off ~1e-11 relative
@@ -307,17 +311,17 @@ def test_sp_generated_inverse_at_constant_speed(grade, gear, kmh):
 def test_fp_constant_speed_is_an_equilibrium_of_the_locked_driveline(grade, gear, kmh):
     """FP, clutch locked, at constant speed: the engine turns at exactly i v / r, the shaft carries
     T_s = r F_road (twist T_s / k), the engine gives T_s / (i eta): every rate vanishes."""
-    params = PF.replace(road_grade=grade)
+    params = PF
     v = kmh * KMH
     ratio = float(drive_ratio(gear, params))
     omega = ratio * v / params.wheel_radius
-    force = float(road_load(v, params))
+    force = float(road_load(v, params, grade))
     torque = float(engine_torque_for(force, ratio, params))
     p = float(pressure_for_torque(omega, torque, params))
     assert 0.0 < p < params.ambient_pressure, "test point beyond wide-open throttle"
     area = float(throttle_area_for(omega, p, params))
     x = {"v": v, "omega_e": omega, "theta_d": params.wheel_radius * force / params.driveshaft_stiffness, "p_i": p}
-    u = {"A_eff": area, "brake_force": 0.0, "drive_ratio": ratio}
+    u = {"A_eff": area, "brake_force": 0.0, "drive_ratio": ratio, "road_grade": grade}
     rates = fp.rhs_locked(x, u, params)
     assert rates["v"] == pytest.approx(0.0, abs=ACCEL_ATOL)
     # engine: torques of ~1e2 N m over J_e = 0.15 kg m2, round-off ~1e-12 rad/s2
@@ -328,7 +332,7 @@ def test_fp_constant_speed_is_an_equilibrium_of_the_locked_driveline(grade, gear
         # flows balance to round-off: 1e-9 of the air flow, in Pa/s
         assert abs(rates["p_i"]) < 1e-9 * gain * cylinder_air_flow(omega, p, params)
     # the generated traction inverse (eta = omega_e) returns the same state and throttle
-    held = {"brake_force": 0.0, "drive_ratio": ratio}
+    held = {"brake_force": 0.0, "drive_ratio": ratio, "road_grade": grade, "road_grade_d1": 0.0, "road_grade_d2": 0.0}
     Y = [[v, 0.0, 0.0, 0.0]]
     state = dict(zip(fp_inverse.MODES["traction"]["solved"], fp_inverse.traction_state({"omega_e": omega}, Y, held, params)))
     assert state["v"] == v
@@ -356,16 +360,18 @@ ENGINE_BRAKING_POINTS = [(2, 30.0), (3, 50.0), (4, 70.0)]
 def engine_braking_point(model, gear, kmh):
     """Constant speed on 4 % downhill, engine braking at part throttle, physically right:
     (params, state, inputs, wheel force, engine torque)."""
-    params = (P if model == "SP" else PF).replace(road_grade=DOWNHILL)
+    params = P if model == "SP" else PF
     v = kmh * KMH
     ratio = float(drive_ratio(gear, params))
-    force = float(road_load(v, params))
+    force = float(road_load(v, params, DOWNHILL))
     omega = float(sp_engine_speed(v, ratio, params)[0]) if model == "SP" else ratio * v / params.wheel_radius
     torque = float(engine_torque_for(force, ratio, params))
     p = float(pressure_for_torque(omega, torque, params))
     x = {"v": v, "omega_e": omega, "theta_d": params.wheel_radius * force / params.driveshaft_stiffness
          if model == "FP" else 0.0, "p_i": p}
-    return params, x, {"A_eff": float(throttle_area_for(omega, p, params)), "brake_force": 0.0, "drive_ratio": ratio}, force, torque
+    u = {"A_eff": float(throttle_area_for(omega, p, params)), "brake_force": 0.0, "drive_ratio": ratio,
+         "road_grade": DOWNHILL}
+    return params, x, u, force, torque
 
 
 @pytest.mark.parametrize("model", ["SP", "FP"])
@@ -384,7 +390,7 @@ def test_engine_braking_points_are_part_throttle(model, gear, kmh):
 @pytest.mark.parametrize("gear, kmh", ENGINE_BRAKING_POINTS)
 def test_sp_engine_braking_at_constant_speed_downhill(gear, kmh):
     params, x, u, _, _ = engine_braking_point("SP", gear, kmh)
-    assert sp.acceleration(x["v"], x["p_i"], gear, 0.0, params) == pytest.approx(0.0, abs=ACCEL_ATOL)
+    assert sp.acceleration(x["v"], x["p_i"], gear, 0.0, params, DOWNHILL) == pytest.approx(0.0, abs=ACCEL_ATOL)
 
 
 @ENGINE_BRAKING_BUG
@@ -409,7 +415,7 @@ def test_inverse_simulation_holds_the_plateaus_with_the_oracle_torque(model, gra
     assert len(k) > 200
     # the smoothed cycle is exact there (compact kernel) and the inverse tracks it exactly
     np.testing.assert_allclose(result.v[k], STAIRCASE.speed_at(result.t[k]), rtol=0.0, atol=1e-9)
-    force = road_load(result.v[k], params)
+    force = road_load(result.v[k], params, grade)
     ratio = drive_ratio(result.gear[k], params)
     assert np.all(result.gear[k] > 0) and np.all(result.brake_force[k] == 0.0)
     # F_wheel = m a + road load + brake with a = 0 (1e-9: round-off of the acceleration in m a)

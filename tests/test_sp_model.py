@@ -102,7 +102,7 @@ def test_standstill_at_idle_is_an_equilibrium(gear):
 
 
 def test_road_load_zero_at_rest():
-    force, _ = sp.road_load(0.0, P)
+    force, _ = sp.road_load(0.0, 0.0, P)
     assert force == 0.0
 
 
@@ -114,9 +114,9 @@ def test_brake_at_rest_never_rolls_backwards():
     assert sp.acceleration(0.0, p_closed, 1, P.brake_hold_force, P) == 0.0
     assert sp.acceleration(0.0, p_closed, 1, 0.0, P) == 0.0
     # uphill against the brake: the grade force is below the brake force, so the car stays put
-    uphill = P.replace(road_grade=0.1)
-    assert sp.acceleration(0.0, p_idle, 0, P.brake_hold_force, uphill) == 0.0
-    assert sp.acceleration(0.0, p_idle, 0, 0.0, uphill) == 0.0
+    uphill = 0.1
+    assert sp.acceleration(0.0, p_idle, 0, P.brake_hold_force, P, uphill) == 0.0
+    assert sp.acceleration(0.0, p_idle, 0, 0.0, P, uphill) == 0.0
     # traction beyond the brake force moves the car forward: (F - F_b) / m_eff, positive
     p_high = 0.9 * P.ambient_pressure
     net = sp.traction_force(0.0, p_high, 1, P)
@@ -233,7 +233,7 @@ def test_params_out_of_range_rejected(name, value):
         SPParams(**{name: value})
 
 
-@pytest.mark.parametrize("name", ["vehicle_mass", "air_density", "road_grade"])
+@pytest.mark.parametrize("name", ["vehicle_mass", "air_density", "rolling_coefficient"])
 def test_params_nan_rejected(name):
     with pytest.raises(ValueError, match=name):
         SPParams(**{name: float("nan")})

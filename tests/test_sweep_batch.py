@@ -18,7 +18,7 @@ def _row(P):
     return batch.case_table([P])[0][0]
 
 
-@pytest.mark.parametrize("P", [sp.SPParams(), sp.SPParams(vehicle_mass=1100.0, wheel_radius=0.42, road_grade=0.02,
+@pytest.mark.parametrize("P", [sp.SPParams(), sp.SPParams(vehicle_mass=1100.0, wheel_radius=0.42, rolling_coefficient=0.013,
                                                           engine_displacement=1.6e-3)])
 def test_compiled_traction_and_braking_equal_the_generated_inverse(P):
     """Same equations, other algebraic arrangement: agreement to round-off (1e-9 relative)."""

@@ -734,7 +734,9 @@ def case_table(params: list) -> tuple:
     n = len(params)
     pp = np.empty((n, _NCOL))
     for i, P in enumerate(params):
-        pp[i, : len(_SCALARS)] = [getattr(P, name) for name in _SCALARS]
+        # the kernel runs on level road (a cycle with a road grade runs on the walker): its
+        # road_grade slot stays 0
+        pp[i, : len(_SCALARS)] = [0.0 if name == "road_grade" else getattr(P, name) for name in _SCALARS]
     ns = SimpleNamespace(**{name: pp[:, _IDX[name]] for name in _SCALARS})
     omega_idle = sp.engine_speed_at(0.0, 0.0, ns)[0]
     c1, c0, _ = sp._torque_coefficients(omega_idle, ns)
@@ -792,9 +794,10 @@ class BatchGrid:
     def __init__(self, cycle: Cycle, a: float = 5.0, dt: float = 0.1, rejoin_time: float = _SP_REJOIN):
         if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
             raise ValueError(f"dt must be in (0, 1] s, got {dt}")
-        if cycle.gear is not None:
-            raise ValueError(f"{cycle.name} prescribes its gears, and the compiled kernel has the gear selector "
-                             f"only: run it with invdyn.inverse.simulate_inverse")
+        if cycle.gear is not None or cycle.road_grade is not None:
+            raise ValueError(f"{cycle.name} {'prescribes its gears' if cycle.gear is not None else 'has a road grade'}, "
+                             f"and the compiled kernel has the gear selector on level road only: run it with "
+                             f"invdyn.inverse.simulate_inverse")
         self.cycle, self.a, self.dt, self.rejoin_time = cycle, a, dt, rejoin_time
         cyc = with_rest_at_ends(cycle, a)
         self.lead_cycle = cyc
@@ -965,9 +968,10 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
     The kernel walks the walker's phases on the same grid with the fixed-step schemes of this
     module (module docstring: the differences are the switch times inside a grid step and the
     fixed-step brake and wide-open phases). A case it cannot finish (a non-finite state) or
-    whose idle is invalid is rerun by the walker, and so is a cycle that prescribes its gears
-    (the kernel has the selector only); ``stats["engine"]`` says which ran (``"compiled"``,
-    ``"walker (fallback)"`` or ``"walker (prescribed gears)"``).
+    whose idle is invalid is rerun by the walker, and so is a cycle that prescribes its gears or
+    has a road grade (the kernel has the selector on level road only); ``stats["engine"]`` says
+    which ran (``"compiled"``, ``"walker (fallback)"``, ``"walker (prescribed gears)"`` or
+    ``"walker (road grade)"``).
 
     Parameters
     ----------
@@ -984,10 +988,11 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
         raise TypeError(f"the compiled inverse takes SPParams only, got {type(P).__name__} "
                         f"(other power trains: invdyn.inverse.simulate_inverse)")
     started = _time.perf_counter()
-    if cycle.gear is not None:      # the kernel has the gear selector only
+    if cycle.gear is not None or cycle.road_grade is not None:     # the kernel: selector, level road
         from .inverse import simulate_inverse
         r = simulate_inverse(cycle, P, a=a, dt=dt)
-        r.stats.update(engine="walker (prescribed gears)", wall_time=_time.perf_counter() - started)
+        r.stats.update(engine="walker (prescribed gears)" if cycle.gear is not None else "walker (road grade)",
+                       wall_time=_time.perf_counter() - started)
         return r
     if grid is None:
         grid = shared_grid(cycle, a, dt)
@@ -1012,7 +1017,7 @@ def _result_from_trace(grid: BatchGrid, P: sp.SPParams, trace, counts, substeps:
     t, dt, a = grid.t, grid.dt, grid.a
     omega_e = sp.engine_speed_at(v, sp.total_ratio(gear, P), P)[0]
     base_mass = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
-    F_wheel = np.where(gear > 0, base_mass * accel + sp.road_load(v, P)[0] + brake_force, 0.0)
+    F_wheel = np.where(gear > 0, base_mass * accel + sp.road_load(v, 0.0, P)[0] + brake_force, 0.0)
     fuel = sp.fuel_rate(omega_e, p_i, P)
     fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel[1:] + fuel[:-1]) * dt)])
     distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
@@ -1038,7 +1043,7 @@ def _result_from_trace(grid: BatchGrid, P: sp.SPParams, trace, counts, substeps:
     result = SimulationResult(t=t.copy(), v_ref=grid.vd0.copy(), v=v, A_eff=A_eff, brake_force=brake_force, gear=gear,
                               omega_e=omega_e, p_i=p_i, F_wheel=F_wheel, fuel_rate=fuel, fuel_mass=fuel_mass,
                               distance=distance, A_eff_hold=step_means(A_eff, A_mid),
-                              brake_force_hold=step_means(brake_force, F_mid), saturations=saturations,
-                              notes=notes, stats=stats)
+                              brake_force_hold=step_means(brake_force, F_mid), road_grade=np.zeros(len(t)),
+                              road_grade_hold=np.zeros(len(t)), saturations=saturations, notes=notes, stats=stats)
     stats["wall_time"] = _time.perf_counter() - started
     return result

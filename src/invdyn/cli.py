@@ -41,11 +41,13 @@ def _cmd_cycles(args) -> int:
     if args.name is None:
         if args.plot:
             raise ValueError("--plot needs a cycle name: invdyn cycles NEDC --plot nedc.png")
-        print(f"{'name':10s} {'duration s':>10s} {'distance km':>11s} {'max km/h':>8s} {'mean km/h':>9s}  gears")
+        print(f"{'name':10s} {'duration s':>10s} {'distance km':>11s} {'max km/h':>8s} {'mean km/h':>9s}  "
+              f"{'gears':10s}  road")
         for name in BUILTIN:
             c = load_cycle(name)
             print(f"{name:10s} {c.duration:10.0f} {c.distance / 1000:11.3f} {c.max_speed * KMH:8.1f} "
-                  f"{c.distance / c.duration * KMH:9.1f}  {'prescribed' if c.gear is not None else 'selector'}")
+                  f"{c.distance / c.duration * KMH:9.1f}  {'prescribed' if c.gear is not None else 'selector':10s}  "
+                  f"{'level' if c.road_grade is None else f'climb {c.climb:.0f} m'}")
         return 0
     c = load_cycle(args.name)
     with_rest_at_ends(c, 0.0)     # what every simulation requires of a cycle
@@ -57,9 +59,24 @@ def _cmd_cycles(args) -> int:
     print(f"  {len(c.time)} samples, moving {moving:.0f} s ({moving / c.duration * 100:.0f} %), {stops} stops")
     print(f"  tolerance band: +-{c.speed_tolerance * KMH:.2f} km/h, +-{c.time_tolerance:.1f} s")
     print("  " + _gears_summary(c))
+    print("  " + _road_summary(c))
     if args.plot:
-        _plot_series(Path(args.plot), [("cycle", c.time, c.speed * KMH, "-")], f"{c.name}", "speed [km/h]")
+        _plot_series(Path(args.plot), [("cycle", c.time, c.speed * KMH, "-")], f"{c.name}", "speed [km/h]",
+                     _road_panel(c.time, c.speed, c.road_grade))
     return 0
+
+
+def _road_summary(c) -> str:
+    """The cycle's road: level, or its climb, the net altitude change, and the mean and largest
+    grade along the distance driven."""
+    if c.road_grade is None:
+        return "road: level (no grade or altitude column)"
+    grade = 100.0 * np.tan(c.road_grade)
+    ds = 0.5 * (c.speed[1:] + c.speed[:-1]) * np.diff(c.time)          # distance per interval
+    mean = float(np.sum(0.5 * (grade[1:] + grade[:-1]) * ds) / ds.sum()) if ds.sum() > 0 else 0.0
+    i = int(np.argmax(np.abs(grade)))
+    return (f"road: climb {c.climb:.1f} m, net {c.altitude()[-1]:+.1f} m; grade mean {mean:+.2f} % over the distance, "
+            f"largest {grade[i]:+.2f} % at t = {c.time[i]:g} s")
 
 
 def _gears_summary(c) -> str:
@@ -115,23 +132,21 @@ def _write_table(path: Path, columns: dict, units: dict):
     print(f"wrote {path}")
 
 
-def _plot_series(path: Path, series, title, ylabel, lower=None):
+def _plot_series(path: Path, series, title, ylabel, *lower):
+    """A figure of ``series`` [(label, t, y, style)] above the panels ``lower`` [(ylabel, series)];
+    a None panel is left out."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = 1 if lower is None else 2
-    fig, axes = plt.subplots(panels, 1, sharex=True, figsize=(11, 3.2 * panels + 0.6), squeeze=False)
-    for label, t, y, style in series:
-        axes[0, 0].plot(t, y, style, label=label, lw=1)
-    axes[0, 0].set_ylabel(ylabel)
-    axes[0, 0].legend()
-    if lower is not None:
-        for label, t, y, style in lower[1]:
-            axes[1, 0].plot(t, y, style, label=label, lw=1)
-        axes[1, 0].set_ylabel(lower[0])
-        axes[1, 0].legend()
+    panels = [(ylabel, series), *(p for p in lower if p is not None)]
+    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(11, 3.2 * len(panels) + 0.6), squeeze=False)
+    for ax, (label_y, rows) in zip(axes[:, 0], panels):
+        for label, t, y, style in rows:
+            ax.plot(t, y, style, label=label, lw=1)
+        ax.set_ylabel(label_y)
+        ax.legend()
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle(title)
     fig.tight_layout()
@@ -140,9 +155,23 @@ def _plot_series(path: Path, series, title, ylabel, lower=None):
     print(f"wrote {path}")
 
 
-def _plot(path: Path, t, v_ref, v, A_eff, title: str):
-    _plot_series(path, [("reference", t, np.asarray(v_ref) * KMH, "-"), ("vehicle", t, np.asarray(v) * KMH, "--")],
-                 title, "speed [km/h]", ("A_eff [mm2]", [("A_eff", t, np.asarray(A_eff) * 1e6, "-")]))
+def _road_panel(t, v, road_grade):
+    """The altitude gained along a run [m] (the integral of v sin(road_grade)) as a plot panel, and
+    the grade on a second axis of it; None on level road."""
+    if road_grade is None or not np.any(np.asarray(road_grade) != 0.0):
+        return None
+    t, rise = np.asarray(t, dtype=float), np.asarray(v, dtype=float) * np.sin(np.asarray(road_grade, dtype=float))
+    altitude = np.concatenate([[0.0], np.cumsum(0.5 * (rise[1:] + rise[:-1]) * np.diff(t))])
+    return ("altitude [m], grade [%]", [("altitude gained", t, altitude, "-"),
+                                        ("grade", t, 100.0 * np.tan(np.asarray(road_grade, dtype=float)), ":")])
+
+
+def _plot(path: Path, result, title: str):
+    t = result.t
+    _plot_series(path, [("reference", t, np.asarray(result.v_ref) * KMH, "-"),
+                        ("vehicle", t, np.asarray(result.v) * KMH, "--")],
+                 title, "speed [km/h]", ("A_eff [mm2]", [("A_eff", t, np.asarray(result.A_eff) * 1e6, "-")]),
+                 _road_panel(t, result.v, result.road_grade))
 
 
 def _run_case(model, cycle_name, method, settings, dt):
@@ -239,7 +268,7 @@ def _cmd_simulate(args) -> int:
                 cols[n], units[n] = value, unit
         _write_table(Path(out), cols, units)
     if args.plot:
-        _plot(Path(args.plot), result.t, result.v_ref, result.v, result.A_eff, f"{args.model} {args.method}, {cycle.name}")
+        _plot(Path(args.plot), result, f"{args.model} {args.method}, {cycle.name}")
     return 0
 
 
@@ -257,7 +286,7 @@ def _cmd_check(args) -> int:
     for note in result.notes:
         print("  " + note)
     if args.plot:
-        _plot(Path(args.plot), result.t, result.v_ref, result.v, result.A_eff, f"{args.model} inverse, {cycle.name}")
+        _plot(Path(args.plot), result, f"{args.model} inverse, {cycle.name}")
     return 0 if check.ok else 1
 
 
@@ -284,7 +313,8 @@ def _cmd_compare(args) -> int:
                      [("cycle", inv.t, cyc.speed_at(inv.t) * KMH, ":"), ("inverse", inv.t, inv.v * KMH, "-"),
                       ("forward (PID)", fwd.t, fwd.v * KMH, "--")],
                      f"{args.model} on {cycle.name}: inverse {f_inv:.3f} vs forward {f_fwd:.3f} L/100 km", "speed [km/h]",
-                     ("A_eff [mm2]", [("inverse", inv.t, inv.A_eff * 1e6, "-"), ("forward", fwd.t, fwd.A_eff * 1e6, "--")]))
+                     ("A_eff [mm2]", [("inverse", inv.t, inv.A_eff * 1e6, "-"), ("forward", fwd.t, fwd.A_eff * 1e6, "--")]),
+                     _road_panel(inv.t, inv.v, inv.road_grade))
     return 0
 
 
@@ -343,11 +373,16 @@ def _cmd_report(args) -> int:
 
 def forward_input_signal(inverse) -> np.ndarray:
     """fmpy input signal for the forward FMU from the inverse FMU's recorded outputs."""
-    signal = np.zeros(len(inverse), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32)])
+    signal = np.zeros(len(inverse), dtype=[("time", float), ("A_eff", float), ("brake_force", float), ("gear", np.int32),
+                                           ("road_grade", float)])
     names = inverse.dtype.names
     for name in signal.dtype.names:
-        # the step means where recorded: the forward FMU holds each input over its step
-        signal[name] = inverse[name + "_hold"] if name + "_hold" in names else inverse[name]
+        # the step means where recorded: the forward FMU holds each input over its step; a
+        # recording without the road grade was made on level road (it stays 0)
+        if name + "_hold" in names or name in names:
+            signal[name] = inverse[name + "_hold"] if name + "_hold" in names else inverse[name]
+        elif name != "road_grade":
+            raise ValueError(f"the inverse recording has no {name!r} (nor {name}_hold) for the forward FMU's input")
     return signal
 
 
@@ -438,7 +473,8 @@ def _cmd_fmu_run(args) -> int:
         _write_table(Path(args.csv), columns, units)
     if args.plot:
         _plot_series(Path(args.plot), series, f"{inverse_fmu.name}, {cycle.name}", "speed [km/h]",
-                     ("A_eff [mm2]", [("A_eff", inv["time"], inv["A_eff"] * 1e6, "-")]))
+                     ("A_eff [mm2]", [("A_eff", inv["time"], inv["A_eff"] * 1e6, "-")]),
+                     _road_panel(inv["time"], inv["v"], inv["road_grade"]))
     return 0
 
 

@@ -6,7 +6,8 @@ it for a model of your own. The tests check that the committed modules are up to
 
 Every generated function takes ``(x, Y, held, P)``, positionally: ``x`` maps state names to
 values, ``Y[i][k]`` is the k-th time derivative of output i, ``held`` maps the mode's held
-inputs and held states to values, ``P`` is the parameter dataclass. Values may be floats or
+inputs, held states and the disturbances and their time derivatives (``road_grade``,
+``road_grade_d1``, ...; absent ones are 0) to values, ``P`` is the parameter dataclass. Values may be floats or
 numpy arrays (everything is elementwise). Per mode ``<m>`` the module defines
 
 * ``<m>_state``: psi^-1, the non-eta states from (eta, Y) (absent if not explicit),
@@ -50,6 +51,7 @@ def _function(name: str, doc: str, exprs: list, analysis: ModeAnalysis) -> str:
     model = analysis.model
     params = set(analysis_param_names(model))
     held = set(analysis.held_inputs) | set(analysis.mode.held_states)
+    disturbances = set(model.disturbances) | set(analysis.disturbance_rates)
     # the arguments are underscored so that no model symbol (a state called x) can shadow them
     lines = [f"def {name}(_x, _Y, _held, _P):", f'    """{doc}"""']
     for s in sorted(used):
@@ -57,6 +59,8 @@ def _function(name: str, doc: str, exprs: list, analysis: ModeAnalysis) -> str:
             continue
         if s in model.state_names and s not in held:
             lines.append(f"    {s} = _x[{s!r}]")
+        elif s in disturbances:     # absent: level road (a disturbance of 0, constant)
+            lines.append(f"    {s} = _held.get({s!r}, 0.0)")
         elif s in held:
             lines.append(f"    {s} = _held[{s!r}]")
         elif s.startswith("y") and "_" in s and s[1:].split("_")[0].isdigit():
@@ -110,7 +114,7 @@ def generate_source(model: ModelDefinition) -> str:
         affine = a.zero_dynamics_jacobian is not None and not any(
             e.has(*eta_syms) for e in a.zero_dynamics_jacobian) if a.eta else False
         meta = {"relative_degree": a.relative_degree, "eta": a.eta, "eta_affine": affine, "free": tuple(mode.free),
-                "held_inputs": a.held_inputs, "held_states": tuple(mode.held_states), "states": a.states,
+                "held_inputs": a.held_inputs, "disturbance_rates": a.disturbance_rates, "held_states": tuple(mode.held_states), "states": a.states,
                 "solved": tuple(a.solved) if a.solved is not None else None}
         parts.append(f"MODES[{m!r}] = {meta!r}\n")
     return "".join(parts)

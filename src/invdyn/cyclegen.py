@@ -5,7 +5,9 @@ bring. A cycle is a list of :class:`Manoeuvre` s; :func:`render` turns any such 
 :class:`~invdyn.cycles.Cycle`; :func:`markov_manoeuvres` draws realistic lists from a Markov
 chain of driving states; :func:`generate_cycle` does both from a seed.
 :func:`with_logging_artefacts` and :func:`to_csv_text` make the raw file a GPS logger would
-write (noise, dropouts, repeated timestamps) to test the loader.
+write (noise, dropouts, repeated timestamps) to test the loader. :func:`with_shift_sequence`
+gives any cycle a prescribed gear sequence, :func:`with_hills` a seeded hilly road
+(:func:`with_road_profile`: any grade profile along the distance).
 
 The cycles stress the gear selector, clutch and brake/throttle switching: crawling at
 2-10 km/h and re-accelerating without a stop, stops of 1-3 s, long idles, accelerations up
@@ -620,4 +622,45 @@ def with_shift_sequence(cycle: Cycle, upshift_kmh, downshift_kmh, *, stop_kmh: f
         if new != g:
             g, since = new, t
         gear[i] = g
-    return replace(cycle, name=f"{cycle.name}-shifts", time=time, speed=v * KMH, gear=gear, row_lines=None)
+    grade = None if cycle.road_grade is None else np.interp(time, cycle.time, cycle.road_grade)
+    return replace(cycle, name=f"{cycle.name}-shifts", time=time, speed=v * KMH, gear=gear, row_lines=None,
+                   road_grade=grade)
+
+
+# --------------------------------------------------------------------------- roads
+
+
+def with_road_profile(cycle: Cycle, distance_m, grade_pct, *, name: str | None = None) -> Cycle:
+    """`cycle` driven on a road whose grade [%] is given along its length: the grade at each
+    sample is the profile's at the distance the cycle's own speed trace has covered by then
+    (linear between the profile's breakpoints ``distance_m`` [m], held beyond its ends), linear
+    in time between samples like the speed. The road grade column a file of the route would have.
+    """
+    distance_m, grade_pct = np.asarray(distance_m, dtype=float), np.asarray(grade_pct, dtype=float)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (cycle.speed[1:] + cycle.speed[:-1]) * np.diff(cycle.time))])
+    grade = np.arctan(np.interp(s, distance_m, grade_pct) / 100.0)
+    return replace(cycle, name=name or f"{cycle.name}-road", road_grade=grade)
+
+
+def hilly_road(seed: int, length_m: float, *, max_grade: float = 6.0,
+               hill_m: tuple[float, float] = (150.0, 1200.0)) -> tuple[np.ndarray, np.ndarray]:
+    """A seeded road profile: breakpoints every `hill_m` [m] (drawn uniformly) with grades drawn
+    uniformly in [-`max_grade`, `max_grade`] [%], linear in between; level at its start.
+
+    Returns
+    -------
+    distance [m], grade [%]: the breakpoints, covering at least `length_m`.
+    """
+    rng = np.random.default_rng(int(seed))
+    distance, grade = [0.0], [0.0]
+    while distance[-1] < length_m:
+        distance.append(distance[-1] + _u(rng, *hill_m))
+        grade.append(_u(rng, -max_grade, max_grade))
+    return np.array(distance), np.array(grade)
+
+
+def with_hills(cycle: Cycle, seed: int, *, max_grade: float = 6.0) -> Cycle:
+    """`cycle` on a seeded hilly road (:func:`hilly_road` as long as the cycle's distance), named
+    ``<name>-hills-s<seed>``: the hilly variant of any cycle for the robustness tests."""
+    distance, grade = hilly_road(seed, cycle.distance + 1.0, max_grade=max_grade)
+    return with_road_profile(cycle, distance, grade, name=f"{cycle.name}-hills-s{int(seed)}")

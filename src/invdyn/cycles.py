@@ -13,6 +13,13 @@ a header line naming the columns; then one data row per sample.
   clutch disengaged), a whole number >= 0; where it is given the inverse and the forward
   driver follow it instead of the speed-based selector (the power-train model checks it
   against its gearbox: :func:`invdyn.sp.check_prescribed_gears`).
+- ``grade`` [%] or ``altitude`` [m] (optional, at most one of the two): the road's grade
+  (rise over run x 100, positive uphill) at each sample, linear in time between samples like
+  the speed; or the altitude, from which the grade along the distance driven is derived
+  (:func:`grade_from_altitude`: the slope of a least-squares line through the altitude over
+  :data:`ALTITUDE_WINDOW` of distance and at least the neighbouring samples, not a difference
+  of neighbouring samples, so that a logger's altitude noise does not become grade). Grades steeper than :data:`MAX_GRADE` are
+  refused.
 - Column names are matched case-insensitively after stripping white space; other columns
   are ignored. A UTF-8 byte-order mark is tolerated.
 
@@ -48,6 +55,14 @@ TOL_MPH2 = 2.0 * MPH
 
 TIME_TOLERANCE = 1.0
 """Time tolerance of all built-in cycles. [s]"""
+
+MAX_GRADE = 30.0
+"""Steepest grade a cycle may give, up or down: steeper than any public road. [%]"""
+
+ALTITUDE_WINDOW = 100.0
+"""Distance over which an altitude column is fitted to give the grade at a sample (centred on
+it): long enough to average out a GPS logger's metre of altitude noise (1 m over 100 m is 1 %),
+short enough for a road's grade changes. [m]"""
 
 
 class CycleError(ValueError):
@@ -89,6 +104,9 @@ class Cycle:
         gear selector chooses.
     row_lines
         Line number in `source` of each sample (None if unknown), for error messages.
+    road_grade
+        The road grade angle at each sample, linear in time between samples, positive uphill
+        (from the file's ``grade`` or ``altitude`` column), or None: level road. [rad]
     """
 
     name: str
@@ -102,6 +120,7 @@ class Cycle:
     first_row_line: int = field(default=0, repr=False)
     gear: np.ndarray | None = field(default=None, repr=False)
     row_lines: np.ndarray | None = field(default=None, repr=False)
+    road_grade: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         time = np.array(self.time, dtype=np.float64)
@@ -130,6 +149,14 @@ class Cycle:
             column = column.astype(np.int64)
             column.flags.writeable = False
             object.__setattr__(self, name, column)
+        if self.road_grade is not None:
+            grade = np.array(self.road_grade, dtype=np.float64)
+            limit = math.atan(MAX_GRADE / 100.0)
+            if grade.shape != time.shape or not np.all(np.isfinite(grade)) or np.any(np.abs(grade) > limit * (1 + 1e-12)):
+                raise CycleError(f"{where}: road_grade must be finite angles within +-{limit:.4f} rad "
+                                 f"({MAX_GRADE:g} %), one per sample")
+            grade.flags.writeable = False
+            object.__setattr__(self, "road_grade", grade)
         time.flags.writeable = False
         speed.flags.writeable = False
         object.__setattr__(self, "time", time)
@@ -175,6 +202,23 @@ class Cycle:
         t = np.asarray(t, dtype=np.float64)
         j = np.searchsorted(self.time, t + 1e-9 * max(1.0, abs(float(self.time[-1]))), side="right") - 1
         return np.where(j >= 0, self.gear[np.clip(j, 0, len(self.gear) - 1)], 0)
+
+    def altitude(self) -> np.ndarray:
+        """Altitude gained at each sample along the speed trace over the road grade (0 on level
+        road): the integral of v sin(theta), both linear between samples, by Simpson's rule
+        (exact for the product of two linear functions, to sin theta ~ theta). [m]"""
+        if self.road_grade is None:
+            return np.zeros(len(self.time))
+        v, g = self.speed, self.road_grade
+        rise = v * np.sin(g)
+        mid = 0.5 * (v[1:] + v[:-1]) * np.sin(0.5 * (g[1:] + g[:-1]))
+        steps = (rise[:-1] + 4.0 * mid + rise[1:]) * np.diff(self.time) / 6.0
+        return np.concatenate([[0.0], np.cumsum(steps)])
+
+    @property
+    def climb(self) -> float:
+        """Total ascent: the altitude gained on every uphill stretch, summed. [m]"""
+        return float(np.sum(np.maximum(np.diff(self.altitude()), 0.0)))
 
     def line_of(self, index: int) -> str:
         """``"<file>:<line>"`` of sample `index` (the file or the name where unknown)."""
@@ -272,6 +316,7 @@ def load_cycle(
 
 _TIME_COLUMN = "time"
 _GEAR_COLUMN = "gear"
+_ROAD_COLUMNS = ("grade", "altitude")
 _SPEED_COLUMNS = {"speed": KMH, "speed_mps": 1.0}
 """Accepted speed column name -> factor to m/s."""
 
@@ -319,14 +364,14 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _parse_header(where: str, number: int, line: str) -> tuple[int, int, float, int, int | None]:
-    """Locate the time, speed and (optional) gear columns in the header line.
+def _parse_header(where: str, number: int, line: str) -> tuple:
+    """Locate the time, speed and (optional) gear, grade or altitude columns in the header line.
 
     Returns
     -------
     tuple
         (time column index, speed column index, speed factor to m/s, number of columns,
-        gear column index or None)
+        gear column index or None, (road column name, its index) or None)
     """
     names = [f.lower() for f in _split(line)]
     at = f"{where}:{number}: "
@@ -365,7 +410,12 @@ def _parse_header(where: str, number: int, line: str) -> tuple[int, int, float, 
     if names.count(_GEAR_COLUMN) > 1:
         raise CycleError(f"{at}column 'gear' appears more than once")
     i_gear = names.index(_GEAR_COLUMN) if _GEAR_COLUMN in names else None
-    return names.index(_TIME_COLUMN), names.index(speed_name), _SPEED_COLUMNS[speed_name], len(names), i_gear
+    road = [n for n in _ROAD_COLUMNS if n in names]
+    if len(road) > 1 or any(names.count(n) > 1 for n in road):
+        raise CycleError(f"{at}give the road as one column, 'grade' [%] or 'altitude' [m], not {' and '.join(road)}")
+    road_column = (road[0], names.index(road[0])) if road else None
+    return (names.index(_TIME_COLUMN), names.index(speed_name), _SPEED_COLUMNS[speed_name], len(names), i_gear,
+            road_column)
 
 
 def _parse_value(at: str, column: str, text: str) -> float:
@@ -460,7 +510,8 @@ def read_cycle_csv(
         For any fault, with the file and line number when a line is at fault.
     """
     where, header_number, header, lines = _open_table(path, CycleError)
-    i_time, i_speed, factor, n_columns, i_gear = _parse_header(where, header_number, header)
+    i_time, i_speed, factor, n_columns, i_gear, road_column = _parse_header(where, header_number, header)
+    road: list[float] = []
 
     times: list[float] = []
     speeds: list[float] = []
@@ -491,6 +542,13 @@ def read_cycle_csv(
             if g < 0.0 or g != round(g):
                 raise CycleError(f"{at}gear {fields[i_gear]!r} is not a whole number >= 0 (0 = neutral)")
             gears.append(int(round(g)))
+        if road_column is not None:
+            column, i_road = road_column
+            value = _parse_value(at, column, fields[i_road])
+            if column == "grade" and abs(value) > MAX_GRADE:
+                raise CycleError(f"{at}grade {fields[i_road]} % is steeper than any road (at most {MAX_GRADE:g} % "
+                                 f"up or down; the column is in per cent, rise over run x 100)")
+            road.append(value)
         if not times:
             first_row_line = number
         times.append(t)
@@ -501,10 +559,17 @@ def read_cycle_csv(
         raise CycleError(
             f"{where}:{previous_number}: a cycle needs at least 2 data rows, found {len(times)}"
         )
+    road_grade = None
+    if road_column is not None and road_column[0] == "grade":
+        road_grade = np.arctan(np.array(road) / 100.0)
+    elif road_column is not None:
+        road_grade = grade_from_altitude(np.array(times), np.array(speeds), np.array(road), where=where,
+                                         lines=np.array(numbers))
     return Cycle(
         name=name if name is not None else Path(where).stem,
         time=np.array(times),
         speed=np.array(speeds),
+        road_grade=road_grade,
         source=where,
         speed_tolerance=speed_tolerance,
         time_tolerance=time_tolerance,
@@ -585,17 +650,19 @@ def with_rest_at_ends(cycle: Cycle, rest: float) -> Cycle:
     if lead == 0.0 and tail == 0.0:
         return cycle
     time = cycle.time - cycle.time[0] + lead
-    speed, gear, lines = cycle.speed, cycle.gear, cycle.row_lines
+    speed, gear, lines, grade = cycle.speed, cycle.gear, cycle.row_lines, cycle.road_grade
     # the idle added keeps the gear of the rest it extends (neutral, or first gear engaged before a
-    # launch), and the line number of the row next to it
+    # launch), the grade of the road it stands on, and the line number of the row next to it
     if lead > 0.0:
         time, speed = np.concatenate(([0.0], time)), np.concatenate(([0.0], speed))
         gear = None if gear is None else np.concatenate((gear[:1], gear))
         lines = None if lines is None else np.concatenate((lines[:1], lines))
+        grade = None if grade is None else np.concatenate((grade[:1], grade))
     if tail > 0.0:
         time, speed = np.concatenate((time, [time[-1] + tail])), np.concatenate((speed, [0.0]))
         gear = None if gear is None else np.concatenate((gear, gear[-1:]))
         lines = None if lines is None else np.concatenate((lines, lines[-1:]))
+        grade = None if grade is None else np.concatenate((grade, grade[-1:]))
     return Cycle(
         name=cycle.name,
         time=time,
@@ -608,7 +675,60 @@ def with_rest_at_ends(cycle: Cycle, rest: float) -> Cycle:
         first_row_line=cycle.first_row_line,
         gear=gear,
         row_lines=lines,
+        road_grade=grade,
     )
+
+
+def grade_from_altitude(time, speed, altitude, *, window: float = ALTITUDE_WINDOW, where: str = "",
+                        lines=None) -> np.ndarray:
+    """The road grade angle at each sample from an altitude trace, along the distance driven.
+
+    The distance comes from the speed (trapezoidal, exact for a speed linear between samples);
+    the grade at a sample is the slope of the least-squares line through all samples within
+    ``window`` / 2 of its distance and at least its two neighbours (samples at rest share a
+    distance and all count), so that noise in the altitude averages out instead of being
+    differentiated. Where the window holds no spread of distance (the vehicle never moves) the
+    grade is 0.
+
+    Parameters
+    ----------
+    time, speed, altitude
+        Samples [s], [m/s], [m].
+    window
+        Distance the fit spans, centred on each sample. [m]
+
+    Raises
+    ------
+    CycleError
+        Where the derived grade is steeper than :data:`MAX_GRADE` (naming the line).
+    """
+    time, speed, altitude = (np.asarray(a, dtype=float) for a in (time, speed, altitude))
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(time))])
+    # the samples within window / 2, and at least both neighbours (sparse samples, where the
+    # window would hold a sample alone, still see the climb between them)
+    k = np.arange(len(s))
+    lo = np.minimum(np.searchsorted(s, s - 0.5 * window, side="left"), np.maximum(k - 1, 0))
+    hi = np.maximum(np.searchsorted(s, s + 0.5 * window, side="right"), np.minimum(k + 2, len(s)))
+    # sums over each window from cumulative sums, centred on the sample for round-off
+    def window_sum(values):
+        c = np.concatenate([[0.0], np.cumsum(values)])
+        return c[hi] - c[lo]
+    n = (hi - lo).astype(float)
+    ds = s - s.mean()
+    dh = altitude - altitude.mean()
+    sum_s, sum_h = window_sum(ds), window_sum(dh)
+    sxx = window_sum(ds * ds) - sum_s * sum_s / n
+    sxy = window_sum(ds * dh) - sum_s * sum_h / n
+    spread = sxx > 1e-9 * window * window * n
+    slope = np.where(spread, sxy / np.where(spread, sxx, 1.0), 0.0)
+    steep = np.flatnonzero(np.abs(slope) > MAX_GRADE / 100.0)
+    if steep.size:
+        i = steep[0]
+        line = f":{int(lines[i])}" if lines is not None else ""
+        raise CycleError(f"{where}{line}: the altitude climbs {100 * slope[i]:+.1f} % over {window:g} m of distance "
+                         f"around here, steeper than any road (at most {MAX_GRADE:g} %): is the altitude in metres "
+                         f"and the speed right?")
+    return np.arctan(slope)
 
 
 def rest_notes(cycle: Cycle, a: float) -> list[str]:

@@ -259,3 +259,45 @@ class SignalSmoother:
         out = self._driver.derivatives(t, max_order)
         out[0] = out[0] + self.first
         return out
+
+
+class SmoothedSignal:
+    """A known signal of time other than the speed (the road grade) smoothed with the driver's
+    kernel, so that its time derivatives, which the inversion needs where it enters the
+    equations, are analytic like v_d's.
+
+    ``values`` are linear between the breakpoints ``time`` [s]; the signal holds its first value
+    before the start and its last after the end (the speed is at rest there instead).
+    """
+
+    def __init__(self, time, values, a: float = 5.0):
+        values = np.asarray(values, dtype=float)
+        self.start = float(values[0])
+        self._driver = ImplicitDriver(time, values - self.start, a)
+
+    def derivatives(self, t, max_order: int = 2) -> list:
+        """[w_d, w_d', ..., w_d^(max_order)] at the times ``t`` [s]."""
+        out = self._driver.derivatives(t, max_order)
+        out[0] = out[0] + self.start
+        return out
+
+    def step_means(self, t) -> np.ndarray:
+        """The mean over every step of the grid ``t`` [s] (3-point Gauss-Legendre: for steps much
+        shorter than the kernel far more accurate than the signal itself); the last entry is the
+        value there. What a forward model that holds its inputs over a step is fed."""
+        t = np.asarray(t, dtype=float)
+        out = self.derivatives(t, 0)[0]
+        if len(t) > 1:
+            nodes = t[:-1, None] + np.diff(t)[:, None] * _GAUSS_NODES
+            out[:-1] = self.derivatives(nodes.ravel(), 0)[0].reshape(nodes.shape) @ _GAUSS_WEIGHTS
+        return out
+
+
+_GAUSS_NODES = 0.5 + np.array([-1.0, 0.0, 1.0]) * np.sqrt(15.0) / 10.0
+_GAUSS_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 18.0
+
+
+def smoothed_grade(cycle, a: float = 5.0) -> SmoothedSignal | None:
+    """The road grade of ``cycle`` [rad] (its ``road_grade``) smoothed with the kernel of
+    half-width ``a`` [s], or None for a cycle on level road."""
+    return None if cycle.road_grade is None else SmoothedSignal(cycle.time, cycle.road_grade, a)

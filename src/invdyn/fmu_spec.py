@@ -27,7 +27,7 @@ from typing import Mapping
 
 from .fp import FPParams
 from .results import CO2_FROM_FUEL, FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
-from .sp import SPParams
+from .sp import MAX_ROAD_GRADE, SPParams
 
 BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
 """The SI base units of an FMI 2.0 ``BaseUnit`` element, in schema order."""
@@ -324,9 +324,10 @@ INVERSE = FmuSpec(
     ),
     variables=(
         Var("cycle", "parameter", "fixed", "String", None,
-            "Drive cycle: built-in name (NEDC, UDDS, FTP75, HWFET, US06, WLTC3b) or path of a CSV "
-            "file (time [s], speed [km/h] or speed_mps [m/s]); a relative path is resolved "
-            "against the host's working directory", start="NEDC"),
+            "Drive cycle: built-in name (NEDC, NEDC_gears, UDDS, FTP75, HWFET, US06, WLTC3b) or path of a "
+            "CSV file (time [s], speed [km/h] or speed_mps [m/s]; optional gear (prescribed, 0 = neutral) "
+            "and grade [%] or altitude [m]); a relative path is resolved against the host's working "
+            "directory", start="NEDC"),
         Var("a", "parameter", "fixed", "Real", "s",
             "Tracking time constant of the implicit driver: half-width of the smoothing kernel",
             start=5.0, min=0.1, max=60.0),
@@ -350,7 +351,7 @@ FORWARD = FmuSpec(
     model_identifier="StiffPowertrainForward",
     description=(
         "Stiff power train (Froberg & Nielsen 2008, SP), forward dynamic simulation: throttle "
-        "area, brake force and gear in, vehicle and engine states out; starts at rest, idling."
+        "area, brake force, gear and road grade in, vehicle and engine states out; starts at rest, idling."
     ),
     variables=(
         Var("A_eff", "input", "continuous", "Real", "m2",
@@ -360,6 +361,9 @@ FORWARD = FmuSpec(
             "Brake force at the wheels, >= 0, opposing motion", start=0.0, min=0.0),
         Var("gear", "input", "discrete", "Integer", None,
             "Engaged gear; 0 = neutral, clutch open", start=0, min=0, max=SPParams().n_gears),
+        Var("road_grade", "input", "continuous", "Real", "rad",
+            "Road grade angle, positive uphill (connect the inverse FMU's road_grade_hold, or road_grade); "
+            "0: level road", start=0.0, min=-MAX_ROAD_GRADE, max=MAX_ROAD_GRADE),
         *sp_parameter_vars(),
         Var("v", "output", "continuous", "Real", "m/s", "Vehicle speed"),
         Var("omega_e", "output", "continuous", "Real", "rad/s", "Engine speed"),
@@ -393,10 +397,10 @@ FP_FORWARD = FmuSpec(
     model_identifier="FlexiblePowertrainForward",
     description=(
         "Flexible power train (Froberg & Nielsen 2008, FP), forward dynamic simulation: throttle "
-        "area, brake force and gear in, vehicle, engine and driveshaft states out; starts at rest "
+        "area, brake force, gear and road grade in, vehicle, engine and driveshaft states out; starts at rest "
         "in neutral, idling, the clutch slipping at launch and locking when the speeds meet."
     ),
-    variables=(*FORWARD.variables[:3], *sp_parameter_vars(params_type=FPParams),
+    variables=(*FORWARD.inputs, *sp_parameter_vars(params_type=FPParams),
                *(v for v in FORWARD.variables if v.causality == "output"),
                Var("theta_d", "output", "continuous", "Real", "rad",
                    "Driveshaft twist at the wheels (both shafts together)")),

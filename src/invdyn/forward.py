@@ -18,6 +18,7 @@ from scipy.integrate import solve_ivp
 
 from . import sp
 from .cycles import Cycle, with_rest_at_ends
+from .driver import smoothed_grade
 from .forward_kernel import MAX_SUBSTEP, DrivelineStepper
 from .results import SimulationResult
 from .tracking import check_tracking
@@ -25,17 +26,20 @@ from .tracking import check_tracking
 _ATOL = np.array([1e-7, 1e-2, 1e-10, 1e-6])   # v [m/s], p_i [Pa], fuel [kg], distance [m]
 
 
-def model_rhs(v, p, A_eff, brake_force, gear, P: sp.SPParams):
-    """(dv/dt, dp_i/dt, fuel rate, dx/dt) of the forward model."""
+def model_rhs(v, p, A_eff, brake_force, gear, P: sp.SPParams, road_grade=0.0):
+    """(dv/dt, dp_i/dt, fuel rate, dx/dt) of the forward model on a road of grade ``road_grade`` [rad]."""
     omega = sp.engine_speed(v, gear, P)[0]
-    return (float(sp.acceleration(v, p, gear, brake_force, P)),
+    return (float(sp.acceleration(v, p, gear, brake_force, P, road_grade)),
             float(sp.manifold_pressure_rate(omega, p, A_eff, P)),
             float(sp.fuel_rate(omega, p, P)),
             float(v))
 
 
-def check_inputs(A_eff, brake_force, gear, P: sp.SPParams):
+def check_inputs(A_eff, brake_force, gear, P: sp.SPParams, road_grade=0.0):
     """Raise ValueError for inputs outside their physical range."""
+    if not (np.isfinite(road_grade) and abs(road_grade) <= sp.MAX_ROAD_GRADE):
+        raise ValueError(f"road_grade = {road_grade} rad outside [-{sp.MAX_ROAD_GRADE}, {sp.MAX_ROAD_GRADE}] rad "
+                         f"(a 30 % grade; the angle in radians, not per cent)")
     if not (np.isfinite(A_eff) and 0.0 <= A_eff <= 1.5 * P.throttle_area_max):
         raise ValueError(f"A_eff = {A_eff} m2 outside [0, {1.5 * P.throttle_area_max:g}] m2")
     if not (np.isfinite(brake_force) and brake_force >= 0.0):
@@ -92,28 +96,28 @@ class SPForwardStepper:
     def reset(self, v0: float = 0.0, p0: float | None = None):
         self.t = 0.0
         self.x = np.array([v0, sp.idle_state(self.P)[1] if p0 is None else p0, 0.0, 0.0])
-        self.inputs = (sp.idle_state(self.P)[2], 0.0, 0)
+        self.inputs = (sp.idle_state(self.P)[2], 0.0, 0, 0.0)
 
-    def step(self, t: float, h: float, A_eff: float, brake_force: float, gear: int):
-        """Advance from t to t + h with the inputs held."""
+    def step(self, t: float, h: float, A_eff: float, brake_force: float, gear: int, road_grade: float = 0.0):
+        """Advance from t to t + h with the inputs held (``road_grade`` [rad], positive uphill)."""
         P = self.P
-        check_inputs(A_eff, brake_force, gear, P)
+        check_inputs(A_eff, brake_force, gear, P, road_grade)
         if not (np.isfinite(h) and h >= 0.0):
             raise ValueError(f"step size h = {h} s must be finite and >= 0")
         gear = int(gear)
-        self.inputs = (float(A_eff), float(brake_force), gear)
+        self.inputs = (float(A_eff), float(brake_force), gear, float(road_grade))
         if h > 0.0:
-            u = np.array([A_eff, brake_force, float(sp.total_ratio(gear, P))], dtype=float)
+            u = np.array([A_eff, brake_force, float(sp.total_ratio(gear, P)), road_grade], dtype=float)
             self.kernel.advance(self.x, "engaged", u, h)
         self.t = t + h
 
     def outputs(self) -> dict:
         P = self.P
         v, p, fuel, dist = self.x
-        A_eff, brake_force, gear = self.inputs
+        A_eff, brake_force, gear, grade = self.inputs
         omega = float(sp.engine_speed(v, gear, P)[0])
-        road = float(sp.road_load(v, P)[0])
-        accel = float(sp.acceleration(v, p, gear, brake_force, P))
+        road = float(sp.road_load(v, grade, P)[0])
+        accel = float(sp.acceleration(v, p, gear, brake_force, P, grade))
         base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
         wheel = base * accel + road + (brake_force if v > 0.0 or accel != 0.0 else 0.0) if gear > 0 else 0.0
         return {"v": float(v), "omega_e": omega, "p_i": float(p), "fuel_rate": float(sp.fuel_rate(omega, p, P)),
@@ -149,7 +153,9 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     """Forward dynamic simulation of SP with the PID driver tracking the raw cycle.
 
     The loop is integrated with LSODA between the gear-selector samples (every ``dt``); a cycle
-    that prescribes its gears (its ``gear`` column) sets the gear instead of the selector.
+    that prescribes its gears (its ``gear`` column) sets the gear instead of the selector. A
+    cycle's road grade is smoothed as the inverse smooths it and held at its mean over each
+    step, as a co-simulation master feeds the forward FMU.
     ``lead_in`` [s] of rest are ensured at the start so the run compares with the inverse.
     """
     P = params or sp.SPParams()
@@ -160,8 +166,10 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
     prescribed = cyc.gear_at(t)          # the cycle's gears, or None: the selector
+    grades = road_grade_steps(cyc, t, lead_in)
     omega_idle, p_idle, A_idle = sp.idle_state(P)
     cyc_t, cyc_v = cyc.time, cyc.speed
+    grade = 0.0
 
     def cycle_speed(tt):
         return float(np.interp(tt, cyc_t, cyc_v))
@@ -173,7 +181,7 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     def controls(tt, v, p, integral, gear):
         """Driver outputs (A_eff, brake_force, demand, error) at one instant."""
         err = cycle_speed(tt) - v
-        accel_free = float(sp.acceleration(v, p, gear, 0.0, P))
+        accel_free = float(sp.acceleration(v, p, gear, 0.0, P, grade))
         demand = drv.kp * err + drv.ki * integral + drv.kd * (cycle_slope(tt) - accel_free)
         if gear == 0:
             area = A_idle
@@ -188,12 +196,12 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
         v, p, integral = (0.0 if at_rest else max(x[0], 0.0)), x[1], x[2]
         area, brake, demand, err = controls(tt, v, p, integral, gear)
         winding = (demand >= P.throttle_area_max and err > 0.0) or gear == 0
-        dv, dp, fuel, dist = model_rhs(v, p, area, brake, gear, P)
+        dv, dp, fuel, dist = model_rhs(v, p, area, brake, gear, P, grade)
         return [0.0 if at_rest else dv, dp, 0.0 if winding else err, fuel, dist]
 
     def held(tt, x):
         area, brake, _, _ = controls(tt, 0.0, x[1], x[2], gear)
-        return float(sp.acceleration(0.0, x[1], gear, brake, P)) == 0.0
+        return float(sp.acceleration(0.0, x[1], gear, brake, P, grade)) == 0.0
 
     x = np.array([0.0, p_idle, 0.0, 0.0, 0.0])
     gear = 0
@@ -202,15 +210,16 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     nfev = steps = 0
     base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
     for k in range(n):
+        grade = float(grades[k])
         v, p, integral = max(x[0], 0.0), x[1], x[2]
         area, brake, demand, _ = controls(t[k], v, p, integral, gear)
         gear = (int(prescribed[k]) if prescribed is not None else
                 sp.select_gear(gear, v, braking=demand < P.throttle_area_min, wants_drive=demand > P.throttle_area_min, P=P))
         area, brake, _, _ = controls(t[k], v, p, integral, gear)
-        accel = float(sp.acceleration(v, p, gear, brake, P))
+        accel = float(sp.acceleration(v, p, gear, brake, P, grade))
         out["v"][k], out["A_eff"][k], out["brake_force"][k], out["p_i"][k] = v, area, brake, p
         out["omega_e"][k] = sp.engine_speed(v, gear, P)[0]
-        out["F_wheel"][k] = base * accel + float(sp.road_load(v, P)[0]) + brake if gear > 0 else 0.0
+        out["F_wheel"][k] = base * accel + float(sp.road_load(v, grade, P)[0]) + brake if gear > 0 else 0.0
         out["fuel_mass"][k], out["distance"][k] = x[3], x[4]
         gears[k] = gear
         if k == n - 1:
@@ -226,4 +235,12 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
     return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],
                             gear=gears, omega_e=out["omega_e"], p_i=out["p_i"], F_wheel=out["F_wheel"],
                             fuel_rate=fuel, fuel_mass=out["fuel_mass"], distance=out["distance"],
-                            notes=notes, stats=stats)
+                            road_grade=grades, notes=notes, stats=stats)
+
+
+def road_grade_steps(cycle: Cycle, t: np.ndarray, a: float) -> np.ndarray:
+    """The cycle's road grade [rad] smoothed with half-width ``a`` [s] (as the inverse smooths it)
+    and averaged over each step of the grid ``t``: what a forward run holds over each step.
+    Zeros on level road."""
+    grade = smoothed_grade(cycle, a)
+    return np.zeros(len(t)) if grade is None else grade.step_means(t)

@@ -249,6 +249,8 @@ class DrivelineStepper:
         ``stop_at_switch`` only up to the first switch of the driveline state.
         Returns (the driveline state at the end, stops, time of the last switch after the step's
         start [s] or None; with ``stop_at_switch`` the step ends there)."""
+        if len(u) != len(self.inputs):      # the compiled code does not check its indices
+            raise ValueError(f"u needs the {len(self.inputs)} inputs {self.inputs}, got {len(u)} values")
         end, stops, evals, t_switch = self._gen.advance(self._states.index(state), z, u, self.P, float(h),
                                               float(u[self._brake]), self.max_substep, bool(stop_at_switch))
         self.evaluations += evals

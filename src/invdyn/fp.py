@@ -31,7 +31,7 @@ engine evaluates them with sympy. The clutch rules shared by the forward stepper
 (:mod:`invdyn.fp_forward`) and the inverse are :func:`change_gear` (gear changes),
 :func:`clutch_output_speed` with :func:`lock_up` (a slipping clutch locks where its output
 speed rises to idle) and :func:`slip_margin` with :func:`slip` (a locked clutch slips where
-the engine speed falls to ``clutch_slip_speed_ratio`` times idle: the driver's clutch and the
+the wheel-side engine speed i v / r falls to ``clutch_slip_speed_ratio`` times idle: the driver's clutch and the
 idle controller keep the engine from stalling, so a crawl after a locked phase is driven as a
 launch is, not with the engine dragged below idle).
 The dry-friction brake at standstill is :func:`acceleration`.
@@ -78,8 +78,9 @@ class FPParams(SPParams):
     clutch_slip_speed_ratio: float = param_field(
         0.95, "1",
         "A locked clutch starts to slip (the driver's clutch and the idle controller keep the engine from "
-        "stalling) where the engine speed falls to this fraction of idle_speed. Below 1, so that a clutch "
-        "that has just locked at idle speed does not slip again at once.", 0.5, 0.999)
+        "stalling) where the wheel-side engine speed, drive ratio times v / wheel_radius, falls to this "
+        "fraction of idle_speed. Below 1, so that a clutch that has just locked at idle speed does not slip "
+        "again at once.", 0.5, 0.999)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -168,8 +169,8 @@ def _road_ops(ops):
     return _KinkedAbsOps(ops) if getattr(ops, "name", "") == "symbolic" else ops
 
 
-def _vehicle_rate(v, T_s, brake_force, P, ops):
-    road, _ = sp.road_load(v, P, _road_ops(ops))
+def _vehicle_rate(v, T_s, brake_force, road_grade, P, ops):
+    road, _ = sp.road_load(v, road_grade, P, _road_ops(ops))
     return (T_s / P.wheel_radius - road - brake_force) / wheel_mass(P)
 
 
@@ -184,7 +185,7 @@ def rhs_locked(x, u, P: FPParams, ops=NUMERIC):
     dtheta = omega / i - v / P.wheel_radius
     T_s = P.driveshaft_stiffness * x["theta_d"] + P.driveshaft_damping * dtheta
     domega = (sp.engine_torque(omega, p, P, ops) - T_s / (i * P.driveline_efficiency)) / P.engine_inertia
-    return {"v": _vehicle_rate(v, T_s, u["brake_force"], P, ops), "omega_e": domega, "theta_d": dtheta,
+    return {"v": _vehicle_rate(v, T_s, u["brake_force"], u.get("road_grade", 0.0), P, ops), "omega_e": domega, "theta_d": dtheta,
             "p_i": sp.manifold_pressure_rate(omega, p, u["A_eff"], P, ops)}
 
 
@@ -197,7 +198,7 @@ def rhs_slipping(x, u, P: FPParams, ops=NUMERIC):
     v, p, i = x["v"], x["p_i"], u["drive_ratio"]
     T_s = i * P.driveline_efficiency * sp.engine_torque(P.idle_speed, p, P, ops)
     dtheta = (T_s - P.driveshaft_stiffness * x["theta_d"]) / P.driveshaft_damping
-    return {"v": _vehicle_rate(v, T_s, u["brake_force"], P, ops), "omega_e": 0.0 * v, "theta_d": dtheta,
+    return {"v": _vehicle_rate(v, T_s, u["brake_force"], u.get("road_grade", 0.0), P, ops), "omega_e": 0.0 * v, "theta_d": dtheta,
             "p_i": sp.manifold_pressure_rate(P.idle_speed, p, u["A_eff"], P, ops)}
 
 
@@ -225,7 +226,7 @@ def acceleration(x, u, clutch: str, P: FPParams):
     force T_s / r - F_road(0) exceeds the brake force, and it never rolls backwards.
     """
     T_s = shaft_torque(x, u["drive_ratio"], clutch, P)
-    road, _ = sp.road_load(x["v"], P)
+    road, _ = sp.road_load(x["v"], u.get("road_grade", 0.0), P)
     net = T_s / P.wheel_radius - road
     moving = (np.asarray(x["v"]) > 0.0) | (net > u["brake_force"])
     return np.where(moving, (net - u["brake_force"]) / wheel_mass(P), 0.0)
@@ -256,14 +257,14 @@ def nominal(P: FPParams):
     """
     v, ratio = 50.0 / 3.6, float(sp.total_ratio(3, P))
     omega = ratio * v / P.wheel_radius
-    T_s = P.wheel_radius * float(sp.road_load(v, P)[0])
+    T_s = P.wheel_radius * float(sp.road_load(v, 0.0, P)[0])
     T_e = T_s / (ratio * P.driveline_efficiency)
     c0 = float(sp.engine_torque(omega, 0.0, P))
     c1 = float(sp.engine_torque(omega, 1.0, P)) - c0
     p = (T_e - c0) / c1
     area = sp.cylinder_air_flow(omega, p, P) / sp.throttle_flow(1.0, p, P)
     x = {"v": v, "omega_e": float(omega), "theta_d": T_s / P.driveshaft_stiffness, "p_i": float(p)}
-    return x, {"A_eff": float(area), "brake_force": 0.0, "drive_ratio": ratio}
+    return x, {"A_eff": float(area), "brake_force": 0.0, "drive_ratio": ratio, "road_grade": 0.0}
 
 
 # ----------------------------------------------------------------------------- clutch rules
@@ -277,10 +278,14 @@ def lock_up(x, P: FPParams, ops=NUMERIC) -> dict:
     return {**x, "omega_e": P.idle_speed + 0.0 * x["omega_e"]}
 
 
-def slip_margin(x, P: FPParams):
-    """Slip speed minus engine speed with the clutch locked: the clutch slips where it rises
-    through 0, at ``clutch_slip_speed_ratio`` times idle (the lock-up is at idle). [rad/s]"""
-    return P.clutch_slip_speed_ratio * P.idle_speed - x["omega_e"]
+def slip_margin(x, drive_ratio, P: FPParams):
+    """Slip speed minus the wheel-side engine speed i v / r with the clutch locked: the clutch
+    slips where it rises through 0, at ``clutch_slip_speed_ratio`` times idle (the lock-up is at
+    idle). The wheel side, not the engine: the engine speed swings with the driveshaft's shuffle
+    (5-6 % of idle in first gear at a crawl), more than the 5 % between lock and slip, and a
+    driver does not declutch on a swing; measured on the engine speed, those swings made the
+    clutch lock, slip and lock again within 0.1 s. [rad/s]"""
+    return P.clutch_slip_speed_ratio * P.idle_speed - drive_ratio * x["v"] / P.wheel_radius
 
 
 def slip(x, P: FPParams, ops=NUMERIC) -> dict:
@@ -324,12 +329,12 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
         if ratio_old == 0.0:
             raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
         shifted = _locked_shift(x, ratio_old, ratio_new, P)
-        return (shifted, "locked") if slip_margin(shifted, P) < 0.0 else (slip(shifted, P), "slipping")
+        return (shifted, "locked") if slip_margin(shifted, ratio_new, P) < 0.0 else (slip(shifted, P), "slipping")
     if clutch == "open" or ratio_old == 0.0:
         if ratio_new * x["v"] / P.wheel_radius >= idle:
             rate_now = float(twist_rate_slipping(x, ratio_old, P))
             locked = {**x, "omega_e": ratio_new * (rate_now + x["v"] / P.wheel_radius)}
-            if slip_margin(locked, P) < 0.0:
+            if slip_margin(locked, ratio_new, P) < 0.0:
                 return locked, "locked"
     x = {**x, "omega_e": idle}
     omega_c = float(clutch_output_speed(x, ratio_new, P))
@@ -351,8 +356,10 @@ def _locked_shift(x, ratio_old, ratio_new, P: FPParams) -> dict:
                        P.engine_inertia, P.driveline_efficiency)
     v, p = x["v"], x["p_i"]
     T_s = float(shaft_torque_locked(x, ratio_old, P))
-    rates = rhs_locked(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio_old}, P)
-    accel = T_s / r / wheel_mass(P) - float(sp.road_load(v, P)[0]) / wheel_mass(P)   # brake: same before and after
+    # the brake and the road load (grade included) are the same before and after, and so is v':
+    # its terms cancel in the residual, so it is taken on level road with the brake off
+    rates = rhs_locked(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio_old, "road_grade": 0.0}, P)
+    accel = T_s / r / wheel_mass(P) - float(sp.road_load(v, 0.0, P)[0]) / wheel_mass(P)
     dT_s = k * float(rates["theta_d"]) + c * (float(rates["omega_e"]) / ratio_old - accel / r)
 
     def residual(w):
@@ -382,11 +389,12 @@ def _fuel_rate_at_idle(x, u, P: FPParams, ops=NUMERIC):
 def _drive_force_locked(x, u, P: FPParams, ops=NUMERIC):
     at_rest = {**x, "v": 0.0}
     return (shaft_torque_locked(at_rest, u["drive_ratio"], P) / P.wheel_radius
-            - sp.road_load(0.0, P, _road_ops(ops))[0])
+            - sp.road_load(0.0, u.get("road_grade", 0.0), P, _road_ops(ops))[0])
 
 
 def _drive_force_slipping(x, u, P: FPParams, ops=NUMERIC):
-    return shaft_torque_slipping(x, u["drive_ratio"], P, ops) / P.wheel_radius - sp.road_load(0.0, P, _road_ops(ops))[0]
+    return (shaft_torque_slipping(x, u["drive_ratio"], P, ops) / P.wheel_radius
+            - sp.road_load(0.0, u.get("road_grade", 0.0), P, _road_ops(ops))[0])
 
 
 #: [rad/s per N] a driver who brakes does not let the clutch in: the brake force lowers the lock
@@ -403,7 +411,7 @@ def _lock_margin(x, u, P: FPParams, ops=NUMERIC):
 
 
 def _slip_margin(x, u, P: FPParams, ops=NUMERIC):
-    return slip_margin(x, P)
+    return slip_margin(x, u["drive_ratio"], P)
 
 
 MODEL = ModelDefinition(
@@ -417,9 +425,10 @@ MODEL = ModelDefinition(
             Signal("p_i", "Pa", "Intake manifold pressure")),
     inputs=(Signal("A_eff", "m2", "Effective throttle area"),
             Signal("brake_force", "N", "Brake force at the wheels (opposes motion)"),
-            Signal("drive_ratio", "1", "Gearbox times final drive ratio, 0 in neutral")),
+            Signal("drive_ratio", "1", "Gearbox times final drive ratio, 0 in neutral"),
+            sp.ROAD_GRADE),
     outputs=(Signal("v", "m/s", "Vehicle speed"),),
-    rhs=rhs_locked, output=output, nominal=nominal,
+    rhs=rhs_locked, output=output, nominal=nominal, disturbances=("road_grade",),
     modes=(Mode("traction", free=("A_eff",), rhs=rhs_locked,
                 description="clutch locked, throttle tracks the speed, brake released"),
            Mode("braking", free=("brake_force",), rhs=rhs_locked,

@@ -31,7 +31,7 @@ from scipy.integrate import solve_ivp
 
 from . import fp, sp
 from .cycles import Cycle, with_rest_at_ends
-from .forward import PIDDriver, check_inputs
+from .forward import PIDDriver, check_inputs, road_grade_steps
 from .forward_kernel import MAX_SUBSTEP, DrivelineStepper
 from .results import SimulationResult
 from .tracking import check_tracking
@@ -50,31 +50,32 @@ def _x(z, at_rest=False) -> dict:
             "p_i": float(z[3])}
 
 
-def _u(A_eff, brake_force, ratio) -> dict:
-    return {"A_eff": A_eff, "brake_force": brake_force, "drive_ratio": ratio}
+def _u(A_eff, brake_force, ratio, road_grade=0.0) -> dict:
+    return {"A_eff": A_eff, "brake_force": brake_force, "drive_ratio": ratio, "road_grade": road_grade}
 
 
-def model_rates(z, A_eff, brake_force, ratio, clutch, at_rest, P: fp.FPParams) -> list:
+def model_rates(z, A_eff, brake_force, ratio, clutch, at_rest, P: fp.FPParams, road_grade=0.0) -> list:
     """Rates of (v, omega_e, theta_d, p_i, fuel mass, distance) in clutch state ``clutch``.
 
     ``at_rest``: the brake holds the vehicle, v = 0 and v' = 0.
     """
     x = _x(z, at_rest)
-    r = fp.rhs_for(clutch)(x, _u(A_eff, brake_force, ratio), P)
+    r = fp.rhs_for(clutch)(x, _u(A_eff, brake_force, ratio, road_grade), P)
     omega = x["omega_e"] if clutch == "locked" else P.idle_speed
     return [0.0 if at_rest else float(r["v"]), float(r["omega_e"]), float(r["theta_d"]), float(r["p_i"]),
             float(sp.fuel_rate(omega, x["p_i"], P)), x["v"]]
 
 
-def drive_force(z, ratio, clutch, P: fp.FPParams) -> float:
+def drive_force(z, ratio, clutch, P: fp.FPParams, road_grade=0.0) -> float:
     """Force that would move the vehicle from rest: T_s / r - F_road(0). [N]"""
     x = _x(z, at_rest=True)
-    return float(fp.shaft_torque(x, ratio, clutch, P)) / P.wheel_radius - float(sp.road_load(0.0, P)[0])
+    return float(fp.shaft_torque(x, ratio, clutch, P)) / P.wheel_radius - float(sp.road_load(0.0, road_grade, P)[0])
 
 
 def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P: fp.FPParams,
-                 rtol: float, atol) -> tuple:
-    """Integrate FP from t0 to t1 in gear ``ratio`` with the stop, release and lock-up events.
+                 rtol: float, atol, road_grade: float = 0.0) -> tuple:
+    """Integrate FP from t0 to t1 in gear ``ratio`` on a road of grade ``road_grade`` [rad] with
+    the stop, release and lock-up events.
 
     Parameters
     ----------
@@ -94,11 +95,11 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
 
     def rhs(t, y, clutch, at_rest):
         A_eff, brake, extra = controls(t, y, clutch, at_rest)
-        return model_rates(y, A_eff, brake, ratio, clutch, at_rest, P) + list(extra)
+        return model_rates(y, A_eff, brake, ratio, clutch, at_rest, P, road_grade) + list(extra)
 
     def held(t, y, clutch):
         _, brake, _ = controls(t, y, clutch, True)
-        return drive_force(y, ratio, clutch, P) <= brake + _RELEASE_MARGIN   # as the release event
+        return drive_force(y, ratio, clutch, P, road_grade) <= brake + _RELEASE_MARGIN   # as the release event
 
     def stop(t, y, clutch, at_rest):
         return y[0]
@@ -107,10 +108,10 @@ def integrate_fp(t0: float, t1: float, z, clutch: str, ratio: float, controls, P
         # strictly more than the brake force: a drive force equal to it (both 0 in neutral on a
         # level road) holds the vehicle and must not fire the event again and again
         _, brake, _ = controls(t, y, clutch, True)
-        return drive_force(y, ratio, clutch, P) - brake - _RELEASE_MARGIN
+        return drive_force(y, ratio, clutch, P, road_grade) - brake - _RELEASE_MARGIN
 
     def switch(t, y, clutch, at_rest):
-        return float(_DRIVELINE[clutch].switch_margin(_x(y, at_rest), _u(0.0, 0.0, ratio), P))
+        return float(_DRIVELINE[clutch].switch_margin(_x(y, at_rest), _u(0.0, 0.0, ratio, road_grade), P))
 
     stop.terminal, stop.direction = True, -1.0
     release.terminal, release.direction = True, 1.0
@@ -186,13 +187,14 @@ class FPForwardStepper:
         self.x = np.array([v0, omega, 0.0, p_idle if p0 is None else p0, 0.0, 0.0])
         self.gear = 0
         self.clutch = "open"
-        self.inputs = (area, 0.0, 0)
+        self.inputs = (area, 0.0, 0, 0.0)
         self.lockup_times: list[float] = []
 
-    def step(self, t: float, h: float, A_eff: float, brake_force: float, gear: int):
-        """Advance from t to t + h [s] with the inputs held; a gear change applies at t."""
+    def step(self, t: float, h: float, A_eff: float, brake_force: float, gear: int, road_grade: float = 0.0):
+        """Advance from t to t + h [s] with the inputs held (``road_grade`` [rad], positive uphill);
+        a gear change applies at t."""
         P = self.P
-        check_inputs(A_eff, brake_force, gear, P)
+        check_inputs(A_eff, brake_force, gear, P, road_grade)
         if not (np.isfinite(h) and h >= 0.0):
             raise ValueError(f"step size h = {h} s must be finite and >= 0")
         gear = int(gear)
@@ -201,9 +203,9 @@ class FPForwardStepper:
             x, self.clutch = fp.change_gear(_x(self.x), self.clutch, old, new, P)
             self.x[:4] = [x[n] for n in _STATES]
         self.gear = gear
-        self.inputs = (float(A_eff), float(brake_force), gear)
+        self.inputs = (float(A_eff), float(brake_force), gear, float(road_grade))
         if h > 0.0:
-            u = np.array([A_eff, brake_force, float(sp.total_ratio(gear, P))], dtype=float)
+            u = np.array([A_eff, brake_force, float(sp.total_ratio(gear, P)), road_grade], dtype=float)
             self.clutch, _, t_switch = self.kernel.advance(self.x, self.clutch, u, h)
             if t_switch is not None and self.clutch == "locked":
                 self.lockup_times.append(t + t_switch)
@@ -218,10 +220,10 @@ class FPForwardStepper:
         shaft_torque [N m], F_wheel = T_s / r [N], fuel_mass [kg], distance [m].
         """
         P = self.P
-        A_eff, brake_force, gear = self.inputs
+        A_eff, brake_force, gear, grade = self.inputs
         x = _x(self.x)
         ratio = float(sp.total_ratio(gear, P))
-        u = _u(A_eff, brake_force, ratio)
+        u = _u(A_eff, brake_force, ratio, grade)
         T_s = float(fp.shaft_torque(x, ratio, self.clutch, P))
         omega = x["omega_e"] if self.clutch == "locked" else float(P.idle_speed)
         return {"v": x["v"], "omega_e": omega, "theta_d": x["theta_d"], "p_i": x["p_i"],
@@ -254,6 +256,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
     prescribed = cyc.gear_at(t)          # the cycle's gears, or None: the selector
+    grades = road_grade_steps(cyc, t, lead_in)     # held over each step, as the forward FMU's input
     omega_idle, p_idle, A_idle = fp.idle_state(P)
     cyc_t, cyc_v = cyc.time, cyc.speed
 
@@ -273,7 +276,8 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
             ratio = float(sp.total_ratio(gear, P))
             zz = np.array(z, dtype=float)
             zz[0] = v
-            accel_free = float(fp.acceleration(_x(zz), _u(A_idle, 0.0, ratio), clutch, P))
+            accel_free = float(fp.acceleration(_x(zz), _u(A_idle, 0.0, ratio, float(grades[min(int(tt / dt), n - 1)])),
+                                               clutch, P))
             demand += drv.kd * (cycle_slope(tt) - accel_free)
         area = A_idle if gear == 0 else min(max(demand, P.throttle_area_min), P.throttle_area_max)
         brake = drv.brake_gain * max(P.throttle_area_min - demand, 0.0)
@@ -317,7 +321,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
             winding = (demand >= P.throttle_area_max and err > 0.0) or gear == 0
             return area, brake, (0.0 if winding else err,)
 
-        z, clutch, stats = integrate_fp(t[k], t[k + 1], z, clutch, ratio, controls, P, rtol, atol)
+        z, clutch, stats = integrate_fp(t[k], t[k + 1], z, clutch, ratio, controls, P, rtol, atol, float(grades[k]))
         for key in ("nfev", "steps", "stops", "releases", "lockups", "slips"):
             totals[key] += stats[key]
         totals["lockup_times"].extend(stats["lockup_times"])
@@ -331,4 +335,4 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
     return SimulationResult(t=t, v_ref=cyc.speed_at(t), v=out["v"], A_eff=out["A_eff"], brake_force=out["brake_force"],
                             gear=gears, omega_e=out["omega_e"], p_i=out["p_i"], F_wheel=out["F_wheel"],
                             fuel_rate=fuel, fuel_mass=out["fuel_mass"], distance=out["distance"],
-                            theta_d=out["theta_d"], notes=notes, stats=stats)
+                            theta_d=out["theta_d"], road_grade=grades, notes=notes, stats=stats)

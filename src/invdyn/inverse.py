@@ -51,7 +51,7 @@ from . import fp, models, sp
 # loading it, and a later import from there fails (see fmu_src/_slave_support.py)
 from .generated import fp_inverse, sp_inverse  # noqa: F401
 from .cycles import Cycle, rest_notes, with_rest_at_ends
-from .driver import ImplicitDriver, smooth_step_down
+from .driver import ImplicitDriver, SmoothedSignal, smooth_step_down, smoothed_grade
 from .forward_kernel import DrivelineStepper
 from .modeldef import ModelDefinition
 from .results import SimulationResult, Interval
@@ -62,6 +62,18 @@ _CHUNK = 512            # grid points inverted per vectorised block
 _TINY = 1e-9            # relative size below which an output mismatch needs no blend
 _RELEASE = 1e-3         # [N] brake force below -_RELEASE ends a brake phase
 _CROSSING_CELLS = 256   # cells of a step searched at once for where a throttle phase ends
+#: [m/s] the most a rejoin's blend may leave the smoothed cycle (the property checker's bound,
+#: invdyn.properties.REJOIN_DEPARTURE). Matching the closed throttle's y^(r) of a driveline that
+#: shuffles (FP, first gear: a third derivative of the speed up to 70 m/s4) gave blends that
+#: overshot the cycle by 5 km/h; such a rejoin is refused and the clamped phase goes on,
+#: reported, to the next grid point
+MAX_REJOIN_DEPARTURE = 2.0 / 3.6
+_AT_REST = 1e-6         # [m/s] a speed that is rest (the smoothed cycle rises from 0 as exp(-1/s))
+# relative: a throttle this close to closed is at closed. A rejoin from closed matches the closed
+# throttle's output rate, so the throttle path starts at closed to round-off; every test of
+# "below closed" must take the same side of that, or round-off decides the phase (it did: a
+# 1e-16 difference sent a generated cycle into 3 s of closed-throttle coasting)
+_AT_CLOSED = 1e-9
 # 3-point Gauss-Legendre on [0, 1] (exact to degree 5): the step means integrate each phase's
 # input over its own part of every step, so a switch inside a step is a node, not a kink
 _GAUSS_X = np.array([0.5 - math.sqrt(15.0) / 10.0, 0.5, 0.5 + math.sqrt(15.0) / 10.0])
@@ -240,10 +252,11 @@ class _GridZeroDynamics:
 
     def _eval(self, Z, T, Y):
         """s at all nodes, rows; the state dicts for the generated code from Z (rows = nodes)."""
-        x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
+        held = self.w.held_at(self.held, T)
+        x = self.mode.state(dict(zip(self.names, Z.T)), Y, held)
         n = len(T)
         S = np.empty((n, self.d))
-        for i, r in enumerate(self.mode.eta_rate(x, Y, self.held)):
+        for i, r in enumerate(self.mode.eta_rate(x, Y, held)):
             S[:, i] = r                                 # broadcasts a constant rate
         return x, S
 
@@ -255,6 +268,7 @@ class _GridZeroDynamics:
         T = np.concatenate([X, X[:-1] + 0.5 * h])            # major nodes, then midpoints
         Y = [list(self.w.ref(T, 1))]
         Ym = [[a[M + 1:] for a in Y[0]]]
+        held_m = self.w.held_at(self.held, T[M + 1:])
         Z = np.tile(np.asarray(z0, dtype=float), (len(T), 1))
         aug = np.zeros((M, d + 3, d + 3))
         # in the time sigma = s / h across the step and the state eta / D: u = (sigma^2/2, sigma, 1)
@@ -265,7 +279,7 @@ class _GridZeroDynamics:
             x, S = self._eval(Z, T, Y)
             xm = {key: (val[M + 1:] if np.ndim(val) else val) for key, val in x.items()}
             A = np.empty((M, d * d))
-            for i, e in enumerate(self.mode.jacobian(xm, Ym, self.held)):
+            for i, e in enumerate(self.mode.jacobian(xm, Ym, held_m)):
                 A[:, i] = e                             # row by row; constants broadcast
             A = A.reshape(M, d, d)
             N0 = S[:M] - np.einsum("kij,kj->ki", A, Z[:M])
@@ -325,8 +339,9 @@ class _GridZeroDynamics:
             self.aug.append(aug), self.h.append(np.diff(X))
             z0 = Z[M]
             if release is not None:
-                x = self.mode.state(dict(zip(self.names, Z.T)), Y, self.held)
-                G = np.broadcast_to(np.asarray(release.nodes(x, Y), dtype=float), (len(T),))
+                held = self.w.held_at(self.held, T)
+                x = self.mode.state(dict(zip(self.names, Z.T)), Y, held)
+                G = np.broadcast_to(np.asarray(release.nodes(x, Y, held), dtype=float), (len(T),))
                 g = np.empty(2 * M + 1)                          # in time order: X0, mid0, X1, ...
                 g[0::2], g[1::2] = G[:M + 1], G[M + 1:]
                 down = np.flatnonzero((g[:-1] >= 0.0) & (g[1:] <= 0.0))
@@ -473,7 +488,8 @@ class _PowertrainRules:
         d = self.driveline.get(clutch)
         if d is None or d.switch_margin is None:
             return None
-        return d.switch_margin(x, {"A_eff": 0.0, "brake_force": brake_force, "drive_ratio": held["drive_ratio"]}, self.P)
+        return d.switch_margin(x, {"A_eff": 0.0, "brake_force": brake_force, "drive_ratio": held["drive_ratio"],
+                                   "road_grade": held.get("road_grade", 0.0)}, self.P)
 
     def switch(self, x, clutch):
         """The state and the clutch state after that switch."""
@@ -528,6 +544,15 @@ def _rules_for(params):
 _RULES = {"SP": _PowertrainRules, "FP": _FPRules}
 
 
+def _held_at_rest(F, y):
+    """The brake force a brake mode requires, ``F`` [N], where the reference speed ``y`` is at
+    rest taken as its size: the dry-friction brake holds a vehicle at rest both ways, and on an
+    uphill the force that keeps it from rolling back points forward (the mode's F < 0 there is
+    no release)."""
+    F = np.asarray(F, dtype=float)
+    return np.where(np.asarray(y) <= 0.0, np.abs(F), F)
+
+
 # ----------------------------------------------------------------------------- the walker
 #: [s] longest sub-step of the compiled forward step in the clamped phases (SATURATED, CLOSED).
 #: FP's fastest modes (driveshaft twist and shuffle, |lambda| up to about 100 1/s) then have
@@ -543,13 +568,17 @@ class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
     def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _PowertrainRules, rejoin_time: float, rtol: float,
-                 prescribed: np.ndarray | None = None):
+                 prescribed: np.ndarray | None = None, grade: SmoothedSignal | None = None):
         self.drv, self.t, self.rules, self.P = driver, t, rules, rules.P
         self.prescribed = prescribed        # the cycle's gear on the grid, or None: the selector
         self.rejoin_time, self.rtol = rejoin_time, rtol
         self.dt = t[1] - t[0]
         self.R = max(m.r for m in rules.modes.values())     # highest derivative any mode needs
         n = len(t)
+        # the road grade [rad] and its time derivatives, smoothed like the cycle (None: level road)
+        self.grade = grade
+        self.grade_names = tuple(rules.model.disturbance_rate("road_grade", j) for j in range(self.R + 1))
+        self.grade_grid = grade.derivatives(t, 0)[0] if grade is not None else np.zeros(n)
         self.vd_all = driver.derivatives(t, self.R)
         self.vd = self.vd_all[0]
         self.out = {name: np.zeros(n) for name in rules.outputs}
@@ -593,16 +622,18 @@ class _Walker:
             Y = [a + b for a, b in zip(Y, self.blend.terms(self.t[lo:hi], order))]
         return Y
 
-    def start_blend(self, t0, xi):
-        """Make the reference pass through the output derivatives xi at t0, then return onto v_d."""
+    def start_blend(self, t0, xi, duration=None):
+        """Make the reference pass through the output derivatives xi at t0, then return onto v_d
+        over ``duration`` [s] (default: the rejoin time)."""
+        duration = self.rejoin_time if duration is None else duration
         vd = [float(a[0]) for a in self.drv.derivatives([t0], len(xi) - 1)]
         e = tuple(a - b for a, b in zip(xi, vd))
         if all(abs(c) < _TINY * (1.0 + abs(b)) for c, b in zip(e, vd)):
             self.blend = None
             return
-        self.blend = Blend(t0, e, self.rejoin_time)
+        self.blend = Blend(t0, e, duration)
         self.stats["blends"] += 1
-        self.stats["rejoins"].append((float(t0), float(t0 + self.rejoin_time)))
+        self.stats["rejoins"].append((float(t0), float(t0 + duration)))
 
     # -- helpers
     def _switch_clutch(self, t_sw, x, clutch):
@@ -611,6 +642,17 @@ class _Walker:
         x, clutch = self.rules.switch(x, clutch)
         self._note_switch(t_sw, clutch)
         return x, clutch
+
+    @staticmethod
+    def xi(mode, x, held) -> list:
+        """The output derivatives (v, v', ...) that the state x implies in ``mode``: the mode's
+        own, except for a vehicle at rest that its equations would roll back (on an uphill):
+        the dry-friction brake holds it, so it stays at rest, all derivatives 0 (the forward
+        step holds it so too)."""
+        xi = mode.xi(x, held)
+        if x["v"] <= _AT_REST and any(d < 0.0 for d in xi[1:2]):
+            return [xi[0]] + [0.0] * (len(xi) - 1)
+        return xi
 
     def _note_switch(self, t, clutch):
         """A clutch that became ``clutch`` at t [s], in the stats the checker reads: a lock-up, or
@@ -627,6 +669,23 @@ class _Walker:
         area = self.rules.closed_area(clutch)
         return {"A_eff": area, "drive_ratio": self.ratio(gear), **self.rules.held_states(clutch)}
 
+    def held_at(self, held, times):
+        """``held`` with the road grade and its derivatives at ``times`` (a time [s] or an array
+        of them, as the reference the generated code gets with it); as it is on level road (the
+        generated code takes an absent grade as 0)."""
+        if self.grade is None:
+            return held
+        W = self.grade.derivatives(times, self.R)
+        if np.ndim(times) == 0:
+            W = [float(w[0]) for w in W]
+        return dict(held, **dict(zip(self.grade_names, W)))
+
+    def mean_grade(self, t0, t1):
+        """The road grade's mean over [t0, t1] [rad], for a step that holds it."""
+        if self.grade is None or t1 <= t0:
+            return 0.0
+        return float(self.grade.step_means(np.array([t0, t1]))[0])
+
     def fill(self, idx, phase, gear, clutch, x, A, Fb, accel):
         o, P = self.out, self.P
         o["closed_area"][idx] = self.rules.closed_area(clutch)
@@ -635,7 +694,7 @@ class _Walker:
         o["omega_e"][idx] = self.rules.engine_speed(x, self.ratio(gear))
         if "theta_d" in o:
             o["theta_d"][idx] = x["theta_d"]
-        road, _ = sp.road_load(x["v"], P)
+        road, _ = sp.road_load(x["v"], self.grade_grid[idx], P)
         o["F_wheel"][idx] = np.where(gear > 0, self.m0 * accel + road + Fb, 0.0)
         self.phase_of[idx] = phase
 
@@ -670,7 +729,11 @@ class _Walker:
         positive force at the wheels (sp.select_gear). The driver's wish, so v_d, not a blend: a
         blend is the vehicle's way back onto v_d, and engaging on it re-engages right after
         declutching."""
-        road, _ = sp.road_load(self.vd_all[0][idx], self.P)
+        # stopped (v_d at or below sp.STOP_SPEED) the brake holds the vehicle on any grade: the
+        # grade does not make him want drive there (at the end of a stop on an uphill it would:
+        # he engaged, and the blend from the engaging state rolled back)
+        vd = self.vd_all[0][idx]
+        road, _ = sp.road_load(vd, np.where(vd > sp.STOP_SPEED, self.grade_grid[idx], 0.0), self.P)
         return self.m0 * self.vd_all[1][idx] + road > 0.0
 
     def stops_at(self, k):
@@ -727,10 +790,11 @@ class _Walker:
         next, or each from t0 (``from_start``: points inside one step, any order). ``Y``:
         the reference at ``times``, or None to evaluate it here (with the other times).
         """
+        at_times = self.held_at(held, times)
         if not mode.eta:
             Y = self.ref(times, mode.r) if Y is None else Y
-            x = mode.state({}, [Y], held)
-            return x, mode.input(x, [Y], held)
+            x = mode.state({}, [Y], at_times)
+            return x, mode.input(x, [Y], at_times)
         if len(mode.eta) != 1 or not mode.eta_affine:
             raise NotImplementedError(f"mode {mode.name}: only none or scalar affine zero dynamics in throttle phases")
         name = mode.eta[0]
@@ -739,10 +803,10 @@ class _Walker:
         h = times - starts
         ref = {name: float(eta0)}
 
-        def affine(YY):     # J and b of eta' = J eta + b along the reference YY
-            xx = mode.state(ref, [YY], held)
-            s = np.asarray(mode.eta_rate(xx, [YY], held)[0], dtype=float)
-            jac = np.broadcast_to(np.asarray(mode.jacobian(ref, [YY], held)[0], dtype=float), s.shape)
+        def affine(YY, hh):     # J and b of eta' = J eta + b along the reference YY
+            xx = mode.state(ref, [YY], hh)
+            s = np.asarray(mode.eta_rate(xx, [YY], hh)[0], dtype=float)
+            jac = np.broadcast_to(np.asarray(mode.jacobian(ref, [YY], hh)[0], dtype=float), s.shape)
             return jac, s - jac * eta0
 
         # at t0 and the midpoints (one evaluation of the driver) and at the times; the other
@@ -751,8 +815,8 @@ class _Walker:
         Ysm = self.ref(np.concatenate(t_new), mode.r)
         if Y is None:
             Y, Ysm = [a[n + 1:] for a in Ysm], [a[: n + 1] for a in Ysm]
-        Jsm, bsm = affine(Ysm)
-        _, b1 = affine(Y)
+        Jsm, bsm = affine(Ysm, self.held_at(held, np.concatenate(t_new[:2])))
+        _, b1 = affine(Y, at_times)
         Jm, bm = Jsm[1:], bsm[1:]
         b0 = np.full(n, bsm[0]) if from_start else np.concatenate([bsm[:1], b1[:-1]])
         hs = np.where(h > 0, h, 1.0)
@@ -767,8 +831,8 @@ class _Walker:
         else:
             eta = _linear_recurrence(E[:, None, None], forcing[:, None], np.array([float(eta0)]))[:, 0]
         self.stats["exponential_steps"] += n
-        x = mode.state({name: eta}, [Y], held)
-        return x, mode.input(x, [Y], held)
+        x = mode.state({name: eta}, [Y], at_times)
+        return x, mode.input(x, [Y], at_times)
 
     def _crossing(self, mode, held, t_cur, x_start, k, j, at, g, t_hi=None):
         """Where g(state, throttle) changes sign between the grid point before j (or t_cur)
@@ -854,7 +918,8 @@ class _Walker:
 
             above = self._above_wide_open(x, A)
             closed = rules.closed_area(clutch)
-            bad = (A < closed) | above
+            floor = closed * (1.0 - _AT_CLOSED)
+            bad = (A < floor) | above
             margin = rules.switch_margin(x, held, clutch)     # the clutch locks or slips
             switches = (np.broadcast_to(np.asarray(margin) >= 0.0, A.shape) if margin is not None
                         else np.zeros(len(A), bool))
@@ -867,7 +932,7 @@ class _Walker:
             # i -> i + 1 ends the phase inside that step, bracketed by that part's start and it)
             x_node = {key: np.broadcast_to(val, times.shape)[node_pos] for key, val in x_all.items()}
             above_node = self._above_wide_open(x_node, A_node)
-            bad_node = (A_node < closed) | above_node
+            bad_node = (A_node < floor) | above_node
             t_bracket = None
             if np.any(bad_node):
                 first = int(np.flatnonzero(bad_node)[0])
@@ -888,7 +953,7 @@ class _Walker:
 
             def bound(xt, At):          # > 0 where the throttle has left its range
                 if too_low:
-                    return At - closed
+                    return At - floor
                 return 1.0 if xt["p_i"] >= P.ambient_pressure else At - P.throttle_area_max
 
             if j_switch <= j_bad and j_switch < hi:                     # the clutch locks up or slips
@@ -902,7 +967,8 @@ class _Walker:
                                                       t_bracket)[0] >= t_sw:
                     keep(t_sw)
                     xs, clutch = self._switch_clutch(t_sw, xs, clutch)
-                    self.start_blend(t_sw, rules.modes[rules.throttle_modes[clutch]].xi(xs, self.throttle_held(gear, clutch)))
+                    self.start_blend(t_sw, self.xi(rules.modes[rules.throttle_modes[clutch]], xs,
+                                                   self.held_at(self.throttle_held(gear, clutch), t_sw)))
                     return t_sw, j_switch, THROTTLE, gear, clutch, xs
             if j_bad < hi:
                 new_phase = BRAKE if too_low else SATURATED
@@ -912,7 +978,7 @@ class _Walker:
                     # below closed from the phase's start (right after a brake release): the phase
                     # ends there, and the crossing search would find the way back up instead
                     _, A_start = self._throttle_path(mode, held, t_cur, eta0, np.array([t_cur]), None, from_start=True)
-                    if too_low and float(np.ravel(A_start)[0]) < closed * (1.0 - 1e-9):
+                    if too_low and float(np.ravel(A_start)[0]) < floor:
                         t_sw, xs, j_bad = t_cur, x_start, k
                     else:
                         t_sw, xs = self._crossing(mode, held, t_cur, x_start, k, j_bad, at, bound, t_bracket)
@@ -967,23 +1033,22 @@ class _Walker:
 
         def full(tt, z):
             yy, yy1 = ref_at(tt)
-            Y = [[yy, yy1]]
-            return mode.state(dict(zip(names, z)), Y, held), Y
+            Y, hh = [[yy, yy1]], self.held_at(held, tt)
+            return mode.state(dict(zip(names, z)), Y, hh), Y, hh
 
-        def going_on(xx, Y):
+        def going_on(xx, Y, hh):
             # > 0 while the phase goes on. The brake is released where the force it must give
             # falls below -_RELEASE: the margin makes a release right at the start of the phase
             # (the throttle demand only grazed the closed throttle) an event, which a crossing
             # at exactly 0 is not. The clutch locks or slips where its switch margin rises
             # through 0.
-            F = np.asarray(mode.input(xx, Y, held), dtype=float)
-            margin = rules.switch_margin(xx, held, clutch, np.maximum(F, 0.0))
+            F = _held_at_rest(mode.input(xx, Y, hh), Y[0][0])
+            margin = rules.switch_margin(xx, hh, clutch, np.maximum(F, 0.0))
             g = F + _RELEASE
             return g if margin is None else np.minimum(g, -np.asarray(margin, dtype=float))
 
         def released(tt, z):
-            xx, Y = full(tt, z)
-            return float(going_on(xx, Y))
+            return float(going_on(*full(tt, z)))
         released.nodes = going_on
 
         z0 = [x0[name] for name in names]
@@ -993,8 +1058,7 @@ class _Walker:
         t_end, z_end = t_cur, z0
         z_grid = np.zeros((len(names), 0))
         if t_stop > t_cur:
-            path = self._brake_path(mode, held, names, t_cur, t_stop, j_gear, z0, full,
-                                    None if neutral else released)
+            path = self._brake_path(mode, held, names, t_cur, t_stop, j_gear, z0, full, released)
             ended, t_end, z_end = path.ended, path.t_end, list(path.z_end)
             if ended:                       # the outputs up to the release (t_eval's rule)
                 grid_eval = grid_eval[grid_eval <= t_end]
@@ -1002,9 +1066,9 @@ class _Walker:
             steps, pa, pb, t_node = self.pieces(t_cur, t_end)
             if len(steps):
                 nodes = t_node.ravel()
-                Ym = [list(ref_many(nodes))]
-                xm = mode.state(dict(zip(names, path.states_at(nodes))), Ym, held)
-                Fm = np.broadcast_to(np.asarray(mode.input(xm, Ym, held), dtype=float), nodes.shape)
+                Ym, hm = [list(ref_many(nodes))], self.held_at(held, nodes)
+                xm = mode.state(dict(zip(names, path.states_at(nodes))), Ym, hm)
+                Fm = np.broadcast_to(_held_at_rest(mode.input(xm, Ym, hm), Ym[0][0]), nodes.shape)
                 if neutral:
                     Fm = np.where(Ym[0][0] <= 0.0, np.maximum(Fm, P.brake_hold_force), Fm)
                 self.accumulate(steps, pa, pb, held["A_eff"], np.maximum(Fm, 0.0).reshape(-1, 3))
@@ -1015,27 +1079,29 @@ class _Walker:
         if m:
             idx = slice(k_first, k_first + m)
             yy, yy1 = y[k_first - k: k_first - k + m], y1[k_first - k: k_first - k + m]
-            Y = [[yy, yy1]]
-            xx = mode.state(dict(zip(names, z_grid)), Y, held)
-            Fb = np.asarray(mode.input(xx, Y, held), dtype=float)
+            Y, hg = [[yy, yy1]], self.held_at(held, self.t[idx])
+            xx = mode.state(dict(zip(names, z_grid)), Y, hg)
+            Fb = _held_at_rest(mode.input(xx, Y, hg), yy)
             if neutral:
                 Fb = np.where(yy <= 0.0, np.maximum(Fb, P.brake_hold_force), Fb)
             self.fill(idx, BRAKE, gear, clutch, xx, held["A_eff"], np.maximum(Fb, 0.0), yy1)
-        x_end, Y_end = full(t_end, z_end)
+        x_end, Y_end, h_end = full(t_end, z_end)
         x_end = {key: float(val) for key, val in x_end.items()}
-        F_end = float(mode.input(x_end, Y_end, held))
-        margin = rules.switch_margin(x_end, held, clutch, max(F_end, 0.0))
+        F_end = float(_held_at_rest(mode.input(x_end, Y_end, h_end), Y_end[0][0]))
+        margin = rules.switch_margin(x_end, h_end, clutch, max(F_end, 0.0))
         if ended and margin is not None and -float(margin) <= F_end + _RELEASE:
             x_end, clutch = self._switch_clutch(t_end, x_end, clutch)
             # the brake phase goes on, unless the new clutch state brakes harder than the
             # reference asks (a clutch that slips: the engine braking at idle): then drive
-            bm, b_held = rules.modes[rules.brake_modes[clutch]], self.brake_held(gear, clutch)
+            bm, b_held = rules.modes[rules.brake_modes[clutch]], self.held_at(self.brake_held(gear, clutch), t_end)
             if float(bm.input(x_end, Y_end, b_held)) >= 0.0:
                 return t_end, k_first + m, BRAKE, gear, clutch, x_end
             ended = True
+        if ended and neutral:           # the brake would have to push: the vehicle coasts
+            return t_end, k_first + m, CLOSED, gear, clutch, x_end
         if ended:
             tm = rules.modes[rules.throttle_modes[clutch]]
-            self.start_blend(t_end, tm.xi(x_end, self.throttle_held(gear, clutch)))
+            self.start_blend(t_end, self.xi(tm, x_end, self.held_at(self.throttle_held(gear, clutch), t_end)))
             return t_end, k_first + m, THROTTLE, gear, clutch, x_end
         if j_gear >= n:
             return self.t[-1], n, BRAKE, gear, clutch, x_end
@@ -1060,8 +1126,7 @@ class _Walker:
             self.stats["grid_solver_fallbacks"] += 1
 
         def rates(tt, z):
-            xx, Y = full(tt, z)
-            return [float(r) for r in mode.eta_rate(xx, Y, held)]
+            return [float(r) for r in mode.eta_rate(*full(tt, z))]
 
         events = None
         if released is not None:
@@ -1079,19 +1144,41 @@ class _Walker:
                                states_at=states_at)
 
     # -- a prescribed neutral while the driver wants drive
-    def coast(self, k, clutch, x):
-        """One grid interval in neutral where the cycle prescribes it but the reference asks for
-        drive (the smoothed cycle starts to move up to ``a`` before the gear the cycle engages
-        at its launch): the vehicle coasts, the brake off and the engine idling, and the
-        interval is reported as a saturation (recorded at closed throttle: neither input can
-        follow). The prescribed gear, once engaged, rejoins the reference from there."""
-        area = self.rules.closed_area(clutch)
-        self.fill(k, CLOSED, 0, clutch, x, area, 0.0, 0.0)
-        self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
-        if k + 1 >= len(self.t):
-            return self.t[-1], len(self.t), x
-        x, _, _ = self._forward(self.t[k], self.t[k + 1], x, clutch, area, 0.0, stop_at_switch=False)
-        return self.t[k + 1], k + 1, x
+    def coasts(self, k, clutch, x) -> bool:
+        """In neutral at grid point k: whether the vehicle must coast, the brake off, because the
+        reference asks for more than rolling gives: the cycle prescribes neutral where the
+        driver wants drive (the smoothed cycle moves off up to ``a`` before the gear the cycle
+        engages at its launch), or the brake would have to push (a blend that catches up, a
+        neutral prescribed while accelerating)."""
+        if self.prescribed is not None and self.wants[k]:
+            return True
+        bm = self.rules.modes[self.rules.brake_modes[clutch]]
+        Y = [[float(a[0]) for a in self.ref([self.t[k]], 1)]]
+        F = _held_at_rest(bm.input(x, Y, self.held_at(self.brake_held(0, clutch), self.t[k])), Y[0][0])
+        return float(F) < -_RELEASE
+
+    def coast(self, t_cur, k, clutch, x):
+        """Neutral with the brake off and the engine idling where the brake cannot follow
+        (:meth:`coasts`), up to the next grid point: the vehicle rolls, and a whole interval is
+        reported as a saturation (recorded at closed throttle: neither input can follow). From
+        the state reached the reference blends back onto the cycle, for the brake (decided at
+        the grid point) or the gear the cycle engages."""
+        n, area = len(self.t), self.rules.closed_area(clutch)
+        if t_cur >= self.t[k] - 1e-9 * self.dt:      # at grid point k: record it
+            self.fill(k, CLOSED, 0, clutch, x, area, 0.0, 0.0)
+            self._note_saturation(self.t[k], abs(x["v"] - self.vd[k]))
+            t_cur, k = self.t[k], k + 1
+        if k >= n:
+            return self.t[-1], n, x
+        x, _, _ = self._forward(t_cur, self.t[k], x, clutch, area, 0.0, stop_at_switch=False)
+        if x["v"] <= _AT_REST and self.vd[k] <= sp.STOP_SPEED:
+            # rolled to rest where the cycle comes to rest: the brake holds it; a blend from rest
+            # onto the last of the cycle's stop would take the reference below 0
+            self.blend = None
+            return self.t[k], k, x
+        bm = self.rules.modes[self.rules.brake_modes[clutch]]
+        self.start_blend(self.t[k], self.xi(bm, x, self.held_at(self.brake_held(0, clutch), self.t[k])))
+        return self.t[k], k, x
 
     def _forward(self, t0, t1, x, clutch, area, ratio, stop_at_switch):
         """The model run forward from x at t0 to t1 with the brake off and the throttle held at
@@ -1101,7 +1188,7 @@ class _Walker:
         forward = self.forward
         state = dict(x, **self.rules.held_states(clutch))
         z = np.array([float(state[name]) for name in forward.states] + [0.0, 0.0])
-        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": ratio}
+        inputs = {"A_eff": area, "brake_force": 0.0, "drive_ratio": ratio, "road_grade": self.mean_grade(t0, t1)}
         evaluations = forward.evaluations
         end, _, t_switch = forward.advance(z, self.rules.driveline_state(clutch),
                                            np.array([inputs[name] for name in forward.inputs]), t1 - t0,
@@ -1126,11 +1213,11 @@ class _Walker:
         or starting to slip), where the phase is decided again."""
         P, n, rules = self.P, len(self.t), self.rules
         mode = rules.modes[rules.throttle_modes[clutch]]
-        held = self.throttle_held(gear, clutch)
+        held = self.held_at(self.throttle_held(gear, clutch), self.t[min(k, n - 1)])
         area = rules.closed_area(clutch) if low else P.throttle_area_max
         phase = CLOSED if low else SATURATED
         if t_cur >= self.t[k] - 1e-9 * self.dt:         # at a grid point: try to rejoin, else record it
-            xi = mode.xi(x, held)
+            xi = self.xi(mode, x, held)
             verdict = self._rejoin(k, mode, held, x, xi, area if low else None)
             if verdict == "rejoins":
                 return self.t[k], k, THROTTLE, gear, clutch, x
@@ -1138,9 +1225,9 @@ class _Walker:
                 return self.t[k], k, SATURATED, gear, clutch, x
             if low:                                     # the brake, if it now has to hold back
                 bm = rules.modes[rules.brake_modes[clutch]]
-                b_held = self.brake_held(gear, clutch)
+                b_held = self.held_at(self.brake_held(gear, clutch), self.t[k])
                 old = self.blend
-                self.start_blend(self.t[k], bm.xi(x, b_held))
+                self.start_blend(self.t[k], self.xi(bm, x, b_held))
                 if float(bm.input(x, [[float(a[0]) for a in self.ref([self.t[k]], 1)]], b_held)) > 0.0:
                     return self.t[k], k, BRAKE, gear, clutch, x
                 self._drop_blend(old)
@@ -1149,7 +1236,7 @@ class _Walker:
             t_cur, k = self.t[k], k + 1
         if k >= n:
             return self.t[-1], n, phase, gear, clutch, x
-        x, clutch, t_switch = self._forward(t_cur, self.t[k], x, clutch, area, held["drive_ratio"], stop_at_switch=True)
+        x, clutch, t_switch = self._forward(t_cur, self.t[k], x, clutch, area, self.ratio(gear), stop_at_switch=True)
         if t_switch is not None:        # the driveline's own switch: record it, decide again there
             self._note_switch(t_switch, clutch)
             return t_switch, k, phase, gear, clutch, x
@@ -1159,7 +1246,9 @@ class _Walker:
         """Whether the throttle can take over at grid point k: ``"rejoins"`` if with the blend
         from the achieved state its path over the rejoin time stays below wide open (and, from a
         closed-throttle interval, at or above closed, or over its first interval where the
-        vehicle is behind the cycle; the blend is kept then), else ``"above"`` or ``"below"``: where it leaves its range first.
+        vehicle is behind the cycle; the blend is kept then), else ``"above"`` or ``"below"``:
+        where it leaves its range first. The path is checked as the throttle phase checks its
+        own (:meth:`_out_of_range`).
 
         The blend matches xi; if that is refused it also matches the output derivative y^(r)
         that the clamped throttle gives, so the throttle takes over from the clamp continuously
@@ -1170,24 +1259,41 @@ class _Walker:
         area = closed if low else self.P.throttle_area_max
         tries = ([list(xi) + [self._output_rate_at(mode, held, x, xi, area)]] if low else
                  [list(xi), list(xi) + [self._output_rate_at(mode, held, x, xi, area)]])
-        hi = min(len(self.t), k + int(np.ceil(self.rejoin_time / self.dt)) + 1)
         verdict = "above"
         for match in tries:
             self.start_blend(self.t[k], match)
-            Y = self.ref_grid(k, hi, mode.r)
-            xw, Aw = self._throttle_path(mode, held, self.t[k], x[mode.eta[0]] if mode.eta else None,
-                                         self.t[k:hi], Y)
-            Aw = np.broadcast_to(Aw, Y[0].shape)
-            above = np.flatnonzero(self._above_wide_open(xw, Aw))
-            below = np.flatnonzero(Aw < closed * (1.0 - 1e-9)) if low else np.zeros(0, dtype=int)
+            times, above, below = self._out_of_range(mode, held, self.t[k], x, self.rejoin_time, closed)
             # from closed with the vehicle behind the cycle, a path that falls below closed only
             # after its first interval (the end of a blend that catches up) hands over too: the
             # throttle phase meets that itself
-            if not len(above) and (not len(below) or (below[0] >= 2 and x["v"] < self.vd[k])):
+            first_interval = k + 1 < len(self.t) and len(below) and times[below[0]] <= self.t[k + 1] + 1e-9 * self.dt
+            if not len(above) and (not len(below) or (not first_interval and x["v"] < self.vd[k])) \
+                    and self._blend_departure(times) <= MAX_REJOIN_DEPARTURE:
                 return "rejoins"
             self._drop_blend(old)
             verdict = "above" if len(above) and (not len(below) or above[0] < below[0]) else "below"
         return verdict
+
+    def _blend_departure(self, times) -> float:
+        """The largest |y - v_d| the current blend asks for at ``times``. [m/s]"""
+        return float(np.max(np.abs(self.blend.terms(times, 0)[0]))) if self.blend is not None else 0.0
+
+    def _out_of_range(self, mode, held, t0, x, duration, closed):
+        """The throttle path from x at t0 along the reference over ``duration`` [s], at the grid
+        points and at the Gauss nodes of every step (as the throttle phase checks its path: a
+        path it would end inside the first step is not in range): (the times, the indices where it
+        is above wide open, those where it is below ``closed``, none for None)."""
+        k = self.first_grid_at_or_after(t0)
+        hi = min(len(self.t), self.first_grid_at_or_after(t0 + duration) + 1)
+        _, _, _, nodes = self.pieces(t0, self.t[hi - 1])
+        grid = self.t[k:hi]
+        times = np.sort(np.concatenate([grid[grid > t0 + 1e-9 * self.dt], [t0], nodes.ravel()]))
+        xw, Aw = self._throttle_path(mode, held, t0, x[mode.eta[0]] if mode.eta else None,
+                                     times, self.ref(times, mode.r))
+        Aw = np.broadcast_to(Aw, times.shape)
+        above = np.flatnonzero(self._above_wide_open(xw, Aw))
+        below = np.flatnonzero(Aw < closed * (1.0 - _AT_CLOSED)) if closed is not None else np.zeros(0, dtype=int)
+        return times, above, below
 
     @staticmethod
     def _output_rate_at(mode, held, x, xi, area):
@@ -1224,12 +1330,12 @@ class _Walker:
             return SATURATED, clutch, x
         if phase == BRAKE and old != 0:     # engaging from neutral means the driver wants drive
             bm = rules.modes[rules.brake_modes[clutch]]
-            held = self.brake_held(new, clutch)
+            held = self.held_at(self.brake_held(new, clutch), tk)
             Y = [[float(a[0]) for a in self.ref([tk], 1)]]
             if float(bm.input(x, Y, held)) >= 0.0:
                 return BRAKE, clutch, x
         tm = rules.modes[rules.throttle_modes[clutch]]
-        self.start_blend(tk, tm.xi(x, self.throttle_held(new, clutch)))
+        self.start_blend(tk, self.xi(tm, x, self.held_at(self.throttle_held(new, clutch), tk)))
         return THROTTLE, clutch, x
 
     def run(self):
@@ -1248,8 +1354,10 @@ class _Walker:
                     phase, clutch, x = self.switch_gear(k, gear, new, phase, clutch, x)
                     gear = new
                 decided = True
-            if at_grid and phase == BRAKE and gear == 0 and self.prescribed is not None and self.wants[k]:
-                t_cur, k, x = self.coast(k, clutch, x)
+            if at_grid and gear == 0 and phase in (BRAKE, CLOSED):
+                phase = CLOSED if self.coasts(k, clutch, x) else BRAKE
+            if gear == 0 and phase == CLOSED:
+                t_cur, k, x = self.coast(t_cur, k, clutch, x)
                 continue
             prev = (t_cur, k, phase)
             if phase == THROTTLE:
@@ -1296,9 +1404,10 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     cyc = with_rest_at_ends(cycle, a)
     sp.check_prescribed_gears(cyc, P)
     driver = ImplicitDriver(cyc.time, cyc.speed, a)
+    grade = smoothed_grade(cyc, a)
     n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
     t = np.arange(n) * dt
-    walker = _Walker(driver, t, rules, rejoin_time, rtol, prescribed=cyc.gear_at(t))
+    walker = _Walker(driver, t, rules, rejoin_time, rtol, prescribed=cyc.gear_at(t), grade=grade)
     walker.run()
     o = walker.out
     held = {name: walker.step_means(name) for name in ("A_eff", "brake_force")}
@@ -1326,4 +1435,5 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
                             gear=o["gear"], omega_e=o["omega_e"], p_i=o["p_i"], F_wheel=o["F_wheel"],
                             fuel_rate=fuel, fuel_mass=fuel_mass, distance=distance, theta_d=o.get("theta_d"),
                             A_eff_hold=held["A_eff"], brake_force_hold=held["brake_force"],
+                            road_grade=walker.grade_grid, road_grade_hold=grade.step_means(t) if grade is not None else np.zeros(n),
                             saturations=walker.saturations, notes=notes, stats=stats)

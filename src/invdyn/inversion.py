@@ -5,7 +5,9 @@ For each :class:`~invdyn.modeldef.Mode` of a :class:`~invdyn.modeldef.ModelDefin
 1. Evaluate the model's equations with sympy symbols; split dx/dt = f(x) + g(x) u over the
    mode's free inputs and check that the equations are affine in them.
 2. Relative degree r_i of every output by Lie derivatives: the first k with
-   L_g L_f^(k-1) h_i not identically zero (eq. 5).
+   L_g L_f^(k-1) h_i not identically zero (eq. 5). A disturbance (a known signal w(t) such as
+   the road grade) enters by the chain rule: the Lie derivatives run along (f, w', w'', ...)
+   on (x, w, w', ...), so u_d and the zero dynamics take w and its derivatives as held values.
 3. xi = (h_i, L_f h_i, ..., L_f^(r_i - 1) h_i), alpha_i = L_f^(r_i) h_i,
    beta_ij = L_(g_j) L_f^(r_i - 1) h_i (eqs. 8-13).
 4. eta: the remaining states, chosen among the mode's states so that psi^-1, the state as a
@@ -40,13 +42,14 @@ class ModeAnalysis:
     model: ModelDefinition
     mode: Mode
     states: tuple[str, ...]               # the mode's active states (held ones removed)
-    held_inputs: tuple[str, ...]
+    held_inputs: tuple[str, ...]          # inputs held constant (not solved for, not disturbances)
     relative_degree: tuple[int, ...]
     xi: list                               # xi_k(x), flattened output by output
     alpha: list
     beta: sp.Matrix
     eta: tuple[str, ...]
     solved: dict | None                    # state -> expr of (eta, Y, held), None if not explicit
+    disturbance_rates: tuple[str, ...]     # symbols of the disturbances' time derivatives used
     inputs: dict                           # free input -> expr of (x, Y top, held)
     eta_rate: list                         # eta' as expr of (x, Y top, held)
     zero_dynamics: list | None             # s(eta, Y) if psi^-1 is explicit
@@ -108,7 +111,8 @@ def analyse(model: ModelDefinition, mode: Mode | str) -> ModeAnalysis:
     x_all = {name: sp.Symbol(name, real=True) for name in model.state_names}
     u_all = {name: sp.Symbol(name, real=True) for name in model.input_names}
     states = tuple(n for n in model.state_names if n not in mode.held_states)
-    held_inputs = tuple(n for n in model.input_names if n not in mode.free)
+    # the disturbances are inputs no mode solves for, but known signals of time, not constants
+    held_inputs = tuple(n for n in model.input_names if n not in mode.free and n not in model.disturbances)
     xs = [x_all[n] for n in states]
     us = [u_all[n] for n in mode.free]
     where = f"{model.name}/{mode.name}"
@@ -126,6 +130,14 @@ def analyse(model: ModelDefinition, mode: Mode | str) -> ModeAnalysis:
             if not _is_zero(sp.diff(e, u1, u2)):
                 raise InversionError(f"{where}: the equations are not affine in {u1} and {u2}")
 
+    # the disturbances as an exosystem: w_k' = w_(k+1), appended to the states of the Lie
+    # derivatives (never to eta or psi^-1); deep enough for the highest derivative any output needs
+    chain = [[u_all[d]] + [sp.Symbol(model.disturbance_rate(d, k), real=True) for k in range(1, len(xs) + 2)]
+             for d in model.disturbances]
+    xs_lie = xs + [w for c in chain for w in c[:-1]]
+    f_lie = f + [w for c in chain for w in c[1:]]
+    g = [col + [sp.Integer(0)] * (len(xs_lie) - len(xs)) for col in g]
+
     outs = model.output(x_all, P, SYMBOLIC)
     h = [sp.sympify(outs[n]) for n in model.output_names]
     for n, e in zip(model.output_names, h):
@@ -136,14 +148,14 @@ def analyse(model: ModelDefinition, mode: Mode | str) -> ModeAnalysis:
     for i, hi in enumerate(h):
         L = hi
         for k in range(len(xs) + 1):
-            lg = [_lie(L, g[j], xs) for j in range(len(us))]
+            lg = [_lie(L, g[j], xs_lie) for j in range(len(us))]
             if not all(_is_zero(c) for c in lg):
                 degrees.append(k + 1)
-                xi.extend(_lie_chain(hi, f, xs, k + 1))
-                alpha.append(_lie(L, f, xs))
+                xi.extend(_lie_chain(hi, f_lie, xs_lie, k + 1))
+                alpha.append(_lie(L, f_lie, xs_lie))
                 beta_rows.append(lg)
                 break
-            L = _lie(L, f, xs)
+            L = _lie(L, f_lie, xs_lie)
         else:
             raise InversionError(f"{where}: output {model.output_names[i]} has no relative degree: "
                                  f"no input reaches it")
@@ -185,7 +197,9 @@ def analyse(model: ModelDefinition, mode: Mode | str) -> ModeAnalysis:
         # cancellations decide whether the zero dynamics are affine (FP: -k/c); simplify only
         # entries small enough for it to be quick
         zd_jac = zd_jac.applyfunc(lambda e: sp.simplify(e) if sp.count_ops(e) < 400 else e)
-    return ModeAnalysis(model=model, mode=mode, states=states, held_inputs=held_inputs,
+    used = set().union(*(e.free_symbols for e in [*xi, *alpha, *beta]))
+    rates = tuple(str(w) for c in chain for w in c[1:] if w in used)
+    return ModeAnalysis(model=model, mode=mode, states=states, held_inputs=held_inputs, disturbance_rates=rates,
                         relative_degree=tuple(degrees), xi=xi, alpha=alpha, beta=beta, eta=tuple(eta),
                         solved=solved, inputs=inputs, eta_rate=eta_rate, zero_dynamics=zd,
                         zero_dynamics_jacobian=zd_jac, y_symbols=y_syms)

@@ -128,6 +128,11 @@ class ModelDefinition:
         the compiled forward stepper; empty for a model without one.
     speed_state
         The state that the standstill hold keeps at zero (a power train's vehicle speed).
+    disturbances
+        Inputs that no mode solves for and that vary in time as known smooth signals (a road
+        grade): the inversion engine differentiates them in time by the chain rule, so the
+        generated inverse takes their time derivatives as held values ``<name>_d1``,
+        ``<name>_d2``, ... besides ``<name>`` itself. Any other held input is a constant.
     """
 
     name: str
@@ -143,6 +148,7 @@ class ModelDefinition:
     description: str = ""
     driveline: tuple[DrivelineState, ...] = ()
     speed_state: str = "v"
+    disturbances: tuple[str, ...] = ()
 
     def __post_init__(self):
         names = [s.name for s in (*self.states, *self.inputs)]
@@ -161,6 +167,9 @@ class ModelDefinition:
                 raise ValueError(f"{self.name}/{m.name}: free inputs {m.free} are not inputs of the model")
             if not set(m.held_states) <= states or not set(m.eta or ()) <= states:
                 raise ValueError(f"{self.name}/{m.name}: unknown state in eta or held_states")
+        for name in self.disturbances:
+            if name not in inputs or any(name in m.free for m in self.modes):
+                raise ValueError(f"{self.name}: disturbance {name!r} must be an input that no mode solves for")
         driveline = [d.name for d in self.driveline]
         for d in self.driveline:
             if (d.switch_margin is None) != (d.switches_to is None) or (d.switches_to is None) != (d.on_switch is None):
@@ -192,6 +201,10 @@ class ModelDefinition:
     @property
     def output_names(self) -> tuple[str, ...]:
         return tuple(s.name for s in self.outputs)
+
+    def disturbance_rate(self, name: str, k: int) -> str:
+        """The symbol of the k-th time derivative of disturbance ``name`` (k = 0: itself)."""
+        return name if k == 0 else f"{name}_d{k}"
 
     def rhs_of(self, mode: Mode) -> Callable:
         return mode.rhs or self.rhs

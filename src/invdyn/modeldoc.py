@@ -586,7 +586,7 @@ def _sp_terms(ctx: _Context) -> list[Term]:
         Term("m_eff", "effective mass: vehicle, wheels and engine inertia seen at the wheels "
                       "(`sp.effective_mass_at`)", "kg", sp_model.effective_mass_at(v, i, P, SYMBOLIC)[0]),
         Term("F_road", "road load: drag, rolling resistance, grade (`sp.road_load`)", "N",
-             sp_model.road_load(v, P, SYMBOLIC)[0]),
+             sp_model.road_load(v, u["road_grade"], P, SYMBOLIC)[0]),
     ]
 
 
@@ -603,7 +603,7 @@ def _fp_terms(ctx: _Context) -> list[Term]:
         Term("T_e", "net engine torque (`sp.engine_torque`)", "N.m", sp_model.engine_torque(w, p, P, SYMBOLIC), (w, p),
              uses=[(w, p), (idle, p)]),
         Term("F_road", "road load: drag, rolling resistance, grade (`sp.road_load`)", "N",
-             sp_model.road_load(v, P, SYMBOLIC)[0], (v,)),
+             sp_model.road_load(v, u["road_grade"], P, SYMBOLIC)[0], (v,)),
         Term("m_w", "vehicle mass plus wheel inertia at the contact patch (`fp.wheel_mass`)", "kg", fp.wheel_mass(P)),
         Term("T_s", "shaft torque at the wheels, clutch locked (`fp.shaft_torque_locked`)", "N.m",
              fp.shaft_torque_locked(x, i, P)),

@@ -11,7 +11,8 @@ check`` use it. Each property failed is a :class:`Finding` with the time it happ
   0..``n_gears``, and never the brake applied while the throttle is open beyond closed (a step
   whose two ends lie in different phases carries the means of both: allowed there only);
 * ``engine``: the engine speed at or above idle (a clutch that slips to keep the engine from
-  stalling: at or above its slip speed, FP's ``clutch_slip_speed_ratio`` times idle);
+  stalling: at or above its slip speed, FP's ``clutch_slip_speed_ratio`` times idle, where FP
+  measures it: on the wheel side, i v / r, while the clutch is locked);
 * ``chatter``: no gear sequence A -> B -> A within :data:`CHATTER_WINDOW`, no clutch that slips
   and locks again (or locks and slips again) within :data:`CLUTCH_CHATTER_WINDOW`, and no more
   clutch lock-ups than engagements from neutral and slips of a locked clutch;
@@ -38,6 +39,7 @@ import numpy as np
 from . import fp, sp
 from .cycles import KMH, Cycle
 from .fp_forward import FPForwardStepper
+from .inverse import MAX_REJOIN_DEPARTURE
 from .forward import SPForwardStepper
 from .results import SimulationResult
 
@@ -54,7 +56,7 @@ CLUTCH_CHATTER_WINDOW = 0.5
 DEPARTURE = 0.2 * KMH
 #: [m/s] largest departure inside a rejoin: the blend starts from the achieved state and
 #: returns within the rejoin time; it must not leave the cycles' tolerance band by itself
-REJOIN_DEPARTURE = 2.0 * KMH
+REJOIN_DEPARTURE = MAX_REJOIN_DEPARTURE     # the walker refuses rejoins beyond it
 #: [m/s] the open-loop replay of the step means must give back the inverse's speed this closely
 ROUND_TRIP = 0.5 * KMH
 #: [m/s] a speed at rest
@@ -115,8 +117,10 @@ def replay_forward(result: SimulationResult, params) -> np.ndarray:
     stepper_type = FORWARD_STEPPERS[result.stats["model"]]
     stepper = stepper_type(params)
     t, v = result.t, np.zeros(len(result.t))
+    grade = result.road_grade_hold if result.road_grade_hold is not None else np.zeros(len(t))
     for k in range(len(t) - 1):
-        stepper.step(t[k], t[k + 1] - t[k], result.A_eff_hold[k], result.brake_force_hold[k], int(result.gear[k]))
+        stepper.step(t[k], t[k + 1] - t[k], result.A_eff_hold[k], result.brake_force_hold[k], int(result.gear[k]),
+                     grade[k])
         v[k + 1] = stepper.x[0]
     return v
 
@@ -130,10 +134,16 @@ def _check_inputs(r: SimulationResult, P, out: list):
     t, gear = r.t, np.asarray(r.gear)
     # the lowest engine speed a model runs: idle, or the slip speed of a clutch that slips there
     floor = P.idle_speed * getattr(P, "clutch_slip_speed_ratio", 1.0)
-    n, at = _first(np.asarray(r.omega_e) < floor * (1.0 - 1e-6), t)
+    omega = np.asarray(r.omega_e, dtype=float)
+    if isinstance(P, fp.FPParams):
+        # FP's clutch slips where the wheel-side speed i v / r falls to the slip speed
+        # (fp.slip_margin); locked, the engine swings about it with the driveshaft; slipping or
+        # open the engine is held at idle exactly
+        omega = np.where(omega == P.idle_speed, omega, sp.total_ratio(gear, P) * np.asarray(r.v) / P.wheel_radius)
+    n, at = _first(omega < floor * (1.0 - 1e-6), t)
     if n:
-        out.append(Finding("engine", f"engine speed below {floor:.1f} rad/s at {n} grid points (down to "
-                                     f"{float(np.min(r.omega_e)):.1f} rad/s)", at))
+        out.append(Finding("engine", f"engine speed (FP: on the wheel side, clutch locked) below {floor:.1f} rad/s "
+                                     f"at {n} grid points (down to {float(np.min(omega)):.1f} rad/s)", at))
     idle_area = (fp.idle_state(P) if isinstance(P, fp.FPParams) else sp.idle_state(P))[2]
     n, at = _first((gear < 0) | (gear > P.n_gears), t)
     if n:

@@ -58,6 +58,8 @@ class SimulationResult:
     theta_d: np.ndarray | None = None   # driveshaft twist, flexible power train only [rad]
     A_eff_hold: np.ndarray | None = None        # mean of A_eff over [t, t + dt] (inverse) [m2]
     brake_force_hold: np.ndarray | None = None  # mean of brake_force over [t, t + dt] (inverse) [N]
+    road_grade: np.ndarray | None = None        # road grade angle the run used, positive uphill [rad]
+    road_grade_hold: np.ndarray | None = None   # mean of road_grade over [t, t + dt] (inverse) [rad]
     saturations: list[Interval] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
@@ -100,6 +102,10 @@ INVERSE_OUTPUTS = (
     ("A_eff_hold", "m2", "Mean effective throttle area over the next grid step [t, t + dt]: the input to hold "
                          "over that step (feed this to a forward model that holds its inputs)"),
     ("brake_force_hold", "N", "Mean brake force over the next grid step [t, t + dt]: the input to hold over that step"),
+    ("road_grade", "rad", "Road grade angle the inverse used, positive uphill: the cycle's grade smoothed like its "
+                          "speed (0 on level road)"),
+    ("road_grade_hold", "rad", "Mean road grade over the next grid step [t, t + dt]: feed it to a forward model's "
+                               "road_grade input, with the other step means"),
     ("gear", "1", "Engaged gear; 0 = neutral, clutch open"),
     ("omega_e", "rad/s", "Engine speed"),
     ("p_i", "Pa", "Intake manifold pressure"),
@@ -116,7 +122,7 @@ INVERSE_OUTPUTS = (
 FP_INVERSE_OUTPUTS = INVERSE_OUTPUTS + (("theta_d", "rad", "Driveshaft twist at the wheels (both shafts together)"),)
 
 
-_STEP_OUTPUTS = {"A_eff_hold", "brake_force_hold"}
+_STEP_OUTPUTS = {"A_eff_hold", "brake_force_hold", "road_grade_hold"}
 
 
 def step_means(values, mids):

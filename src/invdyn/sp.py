@@ -47,7 +47,6 @@ class SPParams:
     air_density: float = _p(1.2, "kg/m3", "Air density at 20 degC, sea level.", 0.5, 1.5)
     rolling_coefficient: float = _p(0.011, "1", "Rolling resistance coefficient of passenger-car tyres on asphalt (0.008-0.013).", 0.0, 0.05)
     rolling_speed_scale: float = _p(0.1, "m/s", "Speed scale of the tanh sign of rolling resistance: makes standstill an equilibrium.", 1e-3, 1.0)
-    road_grade: float = _p(0.0, "rad", "Road grade angle; the drive cycles are defined on level road.", -0.3, 0.3)
     gravity: float = _p(9.81, "m/s2", "Standard gravity.", 9.7, 9.9)
     wheel_inertia: float = _p(3.2, "kg.m2", "Four wheels with tyres and brake discs, 0.8 kg m2 each.", 0.0, 50.0)
     brake_hold_force: float = _p(2000.0, "N", "Brake force the driver holds at standstill.", 0.0, 1e5)
@@ -238,16 +237,23 @@ def effective_mass_at(v, drive_ratio, P: SPParams, ops=NUMERIC):
     return base + coupling * d1, coupling * d2
 
 
-def road_load(v, P: SPParams, ops=NUMERIC):
-    """Air drag, rolling resistance (smooth sign) and grade force against motion, and its derivative in v.
+#: the road grade limit [rad] the models accept (atan 0.3, a 30 % grade: steeper than any road
+#: a car is driven on; a cycle's grade column is checked against it)
+MAX_ROAD_GRADE = 0.2915
+
+
+def road_load(v, road_grade, P: SPParams, ops=NUMERIC):
+    """Air drag, rolling resistance (smooth sign) and grade force against motion on a road of
+    grade angle ``road_grade`` [rad] (positive uphill), and its derivative in v.
 
     Returns (F_road [N], dF_road/dv [N s/m]).
     """
     drag = 0.5 * P.air_density * P.drag_coefficient * P.frontal_area
     weight = P.vehicle_mass * P.gravity
     th = ops.tanh(v / P.rolling_speed_scale)
-    force = drag * v * ops.abs(v) + P.rolling_coefficient * weight * ops.cos(P.road_grade) * th + weight * ops.sin(P.road_grade)
-    dforce = 2.0 * drag * ops.abs(v) + P.rolling_coefficient * weight * ops.cos(P.road_grade) * (1.0 - th * th) / P.rolling_speed_scale
+    rolling = P.rolling_coefficient * weight * ops.cos(road_grade)
+    force = drag * v * ops.abs(v) + rolling * th + weight * ops.sin(road_grade)
+    dforce = 2.0 * drag * ops.abs(v) + rolling * (1.0 - th * th) / P.rolling_speed_scale
     return force, dforce
 
 
@@ -262,13 +268,13 @@ def traction_force_at(v, p_i, drive_ratio, P: SPParams, ops=NUMERIC):
     return engine_torque(omega, p_i, P, ops) * drive_ratio * P.driveline_efficiency / P.wheel_radius
 
 
-def acceleration(v, p_i, gear, brake_force, P: SPParams):
+def acceleration(v, p_i, gear, brake_force, P: SPParams, road_grade=0.0):
     """dv/dt of the forward model for given state and inputs. [m/s2]
 
     The brake is dry friction: it opposes motion and at standstill holds the vehicle unless
     the other forces exceed it (the vehicle never rolls backwards).
     """
-    road, _ = road_load(v, P)
+    road, _ = road_load(v, road_grade, P)
     net = traction_force(v, p_i, gear, P) - road
     m_eff, _ = effective_mass(v, gear, P)
     moving = (v > 0.0) | (net > brake_force)
@@ -405,7 +411,7 @@ def rhs(x, u, P: SPParams, ops=NUMERIC):
     v, p, ratio = x["v"], x["p_i"], u["drive_ratio"]
     omega, _, _ = engine_speed_at(v, ratio, P, ops)
     m_eff, _ = effective_mass_at(v, ratio, P, ops)
-    road, _ = road_load(v, P, ops)
+    road, _ = road_load(v, u.get("road_grade", 0.0), P, ops)
     dv = (traction_force_at(v, p, ratio, P, ops) - road - u["brake_force"]) / m_eff
     return {"v": dv, "p_i": manifold_pressure_rate(omega, p, u["A_eff"], P, ops)}
 
@@ -420,9 +426,9 @@ def nominal(P: SPParams):
     v, ratio = 50.0 / 3.6, float(total_ratio(3, P))
     omega = engine_speed_at(v, ratio, P)[0]
     c1, c0, _ = _torque_coefficients(omega, P)
-    p = (road_load(v, P)[0] * P.wheel_radius / (ratio * P.driveline_efficiency) - c0) / c1
+    p = (road_load(v, 0.0, P)[0] * P.wheel_radius / (ratio * P.driveline_efficiency) - c0) / c1
     area = cylinder_air_flow(omega, p, P) / throttle_flow(1.0, p, P)
-    return {"v": v, "p_i": float(p)}, {"A_eff": float(area), "brake_force": 0.0, "drive_ratio": ratio}
+    return {"v": v, "p_i": float(p)}, {"A_eff": float(area), "brake_force": 0.0, "drive_ratio": ratio, "road_grade": 0.0}
 
 
 def _fuel_rate_engaged(x, u, P: SPParams, ops=NUMERIC):
@@ -433,8 +439,11 @@ def _fuel_rate_engaged(x, u, P: SPParams, ops=NUMERIC):
 def drive_force_at_rest(x, u, P: SPParams, ops=NUMERIC):
     """Traction minus road load with the vehicle at rest: it moves off where this exceeds the
     brake force (dry friction). [N]"""
-    return traction_force_at(0.0, x["p_i"], u["drive_ratio"], P, ops) - road_load(0.0, P, ops)[0]
+    return traction_force_at(0.0, x["p_i"], u["drive_ratio"], P, ops) - road_load(0.0, u.get("road_grade", 0.0), P, ops)[0]
 
+
+#: the road grade as a model input: a known signal of time (the cycle's grade), never solved for
+ROAD_GRADE = Signal("road_grade", "rad", "Road grade angle, positive uphill (the cycle's grade, smoothed)")
 
 MODEL = ModelDefinition(
     name="SP",
@@ -443,9 +452,10 @@ MODEL = ModelDefinition(
     states=(Signal("v", "m/s", "Vehicle speed"), Signal("p_i", "Pa", "Intake manifold pressure")),
     inputs=(Signal("A_eff", "m2", "Effective throttle area"),
             Signal("brake_force", "N", "Brake force at the wheels (opposes motion)"),
-            Signal("drive_ratio", "1", "Gearbox times final drive ratio, 0 in neutral")),
+            Signal("drive_ratio", "1", "Gearbox times final drive ratio, 0 in neutral"),
+            ROAD_GRADE),
     outputs=(Signal("v", "m/s", "Vehicle speed"),),
-    rhs=rhs, output=output, nominal=nominal,
+    rhs=rhs, output=output, nominal=nominal, disturbances=("road_grade",),
     modes=(Mode("traction", free=("A_eff",), description="throttle tracks the speed, brake released"),
            Mode("braking", free=("brake_force",),
                 description="brake tracks the speed, throttle held (closed in gear, idle area in neutral)")),

@@ -418,10 +418,11 @@ class SweepSummary:
 
 
 def _batchable(case, engine) -> bool:
-    """Whether the compiled SP batch runs the case: SP inverse on a cycle whose gears the
-    selector chooses (the kernel has no prescribed gears; those cases run solo)."""
-    return (engine != "solo" and case.model == "SP" and case.method == "inverse"
-            and _cycle(case.cycle).gear is None)
+    """Whether the compiled SP batch runs the case: SP inverse on a level cycle whose gears the
+    selector chooses (the kernel has neither prescribed gears nor a road grade; those cases run
+    solo)."""
+    cycle = _cycle(case.cycle) if engine != "solo" and case.model == "SP" and case.method == "inverse" else None
+    return cycle is not None and cycle.gear is None and cycle.road_grade is None
 
 
 def _chunks(cases, chunk_size, solo_chunk, engine="auto"):

@@ -259,4 +259,4 @@ def gas_flow_beta_det(_x, _Y, _held, _P):
         _c29 = _c2*ambient_pressure
         return (-_c0*_c1*_c15*_c28*compressor_flow_coefficient*p_e**2*turbine_efficiency*numpy.sqrt(1.0 - _c29**turbine_flow_exponent)*(-_c26 + _c27*_c28*numpy.select([_c22,True], [_c21**2*_c4**2,2.0*_c25], default=numpy.nan)/(exhaust_temperature*gas_constant))*(_c29**(_c5*_c9) - 1.0)/(egr_time_constant*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia),)
 
-MODES['gas_flow'] = {'relative_degree': (1, 1), 'eta': ('p_i', 'p_e'), 'eta_affine': False, 'free': ('u_egr', 'A_vgt'), 'held_inputs': (), 'held_states': (), 'states': ('p_i', 'p_e', 'omega_t', 'A_egr'), 'solved': None}
+MODES['gas_flow'] = {'relative_degree': (1, 1), 'eta': ('p_i', 'p_e'), 'eta_affine': False, 'free': ('u_egr', 'A_vgt'), 'held_inputs': (), 'disturbance_rates': (), 'held_states': (), 'states': ('p_i', 'p_e', 'omega_t', 'A_egr'), 'solved': None}

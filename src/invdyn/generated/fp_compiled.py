@@ -10,8 +10,8 @@ import numba
 import numpy as np
 
 STATES = ('v', 'omega_e', 'theta_d', 'p_i')
-INPUTS = ('A_eff', 'brake_force', 'drive_ratio')
-PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'road_grade', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'max_engine_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density', 'driveshaft_stiffness', 'driveshaft_damping', 'clutch_slip_speed_ratio')
+INPUTS = ('A_eff', 'brake_force', 'drive_ratio', 'road_grade')
+PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'max_engine_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density', 'driveshaft_stiffness', 'driveshaft_damping', 'clutch_slip_speed_ratio')
 DRIVELINE = ('open', 'slipping', 'locked')
 N_STATES = 4
 SWITCHES_TO = (-1, 2, 1)
@@ -25,6 +25,7 @@ X_p_i = 3
 U_A_eff = 0
 U_brake_force = 1
 U_drive_ratio = 2
+U_road_grade = 3
 P_vehicle_mass = 0
 P_wheel_radius = 1
 P_drag_coefficient = 2
@@ -32,40 +33,39 @@ P_frontal_area = 3
 P_air_density = 4
 P_rolling_coefficient = 5
 P_rolling_speed_scale = 6
-P_road_grade = 7
-P_gravity = 8
-P_wheel_inertia = 9
-P_brake_hold_force = 10
-P_final_drive_ratio = 11
-P_driveline_efficiency = 12
-P_declutch_speed = 13
-P_launch_slip_width = 14
-P_engine_displacement = 15
-P_engine_inertia = 16
-P_idle_speed = 17
-P_max_engine_speed = 18
-P_intake_manifold_volume = 19
-P_intake_temperature = 20
-P_ambient_pressure = 21
-P_ambient_temperature = 22
-P_exhaust_pressure = 23
-P_gas_constant = 24
-P_heat_capacity_ratio = 25
-P_volumetric_efficiency = 26
-P_air_fuel_ratio = 27
-P_fuel_heating_value = 28
-P_indicated_efficiency = 29
-P_friction_mep_0 = 30
-P_friction_mep_1 = 31
-P_friction_mep_2 = 32
-P_throttle_area_min = 33
-P_throttle_area_max = 34
-P_psi_linear_ratio = 35
-P_idle_fuel_rate = 36
-P_fuel_density = 37
-P_driveshaft_stiffness = 38
-P_driveshaft_damping = 39
-P_clutch_slip_speed_ratio = 40
+P_gravity = 7
+P_wheel_inertia = 8
+P_brake_hold_force = 9
+P_final_drive_ratio = 10
+P_driveline_efficiency = 11
+P_declutch_speed = 12
+P_launch_slip_width = 13
+P_engine_displacement = 14
+P_engine_inertia = 15
+P_idle_speed = 16
+P_max_engine_speed = 17
+P_intake_manifold_volume = 18
+P_intake_temperature = 19
+P_ambient_pressure = 20
+P_ambient_temperature = 21
+P_exhaust_pressure = 22
+P_gas_constant = 23
+P_heat_capacity_ratio = 24
+P_volumetric_efficiency = 25
+P_air_fuel_ratio = 26
+P_fuel_heating_value = 27
+P_indicated_efficiency = 28
+P_friction_mep_0 = 29
+P_friction_mep_1 = 30
+P_friction_mep_2 = 31
+P_throttle_area_min = 32
+P_throttle_area_max = 33
+P_psi_linear_ratio = 34
+P_idle_fuel_rate = 35
+P_fuel_density = 36
+P_driveshaft_stiffness = 37
+P_driveshaft_damping = 38
+P_clutch_slip_speed_ratio = 39
 
 
 @numba.njit(cache=True)
@@ -99,7 +99,7 @@ def rates_open(_x, _u, _P, _out):
     intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _P[P_road_grade]
+    road_grade = _u[U_road_grade]
     rolling_coefficient = _P[P_rolling_coefficient]
     rolling_speed_scale = _P[P_rolling_speed_scale]
     theta_d = _x[X_theta_d]
@@ -151,7 +151,7 @@ def drive_force_open(_x, _u, _P):
     indicated_efficiency = _P[P_indicated_efficiency]
     intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
-    road_grade = _P[P_road_grade]
+    road_grade = _u[U_road_grade]
     vehicle_mass = _P[P_vehicle_mass]
     volumetric_efficiency = _P[P_volumetric_efficiency]
     wheel_radius = _P[P_wheel_radius]
@@ -208,7 +208,7 @@ def rates_slipping(_x, _u, _P, _out):
     intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _P[P_road_grade]
+    road_grade = _u[U_road_grade]
     rolling_coefficient = _P[P_rolling_coefficient]
     rolling_speed_scale = _P[P_rolling_speed_scale]
     theta_d = _x[X_theta_d]
@@ -260,7 +260,7 @@ def drive_force_slipping(_x, _u, _P):
     indicated_efficiency = _P[P_indicated_efficiency]
     intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
-    road_grade = _P[P_road_grade]
+    road_grade = _u[U_road_grade]
     vehicle_mass = _P[P_vehicle_mass]
     volumetric_efficiency = _P[P_volumetric_efficiency]
     wheel_radius = _P[P_wheel_radius]
@@ -339,7 +339,7 @@ def rates_locked(_x, _u, _P, _out):
     omega_e = _x[X_omega_e]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _P[P_road_grade]
+    road_grade = _u[U_road_grade]
     rolling_coefficient = _P[P_rolling_coefficient]
     rolling_speed_scale = _P[P_rolling_speed_scale]
     theta_d = _x[X_theta_d]
@@ -385,7 +385,7 @@ def drive_force_locked(_x, _u, _P):
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     gravity = _P[P_gravity]
     omega_e = _x[X_omega_e]
-    road_grade = _P[P_road_grade]
+    road_grade = _u[U_road_grade]
     theta_d = _x[X_theta_d]
     vehicle_mass = _P[P_vehicle_mass]
     wheel_radius = _P[P_wheel_radius]
@@ -396,9 +396,11 @@ def drive_force_locked(_x, _u, _P):
 def switch_margin_locked(_x, _u, _P):
     """locked switches to slipping where this rises through 0."""
     clutch_slip_speed_ratio = _P[P_clutch_slip_speed_ratio]
+    drive_ratio = _u[U_drive_ratio]
     idle_speed = _P[P_idle_speed]
-    omega_e = _x[X_omega_e]
-    return float(clutch_slip_speed_ratio*idle_speed - omega_e)
+    v = _x[X_v]
+    wheel_radius = _P[P_wheel_radius]
+    return float(clutch_slip_speed_ratio*idle_speed - drive_ratio*v/wheel_radius)
 
 
 @numba.njit(cache=True)

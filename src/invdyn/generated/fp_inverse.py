@@ -29,7 +29,8 @@ def traction_state(_x, _Y, _held, _P):
     indicated_efficiency = _P.indicated_efficiency
     intake_temperature = _P.intake_temperature
     omega_e = _x['omega_e']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
+    road_grade_d1 = _held.get('road_grade_d1', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     vehicle_mass = _P.vehicle_mass
@@ -47,17 +48,20 @@ def traction_state(_x, _Y, _held, _P):
         _c4 = drive_ratio**(-1.0)
         _c5 = _c3*y0_0 - _c4*omega_e
         _c6 = _c3*_c5
-        _c7 = gravity*vehicle_mass
-        _c8 = rolling_speed_scale**(-1.0)
-        _c9 = numpy.tanh(_c8*y0_0)
-        _c10 = _c7*rolling_coefficient*numpy.cos(road_grade)
-        _c11 = 0.5*air_density*drag_coefficient*frontal_area
-        _c12 = _c11*abs(y0_0)
-        _c13 = _c10*_c9 + _c12*y0_0 + _c7*numpy.sin(road_grade) + brake_force
-        _c14 = _c1*wheel_radius
-        _c15 = -_c5
-        _c16 = _c14*(-_c2*(-_c13 + _c15*_c3*driveshaft_damping) + y0_1) + _c15*driveshaft_damping
-        return (y0_0, _c14*(_c2*(_c13 + _c6*driveshaft_damping) + y0_1)/driveshaft_stiffness, -4.0*numpy.pi*_c14*drive_ratio*engine_inertia*(-_c2*_c3*_c4*driveshaft_damping*(_c16*_c4/driveline_efficiency + 0.25*engine_displacement*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2)/numpy.pi)/engine_inertia - _c2*_c6*driveshaft_stiffness - y0_2 + (_c13 - _c16*_c3)*(_c0*driveshaft_damping + _c10*_c8*(1 - _c9**2) + _c11*y0_0*numpy.sign(y0_0) + _c12)/_c1**2)/(driveshaft_damping*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
+        _c7 = numpy.sin(road_grade)
+        _c8 = gravity*vehicle_mass
+        _c9 = rolling_speed_scale**(-1.0)
+        _c10 = numpy.tanh(_c9*y0_0)
+        _c11 = _c10*rolling_coefficient
+        _c12 = numpy.cos(road_grade)
+        _c13 = _c12*_c8
+        _c14 = 0.5*air_density*drag_coefficient*frontal_area
+        _c15 = _c14*abs(y0_0)
+        _c16 = _c11*_c13 + _c15*y0_0 + _c7*_c8 + brake_force
+        _c17 = _c1*wheel_radius
+        _c18 = -_c5
+        _c19 = _c17*(-_c2*(-_c16 + _c18*_c3*driveshaft_damping) + y0_1) + _c18*driveshaft_damping
+        return (y0_0, _c17*(_c2*(_c16 + _c6*driveshaft_damping) + y0_1)/driveshaft_stiffness, -4.0*numpy.pi*_c17*drive_ratio*engine_inertia*(-_c2*_c3*_c4*driveshaft_damping*(_c19*_c4/driveline_efficiency + 0.25*engine_displacement*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2)/numpy.pi)/engine_inertia - _c2*_c6*driveshaft_stiffness + _c2*gravity*road_grade_d1*vehicle_mass*(_c11*_c7 - _c12) - y0_2 + (_c16 - _c19*_c3)*(_c0*driveshaft_damping + _c13*_c9*rolling_coefficient*(1 - _c10**2) + _c14*y0_0*numpy.sign(y0_0) + _c15)/_c1**2)/(driveshaft_damping*engine_displacement*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))))
 
 def traction_inputs(_x, _Y, _held, _P):
     """Required inputs ('A_eff',) of mode traction (eq. 14)."""
@@ -88,7 +92,9 @@ def traction_inputs(_x, _Y, _held, _P):
     omega_e = _x['omega_e']
     p_i = _x['p_i']
     psi_linear_ratio = _P.psi_linear_ratio
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
+    road_grade_d1 = _held.get('road_grade_d1', 0.0)
+    road_grade_d2 = _held.get('road_grade_d2', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     theta_d = _x['theta_d']
@@ -104,44 +110,53 @@ def traction_inputs(_x, _Y, _held, _P):
         _c2 = _c1*fuel_heating_value*indicated_efficiency*volumetric_efficiency/air_fuel_ratio + 1.0
         _c3 = wheel_radius**(-2.0)
         _c4 = _c3*wheel_inertia + vehicle_mass
-        _c5 = drive_ratio**(-1.0)
-        _c6 = engine_inertia**(-1.0)
-        _c7 = _c6*driveshaft_damping
-        _c8 = _c4**(-1.0)
-        _c9 = wheel_radius**(-1.0)
-        _c10 = _c8*_c9
-        _c11 = _c2*p_i
-        _c12 = -_c5*omega_e + _c9*v
-        _c13 = driveline_efficiency**(-1.0)
-        _c14 = _c13/drive_ratio**2
-        _c15 = _c14*driveshaft_damping
-        _c16 = air_density*drag_coefficient*frontal_area
-        _c17 = 0.5*_c16
-        _c18 = _c17*abs(v)
-        _c19 = numpy.sign(v)
-        _c20 = rolling_speed_scale**(-1.0)
-        _c21 = numpy.tanh(_c20*v)
-        _c22 = 1 - _c21**2
-        _c23 = gravity*vehicle_mass
-        _c24 = _c23*rolling_coefficient*numpy.cos(road_grade)
-        _c25 = _c17*_c19*v + _c18 + _c20*_c22*_c24 + _c3*driveshaft_damping
-        _c26 = _c25*_c8
-        _c27 = 0.25*engine_displacement/numpy.pi
-        _c28 = -_c12*driveshaft_damping + driveshaft_stiffness*theta_d
-        _c29 = _c21*_c24
-        _c30 = _c18*v + _c23*numpy.sin(road_grade) - _c28*_c9 + _c29 + brake_force
-        _c31 = _c0*p_i
-        _c32 = heat_capacity_ratio**(-1.0)
-        _c33 = 2.0*_c32
-        _c34 = psi_linear_ratio**_c33
-        _c35 = heat_capacity_ratio + 1.0
-        _c36 = _c32*_c35
-        _c37 = psi_linear_ratio**_c36
-        _c38 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-        _c39 = numpy.less(psi_linear_ratio, _c31)
-        _c40 = (2.0/_c35)**_c38
-        _c41 = numpy.less(_c31, _c40)
-        return (-4.0*numpy.pi*_c0*_c1*_c4*drive_ratio*engine_inertia*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(-0.0625*_c10*_c11*_c5*_c7*engine_displacement**2*omega_e*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) - _c10*_c5*_c6*(-_c11*_c27 + _c13*_c28*_c5 + _c27*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2))*(-_c26*driveshaft_damping - _c7*(_c15 + _c27*(friction_mep_1 + 2*friction_mep_2*omega_e)) + driveshaft_stiffness) + _c12*_c8*_c9*driveshaft_stiffness*(_c15*_c6 + _c26) - _c30*(_c14*_c3*_c6*driveshaft_damping**2 + _c25**2*_c8 - _c3*driveshaft_stiffness + _c30*_c8*(1.0*_c16*_c19 - 2*_c22*_c29/rolling_speed_scale**2))/_c4**2 - y0_3)*numpy.select([_c39,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c38*(_c34 - _c37))*(1.0 - _c31)),0.707106781186547/numpy.sqrt(_c38*(numpy.select([_c41,_c39,True], [_c40**_c33,_c34,_c31**_c33], default=numpy.nan) - numpy.select([_c41,_c39,True], [_c40**_c36,_c37,_c31**_c36], default=numpy.nan)))], default=numpy.nan)/(_c2*driveshaft_damping*engine_displacement),)
+        _c5 = _c4**(-1.0)
+        _c6 = numpy.cos(road_grade)
+        _c7 = numpy.sin(road_grade)
+        _c8 = rolling_speed_scale**(-1.0)
+        _c9 = numpy.tanh(_c8*v)
+        _c10 = _c9*rolling_coefficient
+        _c11 = _c10*_c7 - _c6
+        _c12 = drive_ratio**(-1.0)
+        _c13 = engine_inertia**(-1.0)
+        _c14 = _c13*driveshaft_damping
+        _c15 = wheel_radius**(-1.0)
+        _c16 = _c15*_c5
+        _c17 = _c2*p_i
+        _c18 = -_c12*omega_e + _c15*v
+        _c19 = driveline_efficiency**(-1.0)
+        _c20 = _c19/drive_ratio**2
+        _c21 = _c20*driveshaft_damping
+        _c22 = air_density*drag_coefficient*frontal_area
+        _c23 = 0.5*_c22
+        _c24 = _c23*abs(v)
+        _c25 = numpy.sign(v)
+        _c26 = _c9**2 - 1
+        _c27 = -_c26
+        _c28 = gravity*vehicle_mass
+        _c29 = _c8*rolling_coefficient
+        _c30 = _c23*_c25*v + _c24 + _c27*_c28*_c29*_c6 + _c3*driveshaft_damping
+        _c31 = _c30*_c5
+        _c32 = 0.25*engine_displacement/numpy.pi
+        _c33 = -_c18*driveshaft_damping + driveshaft_stiffness*theta_d
+        _c34 = _c10*_c6
+        _c35 = _c28*_c7
+        _c36 = _c28*_c34
+        _c37 = -_c15*_c33 + _c24*v + _c35 + _c36 + brake_force
+        _c38 = _c37*_c5
+        _c39 = _c26*_c29
+        _c40 = _c0*p_i
+        _c41 = heat_capacity_ratio**(-1.0)
+        _c42 = 2.0*_c41
+        _c43 = psi_linear_ratio**_c42
+        _c44 = heat_capacity_ratio + 1.0
+        _c45 = _c41*_c44
+        _c46 = psi_linear_ratio**_c45
+        _c47 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c48 = numpy.less(psi_linear_ratio, _c40)
+        _c49 = (2.0/_c44)**_c47
+        _c50 = numpy.less(_c40, _c49)
+        return (-4.0*numpy.pi*_c0*_c1*_c4*drive_ratio*engine_inertia*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(_c11*_c5*gravity*road_grade_d2*vehicle_mass - _c12*_c13*_c16*(-_c14*(_c21 + _c32*(friction_mep_1 + 2*friction_mep_2*omega_e)) - _c31*driveshaft_damping + driveshaft_stiffness)*(_c12*_c19*_c33 - _c17*_c32 + _c32*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2)) - 0.0625*_c12*_c14*_c16*_c17*engine_displacement**2*omega_e*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) + _c15*_c18*_c5*driveshaft_stiffness*(_c13*_c21 + _c31) - _c37*(_c13*_c20*_c3*driveshaft_damping**2 - _c3*driveshaft_stiffness + _c30**2*_c5 - _c35*_c39*road_grade_d1 + _c38*(1.0*_c22*_c25 - 2*_c27*_c36/rolling_speed_scale**2))/_c4**2 + _c5*gravity*road_grade_d1*vehicle_mass*(-_c11*_c31 + _c38*_c39*_c7 + road_grade_d1*(_c34 + _c7)) - y0_3)*numpy.select([_c48,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c47*(_c43 - _c46))*(1.0 - _c40)),0.707106781186547/numpy.sqrt(_c47*(numpy.select([_c50,_c48,True], [_c49**_c42,_c43,_c40**_c42], default=numpy.nan) - numpy.select([_c50,_c48,True], [_c49**_c45,_c46,_c40**_c45], default=numpy.nan)))], default=numpy.nan)/(_c2*driveshaft_damping*engine_displacement),)
 
 def traction_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('omega_e',) in mode traction (eq. 16)."""
@@ -195,7 +210,8 @@ def traction_xi(_x, _Y, _held, _P):
     intake_temperature = _P.intake_temperature
     omega_e = _x['omega_e']
     p_i = _x['p_i']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
+    road_grade_d1 = _held.get('road_grade_d1', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     theta_d = _x['theta_d']
@@ -210,16 +226,19 @@ def traction_xi(_x, _Y, _held, _P):
         _c2 = wheel_radius**(-1.0)
         _c3 = drive_ratio**(-1.0)
         _c4 = _c2*v - _c3*omega_e
-        _c5 = gravity*vehicle_mass
-        _c6 = rolling_speed_scale**(-1.0)
-        _c7 = numpy.tanh(_c6*v)
-        _c8 = _c5*rolling_coefficient*numpy.cos(road_grade)
-        _c9 = 0.5*air_density*drag_coefficient*frontal_area
-        _c10 = _c9*abs(v)
-        _c11 = _c10*v + _c5*numpy.sin(road_grade) + _c7*_c8 + brake_force
-        _c12 = 0.25*engine_displacement/numpy.pi
-        _c13 = -_c4*driveshaft_damping + driveshaft_stiffness*theta_d
-        return (v, -_c1*(_c11 - _c2*(-_c4*driveshaft_damping + driveshaft_stiffness*theta_d)), _c1*(_c1*(_c11 - _c13*_c2)*(_c0*driveshaft_damping + _c10 + _c6*_c8*(1 - _c7**2) + _c9*v*numpy.sign(v)) - _c2*_c3*driveshaft_damping*(-_c12*p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)) + _c12*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) + _c13*_c3/driveline_efficiency)/engine_inertia - _c2*_c4*driveshaft_stiffness))
+        _c5 = numpy.sin(road_grade)
+        _c6 = gravity*vehicle_mass
+        _c7 = rolling_speed_scale**(-1.0)
+        _c8 = numpy.tanh(_c7*v)
+        _c9 = _c8*rolling_coefficient
+        _c10 = numpy.cos(road_grade)
+        _c11 = _c10*_c6
+        _c12 = 0.5*air_density*drag_coefficient*frontal_area
+        _c13 = _c12*abs(v)
+        _c14 = _c11*_c9 + _c13*v + _c5*_c6 + brake_force
+        _c15 = 0.25*engine_displacement/numpy.pi
+        _c16 = -_c4*driveshaft_damping + driveshaft_stiffness*theta_d
+        return (v, -_c1*(_c14 - _c2*(-_c4*driveshaft_damping + driveshaft_stiffness*theta_d)), _c1*(_c1*(_c14 - _c16*_c2)*(_c0*driveshaft_damping + _c11*_c7*rolling_coefficient*(1 - _c8**2) + _c12*v*numpy.sign(v) + _c13) - _c2*_c3*driveshaft_damping*(-_c15*p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)) + _c15*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) + _c16*_c3/driveline_efficiency)/engine_inertia - _c2*_c4*driveshaft_stiffness + gravity*road_grade_d1*vehicle_mass*(-_c10 + _c5*_c9)))
 
 def traction_beta_det(_x, _Y, _held, _P):
     """det beta of mode traction."""
@@ -263,7 +282,7 @@ def traction_zd_jacobian(_x, _Y, _held, _P):
     with numpy.errstate(all='ignore'):
         return (-1.0*driveshaft_stiffness/driveshaft_damping,)
 
-MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v', 'theta_d', 'p_i')}
+MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'disturbance_rates': ('road_grade_d1', 'road_grade_d2'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v', 'theta_d', 'p_i')}
 
 def braking_state(_x, _Y, _held, _P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
@@ -281,7 +300,7 @@ def braking_inputs(_x, _Y, _held, _P):
     frontal_area = _P.frontal_area
     gravity = _P.gravity
     omega_e = _x['omega_e']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     theta_d = _x['theta_d']
@@ -410,7 +429,7 @@ def braking_zd_jacobian(_x, _Y, _held, _P):
         _c24 = _c22 - _c23
         return (-_c0*_c4*(_c1*_c2*driveline_efficiency*(friction_mep_1 + 2*friction_mep_2*omega_e) + numpy.pi*driveshaft_damping)/_c1, -_c4*_c5*driveshaft_stiffness, _c0*_c2*_c3*(_c6*air_fuel_ratio + fuel_heating_value*indicated_efficiency*volumetric_efficiency)/(air_fuel_ratio*gas_constant*intake_temperature), _c5, 0, 0, -_c9*p_i, 0, numpy.select([_c21,numpy.logical_or.reduce((_c21,numpy.less(_c20, (2.0/_c15)**_c17))),True], [_c19*(-_c10*_c12 + 1.4142135623731*_c18*numpy.sqrt(_c17*(psi_linear_ratio**_c14 - psi_linear_ratio**_c16)))/_c10,-_c9*omega_e,_c13*_c19*(-_c12*_c24*heat_capacity_ratio*p_i + _c18*ambient_pressure*numpy.sqrt(_c17*_c24)*(1.4142135623731*_c22 - 0.707106781186548*_c23*(heat_capacity_ratio + 1)))/(_c24*p_i)], default=numpy.nan))
 
-MODES['braking'] = {'relative_degree': (1,), 'eta': ('omega_e', 'theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v',)}
+MODES['braking'] = {'relative_degree': (1,), 'eta': ('omega_e', 'theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'disturbance_rates': (), 'held_states': (), 'states': ('v', 'omega_e', 'theta_d', 'p_i'), 'solved': ('v',)}
 
 def launch_state(_x, _Y, _held, _P):
     """psi^-1 of mode launch: states ('v', 'p_i') from eta and Y."""
@@ -432,7 +451,7 @@ def launch_state(_x, _Y, _held, _P):
     idle_speed = _P.idle_speed
     indicated_efficiency = _P.indicated_efficiency
     intake_temperature = _P.intake_temperature
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     vehicle_mass = _P.vehicle_mass
@@ -472,7 +491,8 @@ def launch_inputs(_x, _Y, _held, _P):
     intake_temperature = _P.intake_temperature
     p_i = _x['p_i']
     psi_linear_ratio = _P.psi_linear_ratio
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
+    road_grade_d1 = _held.get('road_grade_d1', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     v = _x['v']
@@ -486,25 +506,29 @@ def launch_inputs(_x, _Y, _held, _P):
         _c1 = 1/(gas_constant*intake_temperature)
         _c2 = _c1*fuel_heating_value*indicated_efficiency*volumetric_efficiency/air_fuel_ratio + 1.0
         _c3 = vehicle_mass + wheel_inertia/wheel_radius**2
-        _c4 = drive_ratio*driveline_efficiency/wheel_radius
-        _c5 = 0.5*air_density*drag_coefficient*frontal_area
-        _c6 = _c5*abs(v)
+        _c4 = _c3**(-1.0)
+        _c5 = numpy.cos(road_grade)
+        _c6 = numpy.sin(road_grade)
         _c7 = rolling_speed_scale**(-1.0)
         _c8 = numpy.tanh(_c7*v)
-        _c9 = gravity*vehicle_mass
-        _c10 = _c9*rolling_coefficient*numpy.cos(road_grade)
-        _c11 = _c0*p_i
-        _c12 = heat_capacity_ratio**(-1.0)
-        _c13 = 2.0*_c12
-        _c14 = psi_linear_ratio**_c13
-        _c15 = heat_capacity_ratio + 1.0
-        _c16 = _c12*_c15
-        _c17 = psi_linear_ratio**_c16
-        _c18 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-        _c19 = numpy.less(psi_linear_ratio, _c11)
-        _c20 = (2.0/_c15)**_c18
-        _c21 = numpy.less(_c11, _c20)
-        return (4.0*numpy.pi*_c0*_c1*_c3*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.0625*_c2*_c4*engine_displacement**2*idle_speed*p_i*volumetric_efficiency/(numpy.pi**2*_c3*intake_manifold_volume) + y0_2 - (-_c10*_c7*(_c8**2 - 1) + _c5*v*numpy.sign(v) + _c6)*(_c10*_c8 - 0.25*_c4*engine_displacement*(_c2*p_i - exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2)/numpy.pi + _c6*v + _c9*numpy.sin(road_grade) + brake_force)/_c3**2)*numpy.select([_c19,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c18*(_c14 - _c17))*(1.0 - _c11)),0.707106781186547/numpy.sqrt(_c18*(numpy.select([_c21,_c19,True], [_c20**_c13,_c14,_c11**_c13], default=numpy.nan) - numpy.select([_c21,_c19,True], [_c20**_c16,_c17,_c11**_c16], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
+        _c9 = _c8*rolling_coefficient
+        _c10 = gravity*vehicle_mass
+        _c11 = drive_ratio*driveline_efficiency/wheel_radius
+        _c12 = 0.5*air_density*drag_coefficient*frontal_area
+        _c13 = _c12*abs(v)
+        _c14 = _c10*_c5
+        _c15 = _c0*p_i
+        _c16 = heat_capacity_ratio**(-1.0)
+        _c17 = 2.0*_c16
+        _c18 = psi_linear_ratio**_c17
+        _c19 = heat_capacity_ratio + 1.0
+        _c20 = _c16*_c19
+        _c21 = psi_linear_ratio**_c20
+        _c22 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c23 = numpy.less(psi_linear_ratio, _c15)
+        _c24 = (2.0/_c19)**_c22
+        _c25 = numpy.less(_c15, _c24)
+        return (4.0*numpy.pi*_c0*_c1*_c3*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(-_c10*_c4*road_grade_d1*(-_c5 + _c6*_c9) + 0.0625*_c11*_c2*_c4*engine_displacement**2*idle_speed*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) + y0_2 - (_c12*v*numpy.sign(v) + _c13 - _c14*_c7*rolling_coefficient*(_c8**2 - 1))*(_c10*_c6 - 0.25*_c11*engine_displacement*(_c2*p_i - exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2)/numpy.pi + _c13*v + _c14*_c9 + brake_force)/_c3**2)*numpy.select([_c23,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c22*(_c18 - _c21))*(1.0 - _c15)),0.707106781186547/numpy.sqrt(_c22*(numpy.select([_c25,_c23,True], [_c24**_c17,_c18,_c15**_c17], default=numpy.nan) - numpy.select([_c25,_c23,True], [_c24**_c20,_c21,_c15**_c20], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
 
 def launch_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('theta_d',) in mode launch (eq. 16)."""
@@ -550,7 +574,7 @@ def launch_xi(_x, _Y, _held, _P):
     indicated_efficiency = _P.indicated_efficiency
     intake_temperature = _P.intake_temperature
     p_i = _x['p_i']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     v = _x['v']
@@ -603,7 +627,7 @@ def launch_zd_jacobian(_x, _Y, _held, _P):
     with numpy.errstate(all='ignore'):
         return (-driveshaft_stiffness/driveshaft_damping,)
 
-MODES['launch'] = {'relative_degree': (2,), 'eta': ('theta_d',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': ('omega_e',), 'states': ('v', 'theta_d', 'p_i'), 'solved': ('v', 'p_i')}
+MODES['launch'] = {'relative_degree': (2,), 'eta': ('theta_d',), 'eta_affine': True, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'disturbance_rates': ('road_grade_d1',), 'held_states': ('omega_e',), 'states': ('v', 'theta_d', 'p_i'), 'solved': ('v', 'p_i')}
 
 def coast_state(_x, _Y, _held, _P):
     """psi^-1 of mode coast: states ('v',) from eta and Y."""
@@ -631,7 +655,7 @@ def coast_inputs(_x, _Y, _held, _P):
     indicated_efficiency = _P.indicated_efficiency
     intake_temperature = _P.intake_temperature
     p_i = _x['p_i']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     v = _x['v']
@@ -746,4 +770,4 @@ def coast_zd_jacobian(_x, _Y, _held, _P):
         _c20 = _c18 - _c19
         return (-_c0*driveshaft_stiffness, _c0*_c1*_c3*drive_ratio*driveline_efficiency*(_c2*air_fuel_ratio + fuel_heating_value*indicated_efficiency*volumetric_efficiency)/(air_fuel_ratio*gas_constant*intake_temperature), 0, numpy.select([_c17,numpy.logical_or.reduce((_c17,numpy.less(_c16, (2.0/_c10)**_c12))),True], [_c15*(1.4142135623731*_c13*numpy.sqrt(_c12*(-psi_linear_ratio**_c11 + psi_linear_ratio**_c9)) - _c4*_c7)/_c4,-_c14*_c6,_c15*_c8*(_c13*ambient_pressure*numpy.sqrt(_c12*_c20)*(1.4142135623731*_c18 - 0.707106781186548*_c19*(heat_capacity_ratio + 1)) - _c20*_c7*heat_capacity_ratio*p_i)/(_c20*p_i)], default=numpy.nan))
 
-MODES['coast'] = {'relative_degree': (1,), 'eta': ('theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': ('omega_e',), 'states': ('v', 'theta_d', 'p_i'), 'solved': ('v',)}
+MODES['coast'] = {'relative_degree': (1,), 'eta': ('theta_d', 'p_i'), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'disturbance_rates': (), 'held_states': ('omega_e',), 'states': ('v', 'theta_d', 'p_i'), 'solved': ('v',)}

@@ -28,7 +28,7 @@ def traction_state(_x, _Y, _held, _P):
     indicated_efficiency = _P.indicated_efficiency
     intake_temperature = _P.intake_temperature
     launch_slip_width = _P.launch_slip_width
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     vehicle_mass = _P.vehicle_mass
@@ -76,7 +76,8 @@ def traction_inputs(_x, _Y, _held, _P):
     launch_slip_width = _P.launch_slip_width
     p_i = _x['p_i']
     psi_linear_ratio = _P.psi_linear_ratio
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
+    road_grade_d1 = _held.get('road_grade_d1', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     v = _x['v']
@@ -100,29 +101,32 @@ def traction_inputs(_x, _Y, _held, _P):
         _c11 = _c10**(-1.0)
         _c12 = _c3*drive_ratio**2*(_c11*_c7 + 1)
         _c13 = _c12*_c4 + _c3*wheel_inertia + vehicle_mass
-        _c14 = _c10 + _c6 + idle_speed
-        _c15 = _c13**(-1.0)
-        _c16 = _c5*driveline_efficiency
-        _c17 = gravity*vehicle_mass
-        _c18 = 0.5*air_density*drag_coefficient*frontal_area
-        _c19 = _c18*abs(v)
-        _c20 = rolling_speed_scale**(-1.0)
-        _c21 = numpy.tanh(_c20*v)
-        _c22 = _c17*rolling_coefficient*numpy.cos(road_grade)
-        _c23 = engine_displacement/numpy.pi
-        _c24 = -0.25*_c16*_c23*(-0.25*_c14**2*friction_mep_2 - 0.5*_c14*friction_mep_1 + _c2*p_i - exhaust_pressure - friction_mep_0) + _c17*numpy.sin(road_grade) + _c19*v + _c21*_c22 + brake_force
-        _c25 = _c0*p_i
-        _c26 = heat_capacity_ratio**(-1.0)
-        _c27 = 2.0*_c26
-        _c28 = psi_linear_ratio**_c27
-        _c29 = heat_capacity_ratio + 1.0
-        _c30 = _c26*_c29
+        _c14 = _c13**(-1.0)
+        _c15 = numpy.cos(road_grade)
+        _c16 = numpy.sin(road_grade)
+        _c17 = rolling_speed_scale**(-1.0)
+        _c18 = numpy.tanh(_c17*v)
+        _c19 = _c18*rolling_coefficient
+        _c20 = gravity*vehicle_mass
+        _c21 = _c10 + _c6 + idle_speed
+        _c22 = _c5*driveline_efficiency
+        _c23 = 0.5*air_density*drag_coefficient*frontal_area
+        _c24 = _c23*abs(v)
+        _c25 = _c15*_c20
+        _c26 = engine_displacement/numpy.pi
+        _c27 = _c16*_c20 + _c19*_c25 - 0.25*_c22*_c26*(_c2*p_i - 0.25*_c21**2*friction_mep_2 - 0.5*_c21*friction_mep_1 - exhaust_pressure - friction_mep_0) + _c24*v + brake_force
+        _c28 = _c0*p_i
+        _c29 = heat_capacity_ratio**(-1.0)
+        _c30 = 2.0*_c29
         _c31 = psi_linear_ratio**_c30
-        _c32 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-        _c33 = numpy.less(psi_linear_ratio, _c25)
-        _c34 = (2.0/_c29)**_c32
-        _c35 = numpy.less(_c25, _c34)
-        return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c15*_c16*_c2*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) + y0_2 - _c24*(-_c11*_c15*_c24*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c23*driveline_efficiency*(_c14*friction_mep_2 + friction_mep_1) + _c18*v*numpy.sign(v) + _c19 + _c20*_c22*(1 - _c21**2))/_c13**2)*numpy.select([_c33,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c32*(_c28 - _c31))*(1.0 - _c25)),0.707106781186547/numpy.sqrt(_c32*(numpy.select([_c35,_c33,True], [_c34**_c27,_c28,_c25**_c27], default=numpy.nan) - numpy.select([_c35,_c33,True], [_c34**_c30,_c31,_c25**_c30], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
+        _c32 = heat_capacity_ratio + 1.0
+        _c33 = _c29*_c32
+        _c34 = psi_linear_ratio**_c33
+        _c35 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+        _c36 = numpy.less(psi_linear_ratio, _c28)
+        _c37 = (2.0/_c32)**_c35
+        _c38 = numpy.less(_c28, _c37)
+        return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c2*_c21*_c22*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) - _c14*_c20*road_grade_d1*(-_c15 + _c16*_c19) + y0_2 - _c27*(-_c11*_c14*_c27*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c26*driveline_efficiency*(_c21*friction_mep_2 + friction_mep_1) + _c17*_c25*rolling_coefficient*(1 - _c18**2) + _c23*v*numpy.sign(v) + _c24)/_c13**2)*numpy.select([_c36,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c35*(_c31 - _c34))*(1.0 - _c28)),0.707106781186547/numpy.sqrt(_c35*(numpy.select([_c38,_c36,True], [_c37**_c30,_c31,_c28**_c30], default=numpy.nan) - numpy.select([_c38,_c36,True], [_c37**_c33,_c34,_c28**_c33], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
 
 def traction_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode traction."""
@@ -147,7 +151,7 @@ def traction_xi(_x, _Y, _held, _P):
     intake_temperature = _P.intake_temperature
     launch_slip_width = _P.launch_slip_width
     p_i = _x['p_i']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     v = _x['v']
@@ -206,7 +210,7 @@ def traction_beta_det(_x, _Y, _held, _P):
         _c13 = numpy.less(_c3, _c12)
         return (0.25*_c1*ambient_pressure*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c11,True], [-1.4142135623731*numpy.sqrt(_c10*(_c6 - _c9))*(1.0 - _c3)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c10*(numpy.select([_c13,_c11,True], [_c12**_c5,_c6,_c3**_c5], default=numpy.nan) - numpy.select([_c13,_c11,True], [_c12**_c8,_c9,_c3**_c8], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*intake_manifold_volume*numpy.sqrt(ambient_temperature*gas_constant)*(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c2/numpy.sqrt(_c2**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass)),)
 
-MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'eta_affine': False, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
+MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'eta_affine': False, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'disturbance_rates': ('road_grade_d1',), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
 
 def braking_state(_x, _Y, _held, _P):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
@@ -236,7 +240,7 @@ def braking_inputs(_x, _Y, _held, _P):
     intake_temperature = _P.intake_temperature
     launch_slip_width = _P.launch_slip_width
     p_i = _x['p_i']
-    road_grade = _P.road_grade
+    road_grade = _held.get('road_grade', 0.0)
     rolling_coefficient = _P.rolling_coefficient
     rolling_speed_scale = _P.rolling_speed_scale
     v = _x['v']
@@ -352,4 +356,4 @@ def braking_zd_jacobian(_x, _Y, _held, _P):
         _c19 = _c17 - _c18
         return (numpy.select([_c16,numpy.logical_or.reduce((_c16,numpy.less(_c15, (2.0/_c3)**_c5))),True], [_c14*(-_c0*_c12 + 1.4142135623731*_c7*numpy.sqrt(_c5*(psi_linear_ratio**_c2 - psi_linear_ratio**_c4)))/_c0,-_c11*_c13,_c1*_c14*(-_c12*_c19*heat_capacity_ratio*p_i + _c7*ambient_pressure*numpy.sqrt(_c19*_c5)*(1.4142135623731*_c17 - 0.707106781186548*_c18*(heat_capacity_ratio + 1)))/(_c19*p_i)], default=numpy.nan),)
 
-MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
+MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'disturbance_rates': (), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
