@@ -155,6 +155,24 @@ def page() -> str:
         "",
         _include(RESULTS / "shift_sequence.md", "python bench/shift_sequence.py"),
         "",
+        "## Road grade: a steady climb, a route up and back down, hilly routes",
+        "",
+        "The cycle's `grade` (or `altitude`) column enters both models as the input `road_grade`; the "
+        "inverse smooths it with the driver's kernel, so its time derivatives in the required throttle are "
+        "analytic (`python bench/road_grade.py`). First table: a steady 50 km/h needs, on a grade theta, the "
+        "extra wheel force m g (sin theta - c_r (1 - cos theta)) (the weight's component along the road, less "
+        "the rolling resistance the smaller normal force saves); the inverse gives it to round-off. Second: "
+        "the same cruise up 3 % and back down 3 % to the start's altitude costs more fuel than level road "
+        "(lifting the car at the engine's marginal efficiency, 40 % of the fuel's heating value at a fixed "
+        "engine speed: the indicated 37 % plus the pumping work a wider throttle saves) but less than the "
+        "climb alone (up 3 %, then level), because the descent gives part of it back: down 3 % the weight's "
+        "pull (441 N) exceeds the road load at 50 km/h (238 N), so the engine runs at closed throttle on the "
+        "idle floor of fuel instead of carrying the road load. Not all of it: the excess pull is braked away "
+        "(engine braking, then the brake). Third: NEDC and WLTC class 3b on seeded hilly roads "
+        "(`cyclegen.with_hills`, grades to +-6 %, breakpoints every 150-1200 m), against level road.",
+        "",
+        _include(RESULTS / "road_grade.md", "python bench/road_grade.py"),
+        "",
         "## Against FASTSim",
         "",
         _include(RESULTS / "fastsim.md", "python bench/fastsim_peer.py"),

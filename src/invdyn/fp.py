@@ -312,7 +312,8 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
       the slip speed; else slip;
     * slipping, g -> g' > 0: stay slipping with the new ratio;
     * slipping with i > 0 and the clutch output speed omega_c (:func:`clutch_output_speed`,
-      new ratio) already at or above idle: lock at once with omega_e := omega_c, which keeps
+      new ratio) already at or above idle, the wheel side above the slip speed: lock at once
+      with omega_e := omega_c, which keeps
       theta_d' and T_s of the slipping mode (omega_c is continuous in time while the ratio is
       fixed, so this happens only at a gear change; the lock-up event handles the rest).
 
@@ -338,7 +339,7 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
                 return locked, "locked"
     x = {**x, "omega_e": idle}
     omega_c = float(clutch_output_speed(x, ratio_new, P))
-    if omega_c >= idle:
+    if omega_c >= idle and slip_margin(x, ratio_new, P) < 0.0:
         return {**x, "omega_e": omega_c}, "locked"
     return x, "slipping"
 
@@ -404,10 +405,14 @@ LOCK_MARGIN_PER_BRAKE_FORCE = 1e3
 
 
 def _lock_margin(x, u, P: FPParams, ops=NUMERIC):
-    """Clutch output speed minus idle, less the brake's hold-off: the slipping clutch locks where
-    it rises through 0. [rad/s]"""
-    return (clutch_output_speed(x, u["drive_ratio"], P, ops) - P.idle_speed
-            - LOCK_MARGIN_PER_BRAKE_FORCE * u["brake_force"])
+    """Clutch output speed minus idle, less the brake's hold-off, and at most the wheel-side
+    speed's margin over the slip speed: the slipping clutch locks where this rises through 0,
+    never where the locked clutch would slip again at once (with the driveshaft winding up,
+    the clutch output runs ahead of the wheel side). [rad/s]"""
+    reaches = (clutch_output_speed(x, u["drive_ratio"], P, ops) - P.idle_speed
+               - LOCK_MARGIN_PER_BRAKE_FORCE * u["brake_force"])
+    holds = -slip_margin(x, u["drive_ratio"], P)
+    return ops.where(reaches < holds, reaches, holds)
 
 
 def _slip_margin(x, u, P: FPParams, ops=NUMERIC):

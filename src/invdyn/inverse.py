@@ -62,7 +62,8 @@ _CHUNK = 512            # grid points inverted per vectorised block
 _TINY = 1e-9            # relative size below which an output mismatch needs no blend
 _RELEASE = 1e-3         # [N] brake force below -_RELEASE ends a brake phase
 _CROSSING_CELLS = 256   # cells of a step searched at once for where a throttle phase ends
-#: [m/s] the most a rejoin's blend may leave the smoothed cycle (the property checker's bound,
+#: [m/s] the most a rejoin's blend may take the reference from the smoothed cycle, unless it
+#: starts farther (the property checker's bound on a rejoin's departure,
 #: invdyn.properties.REJOIN_DEPARTURE). Matching the closed throttle's y^(r) of a driveline that
 #: shuffles (FP, first gear: a third derivative of the speed up to 70 m/s4) gave blends that
 #: overshot the cycle by 5 km/h; such a rejoin is refused and the clamped phase goes on,
@@ -1268,15 +1269,20 @@ class _Walker:
             # throttle phase meets that itself
             first_interval = k + 1 < len(self.t) and len(below) and times[below[0]] <= self.t[k + 1] + 1e-9 * self.dt
             if not len(above) and (not len(below) or (not first_interval and x["v"] < self.vd[k])) \
-                    and self._blend_departure(times) <= MAX_REJOIN_DEPARTURE:
+                    and not (low and self._blend_departs(times)):
                 return "rejoins"
             self._drop_blend(old)
             verdict = "above" if len(above) and (not len(below) or above[0] < below[0]) else "below"
         return verdict
 
-    def _blend_departure(self, times) -> float:
-        """The largest |y - v_d| the current blend asks for at ``times``. [m/s]"""
-        return float(np.max(np.abs(self.blend.terms(times, 0)[0]))) if self.blend is not None else 0.0
+    def _blend_departs(self, times) -> bool:
+        """Whether the current blend takes the reference farther from v_d at ``times`` than
+        :data:`MAX_REJOIN_DEPARTURE`, or than the mismatch it starts from where that is larger
+        (after a saturation: the checker counts the rejoin to it)."""
+        if self.blend is None:
+            return False
+        farthest = float(np.max(np.abs(self.blend.terms(times, 0)[0])))
+        return farthest > max(MAX_REJOIN_DEPARTURE, abs(self.blend.coeffs[0]) * (1.0 + 1e-9))
 
     def _out_of_range(self, mode, held, t0, x, duration, closed):
         """The throttle path from x at t0 along the reference over ``duration`` [s], at the grid

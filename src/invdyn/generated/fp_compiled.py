@@ -272,6 +272,7 @@ def switch_margin_slipping(_x, _u, _P):
     """slipping switches to locked where this rises through 0."""
     air_fuel_ratio = _P[P_air_fuel_ratio]
     brake_force = _u[U_brake_force]
+    clutch_slip_speed_ratio = _P[P_clutch_slip_speed_ratio]
     drive_ratio = _u[U_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
     driveshaft_damping = _P[P_driveshaft_damping]
@@ -291,7 +292,10 @@ def switch_margin_slipping(_x, _u, _P):
     v = _x[X_v]
     volumetric_efficiency = _P[P_volumetric_efficiency]
     wheel_radius = _P[P_wheel_radius]
-    return float(-1000.0*brake_force + drive_ratio*(v/wheel_radius + (0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/math.pi - driveshaft_stiffness*theta_d)/driveshaft_damping) - idle_speed)
+    _c0 = v/wheel_radius
+    _c1 = 1000.0*brake_force - drive_ratio*(_c0 + (0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/math.pi - driveshaft_stiffness*theta_d)/driveshaft_damping) + idle_speed
+    _c2 = -_c0*drive_ratio + clutch_slip_speed_ratio*idle_speed
+    return float(((-_c1) if (_c1 > _c2) else (-_c2)))
 
 
 @numba.njit(cache=True)
