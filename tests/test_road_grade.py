@@ -245,7 +245,7 @@ def test_fmu_round_trip_on_a_hilly_route_with_prescribed_gears(fmu_paths, tmp_pa
     P = MODELS["SP"]
     cycle = with_shift_sequence(with_hills(generate_cycle(4, 300.0, profile="urban"), 4),
                                 P.upshift_speeds, P.downshift_speeds)
-    rows = "\n".join(f"{t!r},{v / KMH!r},{100 * math.tan(g)!r},{n}"
+    rows = "\n".join(f"{float(t)!r},{float(v) / KMH!r},{100 * math.tan(g)!r},{n}"
                      for t, v, g, n in zip(cycle.time, cycle.speed, cycle.road_grade, cycle.gear))
     path = _write(tmp_path, "hilly.csv", "time,speed,grade,gear\n" + rows + "\n")
     inverse_fmu, forward_fmu = (str(fmu_paths[name]) for name in pair)

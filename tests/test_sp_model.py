@@ -291,6 +291,19 @@ def test_select_gear_sequence_settles_without_oscillation():
             assert gears[-1] == gears[-2]
 
 
+def test_the_gear_just_left_waits_for_the_hold_but_neutral_never_does():
+    """sp.SHORTEST_GEAR_HOLD: 1 -> 2 is refused while 1 is the gear left less than 2 s ago (the
+    checker's chatter window), allowed at 2 s; the declutch to neutral and engaging from it are
+    never held back."""
+    fast = (P.upshift_speeds[0] + 1.0) * KMH
+    assert sp.blocked_gear(2, 1.9) == 2 and sp.blocked_gear(2, 2.0) == -1
+    assert sp.select_gear(1, fast, False, True, P, blocked=sp.blocked_gear(2, 1.9)) == 1
+    assert sp.select_gear(1, fast, False, True, P, blocked=sp.blocked_gear(2, 2.0)) == 2
+    slow = 0.5 * P.declutch_speed * KMH
+    assert sp.select_gear(1, slow, True, False, P, stopping=True, blocked=0) == 0
+    assert sp.select_gear(0, fast, False, True, P, blocked=2) == 2
+
+
 def test_neutral_only_when_braking_below_declutch_speed():
     slow = 0.5 * P.declutch_speed * KMH
     fast = (P.declutch_speed + 1.0) * KMH

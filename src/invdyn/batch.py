@@ -96,6 +96,7 @@ _TINY = 1e-9            # as the solo walker: output mismatch below which no ble
 _SP_REJOIN = 2.0        # [s] SP's rejoin time (invdyn.inverse._PowertrainRules.rejoin_time)
 _STOP_SPEED = sp.STOP_SPEED  # [m/s] sp.brakes_to_a_stop: the smoothed speed that is a stop
 _SHORTEST_NEUTRAL = sp.SHORTEST_NEUTRAL   # [s] sp.brakes_to_a_stop and the walker's stops_at
+_SHORTEST_GEAR_HOLD = sp.SHORTEST_GEAR_HOLD   # [s] sp.select_gear's hold before a return
 
 # scalar parameters in the order the kernel reads them from a case row
 _SCALARS = ("vehicle_mass", "wheel_radius", "drag_coefficient", "frontal_area", "air_density",
@@ -264,8 +265,15 @@ def _hermite(s, dt, a0, a1, b0, b1):
 
 
 @_njit(cache=True, fastmath=True)
-def _select_gear(gear, kmh, braking, wants, stopping, ng, up, down, declutch):
-    """sp.select_gear on arrays of shift speeds [km/h]."""
+def _select_gear(gear, kmh, braking, wants, stopping, ng, up, down, declutch, blocked):
+    """sp.select_gear on arrays of shift speeds [km/h], with its gear hold (``blocked``)."""
+    new = _shift(gear, kmh, braking, wants, stopping, ng, up, down, declutch)
+    return gear if gear > 0 and new > 0 and new == blocked else new
+
+
+@_njit(cache=True, fastmath=True)
+def _shift(gear, kmh, braking, wants, stopping, ng, up, down, declutch):
+    """sp._shift: the speed-based rule."""
     if gear == 0:
         if not wants:
             return 0
@@ -420,6 +428,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                 ahead = True
             stopping[k] = ahead and (k_want - k) * dt >= _SHORTEST_NEUTRAL - 1e-9
         engaged_at = -1e300
+        left_gear, shifted_at = -1, -1e300      # the gear before the current one, and when it left
         # state
         gear = 0
         braking = True                  # BRAKE phase (closed throttle or idle area in neutral)
@@ -567,10 +576,12 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                 v = y0
             # (b) the gear decision at t_k
             stops = stopping[k] and k * dt >= engaged_at + _SHORTEST_NEUTRAL - 1e-9
-            new = _select_gear(gear, 3.6 * v, braking, wants[k], stops, ng, up, down, declutch)
+            blocked = left_gear if k * dt - shifted_at < _SHORTEST_GEAR_HOLD - 1e-9 else -1
+            new = _select_gear(gear, 3.6 * v, braking, wants[k], stops, ng, up, down, declutch, blocked)
             if new != gear:
                 if gear == 0:
                     engaged_at = k * dt
+                left_gear, shifted_at = gear, k * dt
                 old = gear
                 gear = new
                 ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]

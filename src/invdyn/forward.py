@@ -204,7 +204,7 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
         return float(sp.acceleration(0.0, x[1], gear, brake, P, grade)) == 0.0
 
     x = np.array([0.0, p_idle, 0.0, 0.0, 0.0])
-    gear = 0
+    gear, left_gear, shifted_at = 0, -1, -np.inf
     out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "p_i", "omega_e", "F_wheel", "fuel_mass", "distance")}
     gears = np.zeros(n, dtype=int)
     nfev = steps = 0
@@ -213,8 +213,12 @@ def simulate_forward_pid(cycle: Cycle, params: sp.SPParams | None = None, driver
         grade = float(grades[k])
         v, p, integral = max(x[0], 0.0), x[1], x[2]
         area, brake, demand, _ = controls(t[k], v, p, integral, gear)
-        gear = (int(prescribed[k]) if prescribed is not None else
-                sp.select_gear(gear, v, braking=demand < P.throttle_area_min, wants_drive=demand > P.throttle_area_min, P=P))
+        new = (int(prescribed[k]) if prescribed is not None else
+               sp.select_gear(gear, v, braking=demand < P.throttle_area_min, wants_drive=demand > P.throttle_area_min, P=P,
+                              blocked=sp.blocked_gear(left_gear, t[k] - shifted_at)))
+        if new != gear:
+            left_gear, shifted_at = gear, t[k]
+        gear = new
         area, brake, _, _ = controls(t[k], v, p, integral, gear)
         accel = float(sp.acceleration(v, p, gear, brake, P, grade))
         out["v"][k], out["A_eff"][k], out["brake_force"][k], out["p_i"][k] = v, area, brake, p

@@ -286,7 +286,7 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
         return area, brake, demand, err
 
     z = np.array([0.0, omega_idle, 0.0, p_idle, 0.0, 0.0, 0.0])
-    gear, clutch = 0, "open"
+    gear, clutch, left_gear, shifted_at = 0, "open", -1, -np.inf
     out = {name: np.zeros(n) for name in ("v", "A_eff", "brake_force", "p_i", "omega_e", "theta_d", "F_wheel",
                                           "shaft_torque", "fuel_mass", "distance")}
     gears = np.zeros(n, dtype=int)
@@ -298,7 +298,10 @@ def simulate_forward_pid_fp(cycle: Cycle, params: fp.FPParams | None = None, dri
         _, _, demand, _ = driver_outputs(t[k], z, gear, clutch)
         new_gear = (int(prescribed[k]) if prescribed is not None else
                     sp.select_gear(gear, v, braking=demand < P.throttle_area_min,
-                                   wants_drive=demand > P.throttle_area_min, P=P))
+                                   wants_drive=demand > P.throttle_area_min, P=P,
+                                   blocked=sp.blocked_gear(left_gear, t[k] - shifted_at)))
+        if new_gear != gear:
+            left_gear, shifted_at = gear, t[k]
         if new_gear != gear or clutch == "slipping":
             x, clutch = fp.change_gear(_x(z), clutch, float(sp.total_ratio(gear, P)),
                                        float(sp.total_ratio(new_gear, P)), P)

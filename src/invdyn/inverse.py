@@ -601,6 +601,7 @@ class _Walker:
         self.wants = self.wants_drive(slice(None))
         self.stopping = sp.brakes_to_a_stop(self.wants, self.vd, self.dt)
         self.engaged_at = -np.inf       # when the driver last engaged from neutral [s]
+        self.left_gear, self.shifted_at = -1, -np.inf     # the gear before the current one, and when it left
         self.forward = DrivelineStepper(rules.model, self.P, CLAMPED_SUBSTEP)    # clamped phases run forward
 
     # -- reference y = v_d + blend
@@ -757,9 +758,13 @@ class _Walker:
             return k_from + int(other[0]) if other.size else k_to
         for j in range(k_from, k_to):
             want = bool(self.wants[j]) if braking else True
-            if sp.select_gear(gear, speeds[j - k_from], braking, want, self.P, self.stops_at(j)) != gear:
+            if sp.select_gear(gear, speeds[j - k_from], braking, want, self.P, self.stops_at(j), self.blocked(j)) != gear:
                 return j
         return k_to
+
+    def blocked(self, k):
+        """The gear the selector may not return to at grid point k (sp.blocked_gear)."""
+        return sp.blocked_gear(self.left_gear, self.t[k] - self.shifted_at)
 
     def ode(self, rhs, t0, t1, y0, t_eval, events=None, atol=None):
         sol = solve_ivp(rhs, (t0, t1), y0, method="LSODA", t_eval=t_eval, events=events,
@@ -1353,10 +1358,12 @@ class _Walker:
             decided = False
             if at_grid:
                 new = (int(self.prescribed[k]) if self.prescribed is not None else
-                       sp.select_gear(gear, x["v"], phase == BRAKE, bool(self.wants[k]), P, self.stops_at(k)))
+                       sp.select_gear(gear, x["v"], phase == BRAKE, bool(self.wants[k]), P, self.stops_at(k),
+                                      self.blocked(k)))
                 if new != gear:
                     if gear == 0:
                         self.engaged_at = self.t[k]
+                    self.left_gear, self.shifted_at = gear, self.t[k]
                     phase, clutch, x = self.switch_gear(k, gear, new, phase, clutch, x)
                     gear = new
                 decided = True

@@ -347,10 +347,14 @@ STOP_SPEED = 0.1 / 3.6
 #: not this soon after engaging; for a shorter one he holds the clutch (FP's clutch slips with
 #: the engine at idle, SP's launch slip), which at the idle throttle passes almost no torque
 SHORTEST_NEUTRAL = 2.0
+#: [s] a driver does not shift back into the gear he has just left before he has held the new one
+#: this long (the property checker's chatter window: a hard launch out of a dip to 10 km/h went
+#: 2 -> 1 at the dip and 1 -> 2 1.9 s later); the declutch to neutral is never held back
+SHORTEST_GEAR_HOLD = 2.0
 
 
 def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPParams,
-                stopping: bool | None = None) -> int:
+                stopping: bool | None = None, blocked: int = -1) -> int:
     """Speed-based gear selector, sampled on the simulation grid (both inverse and forward use it).
 
     Parameters
@@ -363,7 +367,22 @@ def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPPara
     stopping : the driver brakes to a stop: the cycle comes to rest before he wants drive again,
         and he does not for :data:`SHORTEST_NEUTRAL` (:func:`brakes_to_a_stop`, the inverse's
         look-ahead); default ``not wants_drive`` (a driver who does not look ahead)
+    blocked : a gear (> 0) he may not shift into now: the one he left less than
+        :data:`SHORTEST_GEAR_HOLD` ago (:func:`blocked_gear`); -1: none
     """
+    new = _shift(gear, v, braking, wants_drive, P, stopping)
+    return gear if gear > 0 and new > 0 and new == blocked else new
+
+
+def blocked_gear(left: int, since: float) -> int:
+    """The gear :func:`select_gear` may not return to: ``left``, the gear before the current one,
+    while the current one has been engaged for less than :data:`SHORTEST_GEAR_HOLD` (``since``
+    [s]); -1 once it has been held that long."""
+    return left if since < SHORTEST_GEAR_HOLD - 1e-9 else -1
+
+
+def _shift(gear, v, braking, wants_drive, P, stopping):
+    """The speed-based rule of :func:`select_gear`, before the gear hold."""
     kmh = 3.6 * v
     if gear == 0:
         return gear_for_speed(v, P) if wants_drive else 0
