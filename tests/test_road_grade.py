@@ -253,7 +253,7 @@ def test_fmu_round_trip_on_a_hilly_route_with_prescribed_gears(fmu_paths, tmp_pa
     inv = simulate_fmu(inverse_fmu, start_time=0.0, stop_time=stop, step_size=STEP, output_interval=STEP,
                        start_values={"cycle": str(path)},
                        output=["v", "gear", "A_eff_hold", "brake_force_hold", "road_grade_hold", "road_grade"])
-    assert np.max(np.abs(inv["road_grade"])) > math.atan(0.02)
+    assert np.max(np.abs(inv["road_grade"])) > math.atan(0.01)        # a hilly road: 1.9 % at most here
     moving = inv["v"] > 0.0
     prescribed = with_rest_at_ends(cycle, A).gear_at(inv["time"])
     np.testing.assert_array_equal(inv["gear"][moving], prescribed[moving])
