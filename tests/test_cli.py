@@ -39,8 +39,8 @@ def test_cycles_list_show_plot(tmp_path, capsys):
 
 def test_cycles_says_whether_gears_are_prescribed(tmp_path, capsys):
     assert main(["cycles"]) == 0
-    rows = {line.split()[0]: line.split()[-1] for line in capsys.readouterr().out.splitlines()[1:]}
-    assert rows["NEDC"] == "selector" and rows["NEDC_gears"] == "prescribed"
+    rows = {line.split()[0]: line.split()[-2:] for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows["NEDC"] == ["selector", "level"] and rows["NEDC_gears"] == ["prescribed", "level"]
     assert main(["cycles", "NEDC_gears"]) == 0
     assert "gears: prescribed (gear column), 0..5, 48 shifts; the default 5-speed gearbox can drive them" \
         in capsys.readouterr().out
