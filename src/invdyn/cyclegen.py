@@ -631,15 +631,30 @@ def with_shift_sequence(cycle: Cycle, upshift_kmh, downshift_kmh, *, stop_kmh: f
 
 
 def with_road_profile(cycle: Cycle, distance_m, grade_pct, *, name: str | None = None) -> Cycle:
-    """`cycle` driven on a road whose grade [%] is given along its length: the grade at each
-    sample is the profile's at the distance the cycle's own speed trace has covered by then
-    (linear between the profile's breakpoints ``distance_m`` [m], held beyond its ends), linear
-    in time between samples like the speed. The road grade column a file of the route would have.
+    """`cycle` driven on a road whose grade [%] is given along its length: linear between the
+    profile's breakpoints ``distance_m`` [m], held beyond its ends. A sample is added where the
+    cycle's own speed trace reaches each breakpoint (found on a 0.1 s grid), so that the grade,
+    linear in time between samples, follows the profile; the speed trace does not change. The
+    road grade column a file of the route would have.
     """
     distance_m, grade_pct = np.asarray(distance_m, dtype=float), np.asarray(grade_pct, dtype=float)
-    s = np.concatenate([[0.0], np.cumsum(0.5 * (cycle.speed[1:] + cycle.speed[:-1]) * np.diff(cycle.time))])
-    grade = np.arctan(np.interp(s, distance_m, grade_pct) / 100.0)
-    return replace(cycle, name=name or f"{cycle.name}-road", road_grade=grade)
+
+    def distance(t):
+        v = np.interp(t, cycle.time, cycle.speed)
+        return np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+
+    fine = np.union1d(cycle.time, np.arange(cycle.time[0], cycle.time[-1], 0.1))
+    s_fine = distance(fine)
+    inside = distance_m[(distance_m > 0.0) & (distance_m < s_fine[-1])]
+    moving = np.concatenate([[True], np.diff(s_fine) > 0.0])          # np.interp needs s increasing
+    added = np.round(np.interp(inside, s_fine[moving], fine[moving]), 9)
+    time = np.union1d(cycle.time, added)
+    time = time[np.concatenate([[True], np.diff(time) > 1e-6])]         # no two samples closer than 1 us
+    grade = np.arctan(np.interp(distance(time), distance_m, grade_pct) / 100.0)
+    speed = np.interp(time, cycle.time, cycle.speed)
+    gear = None if cycle.gear is None else cycle.gear_at(time)
+    return replace(cycle, name=name or f"{cycle.name}-road", time=time, speed=speed, gear=gear, row_lines=None,
+                   road_grade=grade)
 
 
 def hilly_road(seed: int, length_m: float, *, max_grade: float = 6.0,
