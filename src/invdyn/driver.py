@@ -246,7 +246,8 @@ class SignalSmoother:
     The signal is smoothed as (value - first value), which is at rest before the start as the
     driver assumes, and the first value is added back: the smoothed signal holds its first
     value before the table starts and its last after the end. Used for set-point and
-    desired-output tables.
+    desired-output tables, and the road grade (its time derivatives enter the required throttle,
+    so they are analytic like v_d's).
     """
 
     def __init__(self, time, values, a: float):
@@ -258,27 +259,6 @@ class SignalSmoother:
         """[y, y', ..., y^(max_order)] at the times ``t``."""
         out = self._driver.derivatives(t, max_order)
         out[0] = out[0] + self.first
-        return out
-
-
-class SmoothedSignal:
-    """A known signal of time other than the speed (the road grade) smoothed with the driver's
-    kernel, so that its time derivatives, which the inversion needs where it enters the
-    equations, are analytic like v_d's.
-
-    ``values`` are linear between the breakpoints ``time`` [s]; the signal holds its first value
-    before the start and its last after the end (the speed is at rest there instead).
-    """
-
-    def __init__(self, time, values, a: float = 5.0):
-        values = np.asarray(values, dtype=float)
-        self.start = float(values[0])
-        self._driver = ImplicitDriver(time, values - self.start, a)
-
-    def derivatives(self, t, max_order: int = 2) -> list:
-        """[w_d, w_d', ..., w_d^(max_order)] at the times ``t`` [s]."""
-        out = self._driver.derivatives(t, max_order)
-        out[0] = out[0] + self.start
         return out
 
     def step_means(self, t) -> np.ndarray:
@@ -297,7 +277,7 @@ _GAUSS_NODES = 0.5 + np.array([-1.0, 0.0, 1.0]) * np.sqrt(15.0) / 10.0
 _GAUSS_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 18.0
 
 
-def smoothed_grade(cycle, a: float = 5.0) -> SmoothedSignal | None:
+def smoothed_grade(cycle, a: float = 5.0) -> SignalSmoother | None:
     """The road grade of ``cycle`` [rad] (its ``road_grade``) smoothed with the kernel of
     half-width ``a`` [s], or None for a cycle on level road."""
-    return None if cycle.road_grade is None else SmoothedSignal(cycle.time, cycle.road_grade, a)
+    return None if cycle.road_grade is None else SignalSmoother(cycle.time, cycle.road_grade, a)

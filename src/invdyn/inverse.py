@@ -51,7 +51,7 @@ from . import fp, models, sp
 # loading it, and a later import from there fails (see fmu_src/_slave_support.py)
 from .generated import fp_inverse, sp_inverse  # noqa: F401
 from .cycles import Cycle, rest_notes, with_rest_at_ends
-from .driver import ImplicitDriver, SmoothedSignal, smooth_step_down, smoothed_grade
+from .driver import ImplicitDriver, SignalSmoother, smooth_step_down, smoothed_grade
 from .forward_kernel import DrivelineStepper
 from .modeldef import ModelDefinition
 from .results import SimulationResult, Interval
@@ -569,7 +569,7 @@ class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
     def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _PowertrainRules, rejoin_time: float, rtol: float,
-                 prescribed: np.ndarray | None = None, grade: SmoothedSignal | None = None):
+                 prescribed: np.ndarray | None = None, grade: SignalSmoother | None = None):
         self.drv, self.t, self.rules, self.P = driver, t, rules, rules.P
         self.prescribed = prescribed        # the cycle's gear on the grid, or None: the selector
         self.rejoin_time, self.rtol = rejoin_time, rtol
@@ -624,10 +624,9 @@ class _Walker:
             Y = [a + b for a, b in zip(Y, self.blend.terms(self.t[lo:hi], order))]
         return Y
 
-    def start_blend(self, t0, xi, duration=None):
-        """Make the reference pass through the output derivatives xi at t0, then return onto v_d
-        over ``duration`` [s] (default: the rejoin time)."""
-        duration = self.rejoin_time if duration is None else duration
+    def start_blend(self, t0, xi):
+        """Make the reference pass through the output derivatives xi at t0, then return onto v_d."""
+        duration = self.rejoin_time
         vd = [float(a[0]) for a in self.drv.derivatives([t0], len(xi) - 1)]
         e = tuple(a - b for a, b in zip(xi, vd))
         if all(abs(c) < _TINY * (1.0 + abs(b)) for c, b in zip(e, vd)):
@@ -1149,7 +1148,7 @@ class _Walker:
                                z_end=list(sol.y_events[0][0]) if ended else list(sol.sol(t_stop)),
                                states_at=states_at)
 
-    # -- a prescribed neutral while the driver wants drive
+    # -- neutral where the brake cannot follow
     def coasts(self, k, clutch, x) -> bool:
         """In neutral at grid point k: whether the vehicle must coast, the brake off, because the
         reference asks for more than rolling gives: the cycle prescribes neutral where the
