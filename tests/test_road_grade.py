@@ -301,3 +301,17 @@ def test_the_replay_holds_the_grade_of_each_step():
     assert np.max(np.abs(replay_forward(r, MODELS["SP"]) - r.v)) < ROUND_TRIP
     r.road_grade_hold = np.zeros(len(r.t))
     assert np.max(np.abs(replay_forward(r, MODELS["SP"]) - r.v)) > 10 * ROUND_TRIP
+
+
+def test_a_sweep_over_a_graded_cycle_runs_each_case_on_the_walker(tmp_path):
+    """A sweep whose cycle is a file with a grade column: the SP cases run solo (the compiled
+    batch has no grade), and heavier vehicles use more fuel on the climb, as on level road."""
+    from invdyn import sweep
+    path = _write(tmp_path, "climb.csv", "time,speed,grade\n0,0,0\n10,0,3\n30,50,3\n150,50,3\n170,0,3\n180,0,3\n")
+    cases = sweep.grid_cases("SP", [str(path)], "inverse", [sweep.parse_grid_spec("SP", "vehicle_mass=1100,1700")])
+    assert not any(sweep._batchable(c, "auto") for c in cases)
+    summary = sweep.run_sweep(cases, tmp_path / "out.csv", progress=False, workers=1)
+    _, rows = sweep.read_rows(tmp_path / "out.csv")
+    assert summary.computed == 2 and all(r["status"] == "ok" for r in rows)
+    light, heavy = sorted(rows, key=lambda r: float(r["vehicle_mass"]))
+    assert float(heavy["fuel_l_per_100km"]) > float(light["fuel_l_per_100km"])
