@@ -156,8 +156,8 @@ def _plot_series(path: Path, series, title, ylabel, *lower):
 
 
 def _road_panel(t, v, road_grade):
-    """The altitude gained along a run [m] (the integral of v sin(road_grade)) as a plot panel, and
-    the grade on a second axis of it; None on level road."""
+    """A plot panel of the altitude gained along a run [m] (the integral of v sin(road_grade),
+    trapezoidal on the run's grid) and of the grade [%]; None on level road."""
     if road_grade is None or not np.any(np.asarray(road_grade) != 0.0):
         return None
     t, rise = np.asarray(t, dtype=float), np.asarray(v, dtype=float) * np.sin(np.asarray(road_grade, dtype=float))

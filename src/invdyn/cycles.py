@@ -18,8 +18,8 @@ a header line naming the columns; then one data row per sample.
   the speed; or the altitude, from which the grade along the distance driven is derived
   (:func:`grade_from_altitude`: the slope of a least-squares line through the altitude over
   :data:`ALTITUDE_WINDOW` of distance and at least the neighbouring samples, not a difference
-  of neighbouring samples, so that a logger's altitude noise does not become grade). Grades steeper than :data:`MAX_GRADE` are
-  refused.
+  of neighbouring samples, so that a logger's altitude noise does not become grade). Grades
+  steeper than :data:`MAX_GRADE` are refused.
 - Column names are matched case-insensitively after stripping white space; other columns
   are ignored. A UTF-8 byte-order mark is tolerated.
 
@@ -709,7 +709,7 @@ def grade_from_altitude(time, speed, altitude, *, window: float = ALTITUDE_WINDO
     k = np.arange(len(s))
     lo = np.minimum(np.searchsorted(s, s - 0.5 * window, side="left"), np.maximum(k - 1, 0))
     hi = np.maximum(np.searchsorted(s, s + 0.5 * window, side="right"), np.minimum(k + 2, len(s)))
-    # sums over each window from cumulative sums, centred on the sample for round-off
+    # sums over each window from cumulative sums, of values less their means (round-off)
     def window_sum(values):
         c = np.concatenate([[0.0], np.cumsum(values)])
         return c[hi] - c[lo]
