@@ -2,20 +2,23 @@
 open loop with the inverse FMU's step means and gear, ends up from the inverse FMU's speed.
 
     .venv/bin/python build_fmus.py                   # the FMUs in dist/fmus
-    .venv/bin/python bench/corpus_round_trip.py [--fmu-dir dist/fmus] [--only NAME ...]
+    .venv/bin/python bench/corpus_round_trip.py [--fmu-dir dist/fmus] [--only NAME ...] [--hills SEED]
 
 Each cycle: the inverse FMU through fmpy at 0.1 s communication steps (start value ``cycle`` =
 the file), its ``A_eff_hold``, ``brake_force_hold`` and ``gear`` as the forward FMU's input
 signal (held over each step), the worst |v_forward - v_inverse|; the property checker's figures
 of the same run in process (band excess, saturation time, gear changes; ``check_run`` without
 its own replay) and its verdict. Writes bench/results/corpus_round_trip.{json,md}; the table goes
-into docs/results.md (``bench/make_results.py``).
+into docs/results.md (``bench/make_results.py``). With ``--hills SEED`` every cycle runs on a
+seeded hilly road instead (``cyclegen.with_hills``, grades to +-6 %, written as a cycle file with
+a grade column; the grade's step means fed to the forward FMU too): corpus_round_trip_hills.*.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +28,7 @@ from fmpy import simulate_fmu
 from invdyn import fp, sp
 from invdyn.cli import forward_input_signal
 from invdyn.cycles import KMH, builtin_names, load_cycle, read_cycle_csv
+from invdyn.cyclegen import with_hills
 from invdyn.inverse import simulate_inverse
 from invdyn.properties import check_run
 
@@ -41,13 +45,24 @@ def cycles(only):
     return [(name, ref) for name, ref in entries if not only or name in only]
 
 
+def hilly_file(ref: str, seed: int, folder: Path) -> str:
+    """The cycle ``ref`` on a seeded hilly road, written as a cycle file with a grade column."""
+    base = load_cycle(ref) if not ref.endswith(".csv") else read_cycle_csv(ref)
+    cycle = with_hills(base, seed)
+    path = folder / f"{cycle.name}.csv"
+    rows = "\n".join(f"{float(t)!r},{float(v) / KMH!r},{100 * float(np.tan(g))!r}"
+                     for t, v, g in zip(cycle.time, cycle.speed, cycle.road_grade))
+    path.write_text(f"# {base.name} on cyclegen.with_hills(seed {seed})\ntime,speed,grade\n{rows}\n")
+    return str(path)
+
+
 def round_trip(fmu_dir: Path, model: str, ref: str):
     inverse_id, forward_id, _ = PAIRS[model]
     cycle = load_cycle(ref) if not ref.endswith(".csv") else read_cycle_csv(ref)
     inv = simulate_fmu(str(fmu_dir / f"{inverse_id}.fmu"), start_time=0.0, step_size=STEP, output_interval=STEP,
                        stop_time=cycle.duration + 60.0,     # past any idle added; the FMU holds its end
                        start_values={"cycle": ref},
-                       output=["v", "A_eff_hold", "brake_force_hold", "gear", "cycle_duration"])
+                       output=["v", "A_eff_hold", "brake_force_hold", "road_grade_hold", "gear", "cycle_duration"])
     end = float(inv["cycle_duration"][-1])
     inv = inv[inv["time"] <= end + 1e-9]
     fwd = simulate_fmu(str(fmu_dir / f"{forward_id}.fmu"), start_time=0.0, stop_time=float(inv["time"][-1]),
@@ -60,9 +75,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fmu-dir", type=Path, default=ROOT / "dist" / "fmus")
     parser.add_argument("--only", nargs="*", default=[], help="cycle names (default: every built-in and corpus cycle)")
+    parser.add_argument("--hills", type=int, default=None, metavar="SEED",
+                        help="run every cycle on the seeded hilly road cyclegen.with_hills(cycle, SEED)")
     args = parser.parse_args(argv)
     rows = []
     todo = cycles(args.only)
+    stem = "corpus_round_trip" if args.hills is None else "corpus_round_trip_hills"
+    if args.hills is not None:
+        folder = Path(tempfile.mkdtemp(prefix="hills-"))
+        todo = [(name, hilly_file(ref, args.hills, folder)) for name, ref in todo]
     started = time.perf_counter()
     for i, (name, ref) in enumerate(todo):
         for model in PAIRS:
@@ -77,7 +98,7 @@ def main(argv=None) -> int:
                   f"{worst:.3f} km/h at {at:.1f} s, ends at {end_kmh:.3f} km/h; {len(check.findings)} finding(s)",
                   file=sys.stderr, flush=True)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "corpus_round_trip.json").write_text(json.dumps(rows, indent=1))
+    (RESULTS / f"{stem}.json").write_text(json.dumps(rows, indent=1))
     lines = ["| cycle | SP round trip km/h | FP round trip km/h | band excess km/h (SP / FP) | saturated s (SP / FP) "
              "| gear changes (SP / FP) | findings |", "|---|---|---|---|---|---|---|"]
     by = {(r["cycle"], r["model"]): r for r in rows}
@@ -91,7 +112,7 @@ def main(argv=None) -> int:
     summary = ("Worst round trip through the FMUs: " + "; ".join(
         f"{m} {r['round_trip_kmh']:.3f} km/h ({r['cycle']})" for m, r in worst.items())
         + f"; every run ends at rest in the inverse FMU: {all(abs(r['end_kmh']) < 1e-3 for r in rows)}.")
-    (RESULTS / "corpus_round_trip.md").write_text(summary + "\n\n" + "\n".join(lines) + "\n")
+    (RESULTS / f"{stem}.md").write_text(summary + "\n\n" + "\n".join(lines) + "\n")
     print(summary)
     return 0
 

@@ -173,6 +173,15 @@ def page() -> str:
         "",
         _include(RESULTS / "road_grade.md", "python bench/road_grade.py"),
         "",
+        "### The corpus on hilly roads, through the FMUs",
+        "",
+        "Every built-in and corpus cycle on a seeded hilly road (`cyclegen.with_hills(cycle, 1)`, written as a "
+        "cycle file with a grade column), as in the round-trip table above: the inverse FMU through fmpy at "
+        "0.1 s, its step means (the grade's `road_grade_hold` among them) and gear fed open loop to the "
+        "forward FMU, and the checker's figures of the same run in process.",
+        "",
+        _include(RESULTS / "corpus_round_trip_hills.md", "python bench/corpus_round_trip.py --hills 1"),
+        "",
         "## Against FASTSim",
         "",
         _include(RESULTS / "fastsim.md", "python bench/fastsim_peer.py"),
