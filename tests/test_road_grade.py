@@ -157,7 +157,7 @@ def test_a_steady_cruise_uphill_needs_the_grade_force_through_the_inverse_fmu(cr
 def test_a_route_up_and_back_down_costs_more_than_level_and_less_than_the_climb():
     """The same 50 km/h cruise on three roads: level; up 3 % for the first half of the distance
     and down 3 % for the second (back to the start's altitude); up 3 % and then level (the climb
-    alone). The hill costs fuel: the engine lifts the car, at its part-load efficiency. It costs
+    alone). The hill costs fuel: the engine lifts the car, at its marginal efficiency. It costs
     less than the climb alone suggests, because going down gives some of it back: on a 3 %
     descent the weight's pull (441 N) exceeds the road load at 50 km/h (238 N), so the engine
     runs at closed throttle on the idle floor of fuel instead of carrying the road load. It does
@@ -186,9 +186,8 @@ def test_a_route_up_and_back_down_costs_more_than_level_and_less_than_the_climb(
 
 @pytest.mark.parametrize("model", MODELS)
 def test_inverse_and_open_loop_forward_agree_on_a_hilly_road(model):
-    """A generated hilly route (grades to +-6 %): the inverse is trustworthy (every property of
-    the checker, the round trip with the grade's step means among them) and its wheel force is
-    the road load plus m a plus the brake on the grade it reports."""
+    """A generated 600 s hilly route (grades to +-6 %): the inverse is trustworthy, every property
+    of the checker, the round trip with the grade's step means among them."""
     P = MODELS[model]
     cycle = with_hills(generate_cycle(11, 600.0, profile="suburban"), 11)
     r = simulate_inverse(cycle, P)
