@@ -626,15 +626,14 @@ class _Walker:
 
     def start_blend(self, t0, xi):
         """Make the reference pass through the output derivatives xi at t0, then return onto v_d."""
-        duration = self.rejoin_time
         vd = [float(a[0]) for a in self.drv.derivatives([t0], len(xi) - 1)]
         e = tuple(a - b for a, b in zip(xi, vd))
         if all(abs(c) < _TINY * (1.0 + abs(b)) for c, b in zip(e, vd)):
             self.blend = None
             return
-        self.blend = Blend(t0, e, duration)
+        self.blend = Blend(t0, e, self.rejoin_time)
         self.stats["blends"] += 1
-        self.stats["rejoins"].append((float(t0), float(t0 + duration)))
+        self.stats["rejoins"].append((float(t0), float(t0 + self.rejoin_time)))
 
     # -- helpers
     def _switch_clutch(self, t_sw, x, clutch):
