@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import sp
-from .cycles import BUILTIN, CycleError, load_cycle, rest_notes, with_rest_at_ends
+from .cycles import BUILTIN, CycleError, altitude_gained, load_cycle, rest_notes, with_rest_at_ends
 from .results import FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
 from .sweep import SweepError
 
@@ -156,12 +156,11 @@ def _plot_series(path: Path, series, title, ylabel, *lower):
 
 
 def _road_panel(t, v, road_grade):
-    """A plot panel of the altitude gained along a run [m] (the integral of v sin(road_grade),
-    trapezoidal on the run's grid) and of the grade [%]; None on level road."""
+    """A plot panel of the altitude gained along a run [m] (cycles.altitude_gained) and of the
+    grade [%]; None on level road."""
     if road_grade is None or not np.any(np.asarray(road_grade) != 0.0):
         return None
-    t, rise = np.asarray(t, dtype=float), np.asarray(v, dtype=float) * np.sin(np.asarray(road_grade, dtype=float))
-    altitude = np.concatenate([[0.0], np.cumsum(0.5 * (rise[1:] + rise[:-1]) * np.diff(t))])
+    altitude = altitude_gained(t, v, road_grade)
     return ("altitude [m], grade [%]", [("altitude gained", t, altitude, "-"),
                                         ("grade", t, 100.0 * np.tan(np.asarray(road_grade, dtype=float)), ":")])
 

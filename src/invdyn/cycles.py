@@ -209,11 +209,7 @@ class Cycle:
         (exact for the product of two linear functions, to sin theta ~ theta). [m]"""
         if self.road_grade is None:
             return np.zeros(len(self.time))
-        v, g = self.speed, self.road_grade
-        rise = v * np.sin(g)
-        mid = 0.5 * (v[1:] + v[:-1]) * np.sin(0.5 * (g[1:] + g[:-1]))
-        steps = (rise[:-1] + 4.0 * mid + rise[1:]) * np.diff(self.time) / 6.0
-        return np.concatenate([[0.0], np.cumsum(steps)])
+        return altitude_gained(self.time, self.speed, self.road_grade)
 
     @property
     def climb(self) -> float:
@@ -677,6 +673,17 @@ def with_rest_at_ends(cycle: Cycle, rest: float) -> Cycle:
         row_lines=lines,
         road_grade=grade,
     )
+
+
+def altitude_gained(time, speed, road_grade) -> np.ndarray:
+    """The altitude gained at each sample [m] from speed [m/s] and grade angle [rad] at the sample
+    times [s], both linear between samples: the integral of v sin(theta) by Simpson's rule
+    (exact for the product of two linear functions, to sin theta ~ theta)."""
+    t, v, g = (np.asarray(a, dtype=float) for a in (time, speed, road_grade))
+    rise = v * np.sin(g)
+    mid = 0.5 * (v[1:] + v[:-1]) * np.sin(0.5 * (g[1:] + g[:-1]))
+    steps = (rise[:-1] + 4.0 * mid + rise[1:]) * np.diff(t) / 6.0
+    return np.concatenate([[0.0], np.cumsum(steps)])
 
 
 def grade_from_altitude(time, speed, altitude, *, window: float = ALTITUDE_WINDOW, where: str = "",

@@ -268,13 +268,15 @@ class SignalSmoother:
         t = np.asarray(t, dtype=float)
         out = self.derivatives(t, 0)[0]
         if len(t) > 1:
-            nodes = t[:-1, None] + np.diff(t)[:, None] * _GAUSS_NODES
-            out[:-1] = self.derivatives(nodes.ravel(), 0)[0].reshape(nodes.shape) @ _GAUSS_WEIGHTS
+            nodes = t[:-1, None] + np.diff(t)[:, None] * GAUSS3_NODES
+            out[:-1] = self.derivatives(nodes.ravel(), 0)[0].reshape(nodes.shape) @ GAUSS3_WEIGHTS
         return out
 
 
-_GAUSS_NODES = 0.5 + np.array([-1.0, 0.0, 1.0]) * np.sqrt(15.0) / 10.0
-_GAUSS_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 18.0
+#: 3-point Gauss-Legendre on [0, 1] (exact to degree 5): step means of smooth signals (here and
+#: in the inverse's step means, invdyn.inverse)
+GAUSS3_NODES = np.array([0.5 - np.sqrt(15.0) / 10.0, 0.5, 0.5 + np.sqrt(15.0) / 10.0])
+GAUSS3_WEIGHTS = np.array([5.0, 8.0, 5.0]) / 18.0
 
 
 def smoothed_grade(cycle, a: float = 5.0) -> SignalSmoother | None:

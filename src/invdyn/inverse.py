@@ -51,7 +51,7 @@ from . import fp, models, sp
 # loading it, and a later import from there fails (see fmu_src/_slave_support.py)
 from .generated import fp_inverse, sp_inverse  # noqa: F401
 from .cycles import Cycle, rest_notes, with_rest_at_ends
-from .driver import ImplicitDriver, SignalSmoother, smooth_step_down, smoothed_grade
+from .driver import GAUSS3_NODES, GAUSS3_WEIGHTS, ImplicitDriver, SignalSmoother, smooth_step_down, smoothed_grade
 from .forward_kernel import DrivelineStepper
 from .modeldef import ModelDefinition
 from .results import SimulationResult, Interval
@@ -75,10 +75,9 @@ _AT_REST = 1e-6         # [m/s] a speed that is rest (the smoothed cycle rises f
 # "below closed" must take the same side of that, or round-off decides the phase (it did: a
 # 1e-16 difference sent a generated cycle into 3 s of closed-throttle coasting)
 _AT_CLOSED = 1e-9
-# 3-point Gauss-Legendre on [0, 1] (exact to degree 5): the step means integrate each phase's
-# input over its own part of every step, so a switch inside a step is a node, not a kink
-_GAUSS_X = np.array([0.5 - math.sqrt(15.0) / 10.0, 0.5, 0.5 + math.sqrt(15.0) / 10.0])
-_GAUSS_W = np.array([5.0, 8.0, 5.0]) / 18.0
+# 3-point Gauss-Legendre (driver.GAUSS3_*): the step means integrate each phase's input over its
+# own part of every step, so a switch inside a step is a node, not a kink
+_GAUSS_X, _GAUSS_W = GAUSS3_NODES, GAUSS3_WEIGHTS
 
 
 # ----------------------------------------------------------------------------- reference
