@@ -197,6 +197,42 @@ def test_inverse_and_open_loop_forward_agree_on_a_hilly_road(model):
     assert cycle.climb > 20.0
 
 
+def test_the_generated_throttle_has_the_grade_rate_by_the_chain_rule():
+    """SP's traction inverse at a state with the grade changing: the throttle it gives, fed to
+    the forward equations, yields the demanded v'' when the grade moves on at its rate
+    (a central difference of dv/dt along the flow, step 1e-4 s: error ~1e-8 relative). Without
+    the grade's rate the demand is missed by g theta' / (1 + inertias), 20 % of it here."""
+    from invdyn.generated import sp_inverse
+    P = MODELS["SP"]
+    v, v1, v2, theta, theta1 = 15.0, 0.3, 0.2, 0.03, 0.004
+    ratio = float(sp.total_ratio(3, P))
+    held = {"brake_force": 0.0, "drive_ratio": ratio, "road_grade": theta, "road_grade_d1": theta1}
+    x = dict(zip(sp_inverse.MODES["traction"]["solved"], sp_inverse.traction_state({}, [[v, v1]], held, P)))
+    (area,) = sp_inverse.traction_inputs(x, [[v, v1, v2]], held, P)
+
+    def rates(h):
+        u = {"A_eff": area, "brake_force": 0.0, "drive_ratio": ratio, "road_grade": theta + theta1 * h}
+        p_rate = sp.rhs(x, u, P)["p_i"]
+        moved = {"v": v + v1 * h, "p_i": x["p_i"] + p_rate * h}
+        return sp.rhs(moved, u, P)["v"]
+
+    h = 1e-4
+    assert rates(0.0) == pytest.approx(v1, rel=1e-9)
+    assert (rates(h) - rates(-h)) / (2 * h) == pytest.approx(v2, rel=1e-6)
+
+
+def test_a_sharp_grade_ramp_keeps_the_round_trip_at_level_road_accuracy():
+    """50 km/h over a 30 m ramp from level to 8 %, later to -4 %: the open-loop replay gives the
+    inverse's speed back within 0.1 km/h, the accuracy of level road (the corpus's worst round
+    trip through the FMUs: SP 0.065, FP 0.088 km/h). The grade's time derivatives in the
+    inverse are what keep it there: without them it was 0.23 (SP) and 0.24 km/h (FP)."""
+    c = Cycle("ramp", np.array([0.0, 10.0, 30.0, 230.0, 250.0, 260.0]), np.array([0, 0, 50, 50, 0, 0]) * KMH, "")
+    road = with_road_profile(c, [0, 800, 830, 1300, 1330, 5000], [0, 0, 8, 8, -4, -4])
+    for model, P in MODELS.items():
+        r = simulate_inverse(road, P)
+        assert np.max(np.abs(replay_forward(r, P) - r.v)) < 0.1 * KMH, model
+
+
 def test_the_compiled_sp_runs_a_graded_cycle_on_the_walker():
     cycle = on_grade(cruise(), 2.0)
     r = simulate_inverse_compiled(cycle, MODELS["SP"])
