@@ -101,8 +101,7 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
     """The inverse (walker and, for SP, the compiled path) and forward PID runs of one combination."""
     from invdyn.batch import BatchGrid, simulate_inverse_compiled
     from invdyn.cycles import load_cycle
-    from invdyn.forward import PIDDriver, simulate_forward_pid
-    from invdyn.fp_forward import simulate_forward_pid_fp
+    from invdyn.forward_pid import PIDDriver, simulate_forward_pid
     from invdyn.inverse import simulate_inverse
 
     cycle = load_cycle(cycle_name)
@@ -131,8 +130,7 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
                           "grid_points": st["grid_points"], "engine": st["engine"],
                           "grid_kept_wall_s": statistics.median(kept), **_tracking(r, cycle)}))
     driver = PIDDriver(kp=tuning.kp, ki=tuning.ki, kd=0.0)
-    forward = simulate_forward_pid if model == "SP" else simulate_forward_pid_fp
-    times, r = timed(lambda: forward(cycle, P, driver, rtol=rtol), repeats)
+    times, r = timed(lambda: simulate_forward_pid(cycle, P, driver), repeats)
     st = r.stats
     rows.append(_row(case, "forward PID", times, st["ode_steps"], st["ode_rhs_evaluations"], st["solver"],
                      {"driver": f"Kp = {tuning.kp:g}, Ki = {tuning.ki:g}, Kd = 0",

@@ -6,7 +6,7 @@ Two experiments of the paper, rerun with this package's models on NEDC:
    method at wheel radius 0.3 m and 0.45 m; is the ranking of the tunings by fuel the same at
    both radii? Besides the 2 x 2 x 2 core table, a scan of forward PID gains and inverse
    tracking constants ``a``, every pair of tunings checked for a flip, and each fuel gap
-   compared with the numerical noise of the method (one case rerun at a tighter rtol).
+   compared with the numerical noise of the method (one case rerun with a tighter tolerance or sub-step).
 2. **Parameter change with the driver kept** (SP and the flexible power train FP): heavy
    (2.3 L engine, 1700 kg) vs light (1.6 L, 1100 kg). The inverse speed is the smoothed cycle
    in both cases wherever the throttle is not saturated; the forward speed depends on the
@@ -46,9 +46,8 @@ if str(ROOT / "src") not in sys.path:
 
 from _bench_common import machine  # noqa: E402
 from invdyn.cycles import KMH, load_cycle  # noqa: E402
-from invdyn.forward import PIDDriver, simulate_forward_pid  # noqa: E402
+from invdyn.forward_pid import PIDDriver, simulate_forward_pid  # noqa: E402
 from invdyn.fp import FPParams  # noqa: E402
-from invdyn.fp_forward import simulate_forward_pid_fp  # noqa: E402
 from invdyn.inverse import simulate_inverse  # noqa: E402
 from invdyn.sp import SPParams  # noqa: E402
 
@@ -77,8 +76,8 @@ SCAN_INVERSE = tuple((f"a{a:g}", dict(a=float(a))) for a in (2, 3, 4, 5))
 
 #: Noise runs: (method, tuning label, radius, solver settings of the reference runs, tighter ones).
 NOISE_CASES = (
-    ("forward", "kp8e-5", 0.30, dict(rtol=1e-6), dict(rtol=1e-8)),
-    ("forward", "kp8e-5", 0.45, dict(rtol=1e-6), dict(rtol=1e-8)),
+    ("forward", "kp8e-5", 0.30, dict(), dict(control_period=0.005, max_substep=0.0025)),
+    ("forward", "kp8e-5", 0.45, dict(), dict(control_period=0.005, max_substep=0.0025)),
     ("inverse", "a5", 0.30, dict(rtol=1e-8), dict(rtol=1e-10)),
     ("inverse", "a5", 0.30, dict(dt=0.1), dict(dt=0.05)),
 )
@@ -107,8 +106,7 @@ def simulate(method: str, model: str, cycle, params, tuning: dict, solver: dict)
     if method == "inverse":
         result = simulate_inverse(cycle, params, a=tuning["a"], **solver)
     else:
-        run = simulate_forward_pid if model == "SP" else simulate_forward_pid_fp
-        result = run(cycle, params, driver=PIDDriver(**tuning), **solver)
+        result = simulate_forward_pid(cycle, params, driver=PIDDriver(**tuning), **solver)
     return result, time.perf_counter() - started
 
 

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from invdyn.cycles import load_cycle  # noqa: E402
 from invdyn.fp import FPParams  # noqa: E402
-from invdyn.fp_forward import simulate_forward_pid_fp  # noqa: E402
+from invdyn.forward_pid import simulate_forward_pid  # noqa: E402
 from invdyn.inverse import simulate_inverse  # noqa: E402
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "figures"
@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     cycle, P = load_cycle("NEDC"), FPParams()
     inverse = simulate_inverse(cycle, P)
-    forward = simulate_forward_pid_fp(cycle, P)
+    forward = simulate_forward_pid(cycle, P)
     OUT.mkdir(parents=True, exist_ok=True)
     # the inverse run has idle prepended so that the cycle is at rest for a at its start; the
     # forward one a 5 s lead-in: align both on the cycle's own clock

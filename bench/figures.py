@@ -29,7 +29,7 @@ import numpy as np
 
 from invdyn.cycles import KMH, load_cycle
 from invdyn.driver import kernel
-from invdyn.forward import PIDDriver, simulate_forward_pid
+from invdyn.forward_pid import PIDDriver, simulate_forward_pid
 from invdyn.inverse import simulate_inverse
 from invdyn.sp import SPParams
 from invdyn.tracking import tolerance_band

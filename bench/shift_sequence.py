@@ -21,14 +21,13 @@ import numpy as np
 from _bench_common import machine
 from invdyn import fp, sp
 from invdyn.cycles import load_cycle, with_rest_at_ends
-from invdyn.forward import simulate_forward_pid
-from invdyn.fp_forward import simulate_forward_pid_fp
+from invdyn.forward_pid import simulate_forward_pid
 from invdyn.inverse import simulate_inverse
 
 RESULTS = Path(__file__).resolve().parent / "results"
 URBAN = 780.0   # [s] the four ECE-15 parts; the EUDC follows
 RUNS = {("SP", "inverse"): (sp.SPParams(), simulate_inverse), ("SP", "forward PID"): (sp.SPParams(), simulate_forward_pid),
-        ("FP", "inverse"): (fp.FPParams(), simulate_inverse), ("FP", "forward PID"): (fp.FPParams(), simulate_forward_pid_fp)}
+        ("FP", "inverse"): (fp.FPParams(), simulate_inverse), ("FP", "forward PID"): (fp.FPParams(), simulate_forward_pid)}
 
 
 def _figures(result, cycle, P, lead_in):

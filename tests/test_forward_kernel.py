@@ -1,9 +1,9 @@
 """The compiled forward step (invdyn.forward_kernel) against an independent integrator.
 
-The oracle is the LSODA path that the forward PID simulation still uses (``forward.
-integrate_with_stops`` for SP, ``fp_forward.integrate_fp`` for FP: scipy's solver with its own
-event location) at a tight tolerance, on the numpy model functions rather than the generated
-scalar code; and the kernel itself with the sub-step halved twice (its convergence).
+The oracle is LSODA (``tests/_lsoda_oracle.py``: ``integrate_with_stops`` for SP,
+``integrate_fp`` for FP: scipy's solver with its own event location) at a tight tolerance, on
+the numpy model functions rather than the generated scalar code; and the kernel itself with the
+sub-step halved twice (its convergence).
 """
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from invdyn import forward, fp, fp_forward, sp
+import _lsoda_oracle as lsoda_oracle
 from invdyn.forward_kernel import MAX_SUBSTEP
 
 SP_P = sp.SPParams()
@@ -47,7 +48,7 @@ def _oracle_sp():
         A, F, g = _inputs(k * H, SP_P)
 
         def rhs(_, y, at_rest):
-            r = forward.model_rhs(0.0 if at_rest else y[0], y[1], A, F, g, SP_P)
+            r = lsoda_oracle.model_rhs(0.0 if at_rest else y[0], y[1], A, F, g, SP_P)
             return (0.0,) + r[1:] if at_rest else r
 
         def held(_, y):
@@ -59,7 +60,7 @@ def _oracle_sp():
         calls = int(round(H / 1e-3)) if x[0] <= 0.0 else 1
         for j in range(calls):
             t0 = k * H + j * H / calls
-            x, _, _ = forward.integrate_with_stops(rhs, held, x, t0, t0 + H / calls, 1e-11, forward._ATOL * 1e-3)
+            x, _, _ = lsoda_oracle.integrate_with_stops(rhs, held, x, t0, t0 + H / calls, 1e-11, lsoda_oracle.SP_ATOL * 1e-3)
         out.append(x.copy())
     return np.array(out)
 
@@ -80,13 +81,13 @@ def _oracle_fp():
     for k in range(int(SCHEDULE[-1][0] / H)):
         A, F, g = _inputs(k * H, FP_P)
         if g != gear or clutch == "slipping":
-            x, clutch = fp.change_gear(fp_forward._x(z), clutch, float(sp.total_ratio(gear, FP_P)),
+            x, clutch = fp.change_gear(lsoda_oracle._x(z), clutch, float(sp.total_ratio(gear, FP_P)),
                                        float(sp.total_ratio(g, FP_P)), FP_P)
             z[:4] = [x[n] for n in ("v", "omega_e", "theta_d", "p_i")]
         gear = g
-        z, clutch, _ = fp_forward.integrate_fp(k * H, (k + 1) * H, z, clutch, float(sp.total_ratio(g, FP_P)),
+        z, clutch, _ = lsoda_oracle.integrate_fp(k * H, (k + 1) * H, z, clutch, float(sp.total_ratio(g, FP_P)),
                                                lambda *_: (A, F, ()), FP_P, 1e-11,
-                                               np.array(fp_forward.ATOL) * 1e-3)
+                                               np.array(lsoda_oracle.FP_ATOL) * 1e-3)
         out.append(np.append(z.copy(), fp.CLUTCH_STATES.index(clutch)))
     return np.array(out)
 
@@ -134,8 +135,8 @@ def test_a_very_stiff_driveshaft_takes_more_substeps_instead_of_blowing_up():
     s.step(0.0, 0.5, 2.0 * u["A_eff"], 0.0, 5)
     assert np.all(np.isfinite(s.x))
     assert s.kernel.evaluations > 4 * 0.5 / MAX_SUBSTEP * 3             # it did sub-step more
-    ref, _, _ = fp_forward.integrate_fp(0.0, 0.5, z, "locked", ratio, lambda *_: (2.0 * u["A_eff"], 0.0, ()), P,
-                                        1e-10, fp_forward.ATOL)
+    ref, _, _ = lsoda_oracle.integrate_fp(0.0, 0.5, z, "locked", ratio, lambda *_: (2.0 * u["A_eff"], 0.0, ()), P,
+                                        1e-10, lsoda_oracle.FP_ATOL)
     assert s.x[0] == pytest.approx(ref[0], abs=1e-5)
 
 

@@ -11,6 +11,7 @@ import pytest
 from invdyn import forward, fp, fp_forward, sp
 from invdyn.cycles import Cycle
 from invdyn.fp import FPParams
+from invdyn.forward_pid import simulate_forward_pid
 
 P = FPParams()
 KMH = 1.0 / 3.6
@@ -264,7 +265,7 @@ def test_pid_simulation_short_cycle():
     t = np.array([0.0, 10.0, 25.0, 40.0, 55.0, 65.0])
     v = np.array([0.0, 0.0, 30.0, 30.0, 0.0, 0.0]) * KMH
     cycle = Cycle("ramp", t, v, source="")
-    r = fp_forward.simulate_forward_pid_fp(cycle, P)
+    r = simulate_forward_pid(cycle, P)
     assert r.stats["lockups"] == 1
     # the paper's PID lags a 2 km/h/s ramp by about 2 km/h (SP: the same); 3 km/h bounds it
     assert np.max(np.abs(r.v - r.v_ref)) < 3.0 * KMH

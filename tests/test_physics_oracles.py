@@ -34,7 +34,7 @@ from scipy.optimize import brentq
 
 from invdyn import fp, sp
 from invdyn.cycles import Cycle, load_cycle
-from invdyn.forward import PIDDriver, simulate_forward_pid
+from invdyn.forward_pid import PIDDriver, simulate_forward_pid
 from invdyn.fp import FPParams
 from invdyn.generated import fp_inverse, sp_inverse
 from invdyn.inverse import simulate_inverse

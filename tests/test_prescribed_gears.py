@@ -15,8 +15,7 @@ from invdyn.batch import simulate_inverse_compiled
 from invdyn.cli import forward_input_signal
 from invdyn.cycles import CycleError, load_cycle, read_cycle_csv, with_rest_at_ends
 from invdyn.cyclegen import PROFILES, generate_cycle, with_shift_sequence
-from invdyn.forward import simulate_forward_pid
-from invdyn.fp_forward import simulate_forward_pid_fp
+from invdyn.forward_pid import simulate_forward_pid
 from invdyn.inverse import simulate_inverse
 from invdyn.properties import check_run
 
@@ -107,8 +106,7 @@ def test_a_sequence_the_gearbox_cannot_drive_names_file_and_line(tmp_path, rows,
     path.write_text("# prescribed gears\ntime,speed,gear\n" + rows)
     cycle = read_cycle_csv(path)
     assert path.read_text().splitlines()[line - 1].count(",") == 2        # the line named is a data row
-    forward = {"SP": simulate_forward_pid, "FP": simulate_forward_pid_fp}[model]
-    for run in (simulate_inverse, forward):
+    for run in (simulate_inverse, simulate_forward_pid):
         with pytest.raises(CycleError, match=rf"shifts\.csv:{line}: {fragment}"):
             run(cycle, MODELS[model])
 

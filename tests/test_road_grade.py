@@ -16,7 +16,7 @@ from invdyn.cli import forward_input_signal, main
 from invdyn.cycles import KMH, Cycle, CycleError, read_cycle_csv, with_rest_at_ends
 from invdyn.cyclegen import PROFILES, generate_cycle, with_hills, with_road_profile, with_shift_sequence
 from invdyn.driver import smoothed_grade
-from invdyn.forward import simulate_forward_pid
+from invdyn.forward_pid import simulate_forward_pid
 from invdyn.inverse import simulate_inverse
 from invdyn.properties import check_run, replay_forward
 

@@ -13,7 +13,7 @@ from fmpy import simulate_fmu
 
 from invdyn.cli import forward_input_signal
 from invdyn.cycles import load_cycle
-from invdyn.forward import simulate_forward_pid
+from invdyn.forward_pid import simulate_forward_pid
 from invdyn.inverse import simulate_inverse
 from invdyn.sp import SPParams
 

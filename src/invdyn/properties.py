@@ -38,9 +38,8 @@ import numpy as np
 
 from . import fp, sp
 from .cycles import KMH, Cycle
-from .fp_forward import FPForwardStepper
+from .forward_pid import STEPPERS, forward_stepper
 from .inverse import MAX_REJOIN_DEPARTURE
-from .forward import SPForwardStepper
 from .results import SimulationResult
 
 #: [s] a gear that comes back within this time after leaving is chatter (one that comes back
@@ -63,9 +62,6 @@ ROUND_TRIP = 0.5 * KMH
 AT_REST = 1e-6
 #: relative slack on the throttle bounds: the inverse meets them to round-off
 _SLACK = 1e-9
-
-#: model name -> forward stepper class (the open-loop replay)
-FORWARD_STEPPERS = {"SP": SPForwardStepper, "FP": FPForwardStepper}
 
 
 @dataclass(frozen=True)
@@ -114,8 +110,7 @@ class RunCheck:
 def replay_forward(result: SimulationResult, params) -> np.ndarray:
     """The forward model driven open loop by the inverse's step means and gear, on its grid:
     the speed at every grid point. [m/s]"""
-    stepper_type = FORWARD_STEPPERS[result.stats["model"]]
-    stepper = stepper_type(params)
+    stepper = forward_stepper(params)
     t, v = result.t, np.zeros(len(result.t))
     grade = result.road_grade_hold if result.road_grade_hold is not None else np.zeros(len(t))
     for k in range(len(t) - 1):
@@ -259,7 +254,7 @@ def check_run(result: SimulationResult, cycle: Cycle, params, *, replay: bool = 
                                                   f"{result.v_ref[-1] / KMH:.2f} km/h), not at rest", float(result.t[-1])))
     else:
         check.notes.append(f"the cycle ends moving at {cycle.speed[-1] / KMH:.1f} km/h")
-    if replay and model in FORWARD_STEPPERS:
+    if replay and type(params) in STEPPERS:
         try:
             v_fwd = replay_forward(result, params)
         except ValueError as exc:          # an input the forward model (and FMU) rejects

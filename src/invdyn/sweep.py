@@ -255,7 +255,7 @@ def figures(result, cycle, params, a: float) -> dict:
 
 def simulate_case(case: Case):
     """Solo simulation of one case: (result, params, driver settings)."""
-    from .forward import PIDDriver
+    from .forward_pid import PIDDriver, simulate_forward_pid
     params, drv = build(case.model, case.settings())
     cycle = _cycle(case.cycle)
     if case.method == "inverse":
@@ -263,12 +263,7 @@ def simulate_case(case: Case):
         result = simulate_inverse(cycle, params, a=drv["a"], dt=case.dt)
     else:
         pid = PIDDriver(kp=drv["kp"], ki=drv["ki"], kd=drv["kd"], brake_gain=drv["brake_gain"])
-        if case.model == "FP":
-            from .fp_forward import simulate_forward_pid_fp
-            result = simulate_forward_pid_fp(cycle, params, pid, dt=case.dt, lead_in=drv["a"])
-        else:
-            from .forward import simulate_forward_pid
-            result = simulate_forward_pid(cycle, params, pid, dt=case.dt, lead_in=drv["a"])
+        result = simulate_forward_pid(cycle, params, pid, dt=case.dt, lead_in=drv["a"])
     return result, params, drv
 
 

@@ -559,15 +559,15 @@ def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     ``state``; ``brake_force`` [N]: the brake input (the standstill hold); ``stop_at_switch``:
     end the step at the first switch (z is the state just after it).
 
-    Returns (driveline state index at the end, stops, rhs evaluations, time of the last switch
-    after the step's start [s] or -1 without one).
+    Returns (driveline state index at the end, stops, rhs evaluations, RK4 sub-steps taken,
+    time of the last switch after the step's start [s] or -1 without one).
     """
     steps = max(1, int(np.ceil(h / max_substep - 1e-9)))
     hs = h / steps
     k = np.empty((4, N_STATES + 2))
     trial = np.empty(N_STATES + 2)
     reset = np.empty(N_STATES)
-    stops, evals, t_switch = 0, 0, -1.0
+    stops, evals, substeps, t_switch = 0, 0, 0, -1.0
     at_rest = z[0] <= 0.0 and _held(state, z, u, P, brake_force)
     if at_rest:
         z[0] = 0.0
@@ -584,6 +584,7 @@ def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
                 h_try = max(STABLE_LAMBDA_H / rho, 1e-9 * hs)
             _rk4(state, z, u, P, h_try, at_rest, k, trial)
             evals += 4
+            substeps += 1
             if not _fires(state, trial, u, P, at_rest, can_switch, brake_force):
                 z[:] = trial
                 left -= h_try
@@ -612,7 +613,7 @@ def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
                     state = SWITCHES_TO[state]
                     t_switch = (j + 1) * hs - left
                     if stop_at_switch:
-                        return state, stops, evals, t_switch
+                        return state, stops, evals, substeps, t_switch
             elif z[0] <= 0.0:
                 z[0] = 0.0
                 stops += 1
@@ -623,9 +624,72 @@ def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
                 state = SWITCHES_TO[state]
                 t_switch = (j + 1) * hs - left
                 if stop_at_switch:
-                    return state, stops, evals, t_switch
+                    return state, stops, evals, substeps, t_switch
             if left <= 1e-12 * hs:
                 break
     if z[0] < 0.0:
         z[0] = 0.0
-    return state, stops, evals, t_switch
+    return state, stops, evals, substeps, t_switch
+
+
+@numba.njit(cache=True)
+def pid_controls(state, z, u, P, t, integral, neutral, cyc_t, cyc_v, driver, i_brake):
+    """The PID driver's reading at time t [s] in the state z: (demand, A_eff, brake_force, speed
+    error). ``integral`` [m]: the error's integral; ``neutral``: no gear engaged (the idle
+    controller holds the throttle); ``cyc_t``, ``cyc_v``: the cycle [s], [m/s], linear between
+    rows; ``driver``: :data:`PID_DRIVER` fields in order. The derivative term acts on the error's
+    rate: the cycle's slope minus the model's acceleration with the brake off (``u`` with
+    u[i_brake] = 0), as a continuous PID's would."""
+    kp, ki, kd, brake_gain = driver[0], driver[1], driver[2], driver[3]
+    area_min, area_max, area_idle, hold_force = driver[4], driver[5], driver[6], driver[7]
+    v = max(z[0], 0.0)
+    v_cycle = np.interp(t, cyc_t, cyc_v)
+    err = v_cycle - v
+    demand = kp * err + ki * integral
+    if kd != 0.0:
+        slope = 0.0
+        if cyc_t[0] <= t < cyc_t[-1]:
+            j = min(max(np.searchsorted(cyc_t, t, side="right") - 1, 0), len(cyc_t) - 2)
+            slope = (cyc_v[j + 1] - cyc_v[j]) / (cyc_t[j + 1] - cyc_t[j])
+        x = z[:N_STATES].copy()
+        x[0] = v
+        free = u.copy()
+        free[i_brake] = 0.0
+        w = np.empty(N_STATES + 1)
+        rates(state, x, free, P, w)
+        demand += kd * (slope - w[0])
+    area = area_idle if neutral else min(max(demand, area_min), area_max)
+    brake = brake_gain * max(area_min - demand, 0.0)
+    if v_cycle <= 0.0 and v < 0.1:
+        brake = max(brake, hold_force)
+    return demand, area, brake, err
+
+
+@numba.njit(cache=True)
+def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_brake, neutral, max_substep):
+    """Advance z (in place) over h [s] under the PID driver sampled every ``driver``'s control
+    period: at each sample it reads the state (:func:`pid_controls`) and sets u[i_area] (A_eff)
+    and u[i_brake] (brake force), held until the next (a zero-order hold, as a controller on a
+    bus); the rest of u is held over h. ``control`` (in place): [the error's integral [m]], which
+    stops at full throttle with the error positive and in neutral (anti-windup).
+
+    Returns (driveline state index at the end, stops, rhs evaluations, RK4 sub-steps, time of the
+    last switch after t0 [s] or -1 without one).
+    """
+    samples = max(1, int(np.ceil(h / driver[8] - 1e-9)))
+    hs = h / samples
+    stops, evals, substeps, t_switch = 0, 0, 0, -1.0
+    for j in range(samples):
+        demand, area, brake, err = pid_controls(state, z, u, P, t0 + j * hs, control[0], neutral, cyc_t, cyc_v,
+                                                driver, i_brake)
+        u[i_area] = area
+        u[i_brake] = brake
+        state, s, e, n, ts = advance(state, z, u, P, hs, brake, max_substep, False)
+        stops += s
+        evals += e
+        substeps += n
+        if ts >= 0.0:
+            t_switch = j * hs + ts
+        if not ((demand >= driver[5] and err > 0.0) or neutral):
+            control[0] += err * hs
+    return state, stops, evals, substeps, t_switch
