@@ -55,7 +55,8 @@ def test_halving_the_control_period_and_the_substep_changes_little(params):
     fine = simulate_forward_pid(cycle, params, control_period=CONTROL_PERIOD / 2, max_substep=CONTROL_PERIOD / 2)
     assert abs(fine.fuel_mass[-1] / base.fuel_mass[-1] - 1.0) < 2e-4
     assert np.max(np.abs(fine.v - base.v)) < 0.2 * KMH
-    assert fine.stats["ode_steps"] > 1.9 * base.stats["ode_steps"]        # it did sub-step finer
+    # it did sub-step finer (FP less than twice: its driveshaft modes often set shorter sub-steps)
+    assert fine.stats["ode_steps"] > 1.5 * base.stats["ode_steps"]
 
 
 def test_one_loop_for_every_power_train_with_a_forward_model():
