@@ -93,7 +93,7 @@ FLAG_NAMES = {OK: "ok", FALLBACK: "fallback", INVALID: "invalid"}
 
 _RELEASE = 1e-3         # [N] as the solo walker: brake force below -_RELEASE releases the brake
 _TINY = 1e-9            # as the solo walker: output mismatch below which no blend starts
-_SP_REJOIN = 2.0        # [s] SP's rejoin time (invdyn.inverse._PowertrainRules.rejoin_time)
+_SP_REJOIN = sp.MODEL.hybrid.rejoin_time        # [s] SP's rejoin time, as the walker's
 _STOP_SPEED = sp.STOP_SPEED  # [m/s] sp.brakes_to_a_stop: the smoothed speed that is a stop
 _SHORTEST_NEUTRAL = sp.SHORTEST_NEUTRAL   # [s] sp.brakes_to_a_stop and the walker's stops_at
 _SHORTEST_GEAR_HOLD = sp.SHORTEST_GEAR_HOLD   # [s] sp.select_gear's hold before a return

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import sp
-from .modeldef import DrivelineState, Mode, ModelDefinition, Signal, param_field
+from .modeldef import DrivelineState, HybridRules, Mode, ModelDefinition, Signal, param_field
 from .ops import NUMERIC
 from .sp import SPParams
 
@@ -419,6 +419,15 @@ def _slip_margin(x, u, P: FPParams, ops=NUMERIC):
     return slip_margin(x, u["drive_ratio"], P)
 
 
+def _initial_state(P: FPParams) -> dict:
+    omega_idle, p_idle, _ = idle_state(P)
+    return {"v": 0.0, "omega_e": omega_idle, "theta_d": 0.0, "p_i": p_idle}
+
+
+def _engine_speed(x, drive_ratio, P: FPParams) -> float:
+    return x["omega_e"]
+
+
 MODEL = ModelDefinition(
     name="FP",
     description="Flexible power train: vehicle speed, engine speed, driveshaft twist and intake manifold "
@@ -450,4 +459,17 @@ MODEL = ModelDefinition(
                               on_switch=lock_up),
                DrivelineState("locked", rhs=rhs_locked, fuel_rate=_fuel_rate_locked, drive_force=_drive_force_locked,
                               switch_margin=_slip_margin, switches_to="slipping", on_switch=slip)),
+    # the clutch slips at launch (engine at idle) and locks when the speeds meet: the rules of
+    # change_gear, lock_up and slip, the ones the forward stepper applies
+    hybrid=HybridRules(
+        throttle_modes={"locked": "traction", "slipping": "launch"},
+        brake_modes={"locked": "braking", "slipping": "coast", "open": "coast"},
+        # FP's mismatch at a lock-up and where a brake phase ends is in v''; the blend's s^2 term
+        # grows with the rejoin time, so FP returns fast (measured on NEDC before shifts became
+        # jerk-free: no saturation at 0.5 s, 3 saturated samples at 1 s, 825 at 4 s)
+        rejoin_time=1.0,
+        outputs=("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel", "theta_d"),
+        idle_state=idle_state, initial_state=_initial_state, engine_speed=_engine_speed, change_gear=change_gear,
+        held_at_idle={"slipping": ("omega_e",), "open": ("omega_e",)},
+        driveline_of={c: c for c in CLUTCH_STATES}, clutch_of={c: c for c in CLUTCH_STATES}),
 )

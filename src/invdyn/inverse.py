@@ -437,43 +437,41 @@ class _Mode:
 
 
 # ----------------------------------------------------------------------------- power trains
-class _PowertrainRules:
-    """How a model's modes map onto the driver's actions and the clutch (SP: no clutch state)."""
-
-    throttle_modes = {"locked": "traction"}
-    brake_modes = {"locked": "braking", "open": "braking"}
-    #: Blend back onto v_d after a gear change or a saturation [s]: SP's mismatch is one of
-    #: speed and acceleration, which a slow return keeps small
-    rejoin_time = 2.0
-    outputs = ("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel")
+class _Rules:
+    """A power train's hybrid rules (:class:`invdyn.modeldef.HybridRules`, declared in its model
+    module) bound to a parameter set, with its generated modes and its driveline states."""
 
     def __init__(self, model: ModelDefinition, P):
         self.model, self.P = model, P
+        h = self.hybrid = model.hybrid
         gen = importlib.import_module(model.generated)
         self.modes = {name: _Mode(gen, name, P) for name in gen.MODES}
-        self.omega_idle, self.p_idle, self.A_idle = sp.idle_state(P)
+        self.omega_idle, self.p_idle, self.A_idle = h.idle_state(P)
         self.driveline = {d.name: d for d in model.driveline}
+        self.throttle_modes, self.brake_modes = h.throttle_modes, h.brake_modes
+        self.rejoin_time, self.outputs = h.rejoin_time, h.outputs
 
     def initial_state(self) -> dict:
-        return {"v": 0.0, "p_i": self.p_idle}
+        return dict(self.hybrid.initial_state(self.P))
 
     def engine_speed(self, x, ratio):
-        return sp.engine_speed_at(x["v"], ratio, self.P)[0]
+        return self.hybrid.engine_speed(x, ratio, self.P)
 
     def held_states(self, clutch) -> dict:
-        return {}
+        """The states the idle controller holds at idle in the clutch state ``clutch``."""
+        return {name: self.omega_idle for name in self.hybrid.held_at_idle.get(clutch, ())}
 
     def driveline_state(self, clutch) -> str:
         """The model's driveline state (its compiled forward step's) for the clutch state
         ``clutch`` ("open" only in neutral, where the drive ratio is 0)."""
-        return "engaged"
+        return self.hybrid.driveline_of[clutch]
 
     def clutch_of(self, driveline_state) -> str:
-        return "locked"
+        return self.hybrid.clutch_of[driveline_state]
 
     def change_gear(self, x, clutch, old_ratio, new_ratio):
         """State and clutch state after a gear change (total ratios, 0 = neutral)."""
-        return dict(x), "open" if new_ratio == 0.0 else "locked"
+        return self.hybrid.change_gear(x, clutch, old_ratio, new_ratio, self.P)
 
     def closed_area(self, clutch):
         """The closed throttle [m2]: ``throttle_area_min`` with the clutch locked; the idle area
@@ -497,51 +495,13 @@ class _PowertrainRules:
         return {key: float(val) for key, val in d.on_switch(x, self.P).items()}, d.switches_to
 
 
-class _FPRules(_PowertrainRules):
-    """FP: the clutch slips at launch (engine at idle) and locks when the speeds meet; the
-    rules are :mod:`invdyn.fp`'s, the ones the forward stepper applies."""
-
-    throttle_modes = {"locked": "traction", "slipping": "launch"}
-    brake_modes = {"locked": "braking", "slipping": "coast", "open": "coast"}
-    outputs = _PowertrainRules.outputs + ("theta_d",)
-    #: FP's mismatch at a lock-up and where a brake phase ends is in v''; the blend's s^2
-    #: term grows with the rejoin time, so FP returns fast (measured on NEDC before shifts
-    #: became jerk-free: no saturation at 0.5 s, 3 saturated samples at 1 s, 825 at 4 s)
-    rejoin_time = 1.0
-
-    def __init__(self, model, P):
-        super().__init__(model, P)
-        self.omega_idle, self.p_idle, self.A_idle = fp.idle_state(P)
-
-    def initial_state(self):
-        return {"v": 0.0, "omega_e": self.omega_idle, "theta_d": 0.0, "p_i": self.p_idle}
-
-    def engine_speed(self, x, ratio):
-        return x["omega_e"]
-
-    def held_states(self, clutch):
-        return {} if clutch == "locked" else {"omega_e": self.omega_idle}
-
-    def driveline_state(self, clutch):
-        return clutch
-
-    def clutch_of(self, driveline_state):
-        return driveline_state
-
-    def change_gear(self, x, clutch, old_ratio, new_ratio):
-        return fp.change_gear(x, clutch, old_ratio, new_ratio, self.P)
-
-
 def _rules_for(params):
     """The model whose parameter type ``params`` is, with its hybrid rules."""
     for model in models.MODELS.values():
-        if type(params) is model.params and model.name in _RULES:
-            return _RULES[model.name](model, params)
+        if type(params) is model.params and model.hybrid is not None:
+            return _Rules(model, params)
     raise TypeError(f"no power-train model takes parameters of type {type(params).__name__} "
                     f"(DE: invdyn.de_simulation; a model of your own: invdyn.generic)")
-
-
-_RULES = {"SP": _PowertrainRules, "FP": _FPRules}
 
 
 def _held_at_rest(F, y):
@@ -567,7 +527,7 @@ CLAMPED_SUBSTEP = 1e-3
 class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
-    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _PowertrainRules, rejoin_time: float, rtol: float,
+    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _Rules, rejoin_time: float, rtol: float,
                  prescribed: np.ndarray | None = None, grade: SignalSmoother | None = None):
         self.drv, self.t, self.rules, self.P = driver, t, rules, rules.P
         self.prescribed = prescribed        # the cycle's gear on the grid, or None: the selector

@@ -102,6 +102,53 @@ class DrivelineState:
 
 
 @dataclass(frozen=True)
+class HybridRules:
+    """How a power train's modes map onto the driver's actions and its clutch: what the hybrid
+    inverse (:mod:`invdyn.inverse`) needs besides the equations. Written in the model's module,
+    with the model's own functions.
+
+    Parameters
+    ----------
+    throttle_modes, brake_modes
+        Clutch state (``"locked"``, ``"slipping"``, ``"open"``) -> the mode that solves for the
+        throttle (the brake released), and the one that solves for the brake (the throttle held
+        closed, or at the idle area where the idle controller holds the engine).
+    rejoin_time
+        Length of the blend back onto the smoothed cycle after a gear change, a saturation or a
+        clutch switch. [s]
+    outputs
+        The results the inverse reports (names of :class:`invdyn.results.SimulationResult`).
+    idle_state
+        ``idle_state(P) -> (omega_idle [rad/s], p_i [Pa], A_eff [m2])`` in neutral.
+    initial_state
+        ``initial_state(P) -> x``: the state at rest, idling in neutral (a dict).
+    engine_speed
+        ``engine_speed(x, drive_ratio, P) -> omega_e`` [rad/s].
+    held_at_idle
+        Clutch state -> the states the idle controller holds at idle speed there.
+    driveline_of
+        Clutch state -> the driveline state of the compiled forward step (:class:`DrivelineState`);
+        ``clutch_of`` the other way.
+    change_gear
+        ``change_gear(x, clutch, ratio_old, ratio_new, P) -> (x, clutch)``: a gear change's effect
+        on the state and the clutch (total ratios, 0 = neutral), the rule the forward stepper
+        applies too.
+    """
+
+    throttle_modes: Mapping[str, str]
+    brake_modes: Mapping[str, str]
+    rejoin_time: float
+    outputs: tuple[str, ...]
+    idle_state: Callable
+    initial_state: Callable
+    engine_speed: Callable
+    change_gear: Callable
+    held_at_idle: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    driveline_of: Mapping[str, str] = field(default_factory=dict)
+    clutch_of: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class ModelDefinition:
     """A model written once: states, inputs, outputs, equations, parameters and modes.
 
@@ -133,6 +180,9 @@ class ModelDefinition:
         grade): the inversion engine differentiates them in time by the chain rule, so the
         generated inverse takes their time derivatives as held values ``<name>_d1``,
         ``<name>_d2``, ... besides ``<name>`` itself. Any other held input is a constant.
+    hybrid
+        :class:`HybridRules` of a power train the hybrid inverse runs; ``None`` for a model
+        inverted in one mode (:mod:`invdyn.generic`) or by its own method (DE).
     """
 
     name: str
@@ -149,6 +199,7 @@ class ModelDefinition:
     driveline: tuple[DrivelineState, ...] = ()
     speed_state: str = "v"
     disturbances: tuple[str, ...] = ()
+    hybrid: HybridRules | None = None
 
     def __post_init__(self):
         names = [s.name for s in (*self.states, *self.inputs)]
@@ -178,6 +229,15 @@ class ModelDefinition:
                 raise ValueError(f"{self.name}/{d.name}: switches to an unknown driveline state {d.switches_to!r}")
         if self.driveline and self.speed_state not in states:
             raise ValueError(f"{self.name}: speed_state {self.speed_state!r} is not a state")
+        if self.hybrid is not None:
+            h = self.hybrid
+            modes = {m.name for m in self.modes}
+            for clutch, mode in (*h.throttle_modes.items(), *h.brake_modes.items()):
+                if mode not in modes:
+                    raise ValueError(f"{self.name}: hybrid rule {clutch} -> unknown mode {mode!r}")
+            unknown = set(h.driveline_of.values()) - set(driveline)
+            if unknown:
+                raise ValueError(f"{self.name}: hybrid rules name unknown driveline states {sorted(unknown)}")
 
     @property
     def compiled(self) -> str:

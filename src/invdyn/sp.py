@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from .cycles import Cycle, CycleError
-from .modeldef import DrivelineState, Mode, ModelDefinition, Signal
+from .modeldef import DrivelineState, HybridRules, Mode, ModelDefinition, Signal
 from .ops import NUMERIC
 
 
@@ -461,6 +461,20 @@ def drive_force_at_rest(x, u, P: SPParams, ops=NUMERIC):
     return traction_force_at(0.0, x["p_i"], u["drive_ratio"], P, ops) - road_load(0.0, u.get("road_grade", 0.0), P, ops)[0]
 
 
+def _initial_state(P: SPParams) -> dict:
+    return {"v": 0.0, "p_i": idle_state(P)[1]}
+
+
+def _engine_speed(x, drive_ratio, P: SPParams) -> float:
+    return engine_speed_at(x["v"], drive_ratio, P)[0]
+
+
+def _change_gear(x, clutch, ratio_old, ratio_new, P: SPParams):
+    """No clutch state: the engine slips smoothly to idle below it, so a gear change leaves the
+    state as it is; "open" stands for neutral."""
+    return dict(x), "open" if ratio_new == 0.0 else "locked"
+
+
 #: the road grade as a model input: a known signal of time (the cycle's grade), never solved for
 ROAD_GRADE = Signal("road_grade", "rad", "Road grade angle, positive uphill (the cycle's grade, smoothed)")
 
@@ -481,4 +495,12 @@ MODEL = ModelDefinition(
     generated="invdyn.generated.sp_inverse",
     # no clutch state: the engine slips smoothly to idle below it (engine_speed_at)
     driveline=(DrivelineState("engaged", rhs=rhs, fuel_rate=_fuel_rate_engaged, drive_force=drive_force_at_rest),),
+    hybrid=HybridRules(
+        throttle_modes={"locked": "traction"}, brake_modes={"locked": "braking", "open": "braking"},
+        # SP's mismatch after a gear change or a saturation is one of speed and acceleration,
+        # which a slow return keeps small
+        rejoin_time=2.0,
+        outputs=("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel"),
+        idle_state=idle_state, initial_state=_initial_state, engine_speed=_engine_speed, change_gear=_change_gear,
+        driveline_of={"locked": "engaged", "open": "engaged"}, clutch_of={"engaged": "locked"}),
 )
