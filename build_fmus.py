@@ -55,12 +55,13 @@ EXPORT_LAYER = ROOT / "fmi_export"
 if str(PACKAGE.parent) not in sys.path:  # run from a source tree that is not installed
     sys.path.insert(0, str(PACKAGE.parent))
 
-from invdyn.fmu_spec import BASE_UNITS, SI_UNITS, SPECS, FmuSpec  # noqa: E402
+from invdyn.fmu_spec import BASE_UNITS, SI_UNITS, FmuSpec  # noqa: E402
+from invdyn.registry import REGISTRY, SPECS  # noqa: E402
 
 MODEL_DESCRIPTION = "modelDescription.xml"
 
-#: The statement that compiles every numba kernel of the package: the SP batch inverse and the
-#: compiled forward step of SP and FP (one step in every driveline state compiles all of it).
+#: The statement that compiles every numba kernel of the package's FMUs: each registry entry's
+#: ``precompile`` (SP: the batch inverse and the forward step; FP: the forward step).
 #: numba keys its on-disk cache (``__pycache__/*.nbi``, ``*.nbc`` next to the source) by the
 #: source's content hash and the CPU, not by path or time, so the cache compiled at build time in
 #: the FMU's copy of the package stays valid wherever a host extracts the FMU: on a CPU like the
@@ -69,11 +70,7 @@ MODEL_DESCRIPTION = "modelDescription.xml"
 #: whole cache, whatever its own slave runs: a host that loads several FMUs in one process runs
 #: them all on the package copy it imported first (Python's module cache), and that copy must
 #: not lack the others' kernels. The package copies are the same, so it is compiled once per build.
-PRECOMPILE = ("from invdyn.batch import simulate_inverse_compiled; from invdyn.cycles import load_cycle; "
-              "simulate_inverse_compiled(load_cycle('NEDC', builtin_dir='cycles')); "
-              "from invdyn.forward import SPForwardStepper; SPForwardStepper().step(0.0, 0.1, 1e-4, 0.0, 1); "
-              "from invdyn.fp_forward import FPForwardStepper; s = FPForwardStepper(); "
-              "[s.step(0.1 * k, 0.1, 3e-5, 0.0, g) for k, g in enumerate((0, 1, 1, 2))]")
+PRECOMPILE = "; ".join(e.precompile for e in REGISTRY.values() if e.precompile)
 #: (the package copy's content, the Python) -> numba's cache files and their target, per build
 _COMPILED: dict = {}
 
@@ -100,7 +97,7 @@ def _shipped_support(src_dir: Path) -> list[Path]:
     return own + [p for p in support_files(FMU_SRC) if p.name not in names]
 
 
-#: Specs of the slaves outside ``invdyn.fmu_spec.SPECS`` (models of your own) built in this
+#: Specs of the slaves outside ``invdyn.registry.SPECS`` (models of your own) built in this
 #: process, for the SSP and cross-check steps; kept here, not in the package's catalogue
 _OWN_SPECS: dict[str, FmuSpec] = {}
 
@@ -109,12 +106,12 @@ def spec_of(model_identifier: str) -> FmuSpec:
     """The spec of a built FMU: the package's catalogue, else a slave of your own built here."""
     spec = SPECS.get(model_identifier) or _OWN_SPECS.get(model_identifier)
     if spec is None:
-        raise KeyError(f"no spec for {model_identifier!r}: neither in invdyn.fmu_spec.SPECS nor built here")
+        raise KeyError(f"no spec for {model_identifier!r}: neither in invdyn.registry.SPECS nor built here")
     return spec
 
 
 def _register_slave_spec(script: Path, model_identifier: str) -> FmuSpec:
-    """A slave outside ``invdyn.fmu_spec.SPECS`` (a model of your own) carries its spec as the
+    """A slave outside ``invdyn.registry.SPECS`` (a model of your own) carries its spec as the
     class attribute ``spec``; :func:`spec_of` finds it for the rest of this process."""
     import importlib.util
 
@@ -124,7 +121,7 @@ def _register_slave_spec(script: Path, model_identifier: str) -> FmuSpec:
     spec = getattr(getattr(module, model_identifier, None), "spec", None)
     if not isinstance(spec, FmuSpec):
         raise KeyError(f"{script.name}: no variable table for model {model_identifier!r}: neither in "
-                       f"invdyn.fmu_spec.SPECS nor a `spec` attribute of the slave class")
+                       f"invdyn.registry.SPECS nor a `spec` attribute of the slave class")
     _OWN_SPECS[model_identifier] = spec
     return spec
 

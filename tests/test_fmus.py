@@ -24,7 +24,8 @@ from fmpy.validation import validate_fmu
 
 from invdyn import fmu_spec
 from invdyn.cycles import BUILTIN, load_cycle
-from invdyn.fmu_spec import FORWARD, INVERSE, SPECS, SI_UNITS, values_from_params
+from invdyn.fmu_spec import FORWARD, INVERSE, SI_UNITS, values_from_params
+from invdyn.registry import SPECS
 from invdyn.results import INVERSE_OUTPUTS, sample
 from invdyn.sp import SPParams
 
@@ -413,7 +414,7 @@ def test_fmu_spec_does_not_import_pythonfmu(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-I", "-c",
          f"import sys; sys.path.insert(0, {str(Path(invdyn.__file__).parents[1])!r}); "
-         "import invdyn.fmu_spec; assert 'pythonfmu' not in sys.modules, 'pythonfmu imported'"],
+         "import invdyn.registry; assert 'pythonfmu' not in sys.modules, 'pythonfmu imported'"],
         cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
 

@@ -70,7 +70,7 @@ def test_one_loop_for_every_power_train_with_a_forward_model():
     assert r_fp.stats["lockups"] == len(r_fp.stats["lockup_times"]) >= 2  # one per launch
     # the two power trains share their vehicle: they follow the cycle within a km/h of each other
     assert np.max(np.abs(r_sp.v - r_fp.v)) < 1.0 * KMH
-    with pytest.raises(TypeError, match="no forward model for parameters of type DEParams"):
+    with pytest.raises(TypeError, match="no forward stepper for parameters of type DEParams"):
         simulate_forward_pid(cycle, de.DEParams())
     with pytest.raises(ValueError, match="control_period"):
         simulate_forward_pid(cycle, sp.SPParams(), control_period=0.0)

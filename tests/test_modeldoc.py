@@ -50,9 +50,9 @@ def test_check_option_exits_1_on_a_stale_file(tmp_path, monkeypatch, text):
 def test_every_model_and_parameter_is_documented(text):
     from dataclasses import fields
 
-    from invdyn.models import MODELS
+    from invdyn.registry import REGISTRY
 
-    for name, model in MODELS.items():
+    for name, model in ((n, e.definition) for n, e in REGISTRY.items()):
         section = _section(text, name)
         for heading in ("### States, inputs, outputs", "### Equations", "### Modes", "### Relative degree",
                         "### Parameters"):
@@ -60,7 +60,7 @@ def test_every_model_and_parameter_is_documented(text):
         for mode in model.modes:
             assert f"#### Mode `{mode.name}`" in section, (name, mode.name)
         # FP lists only what it adds to SP's parameters
-        base = MODELS["SP"].params if name == "FP" else None
+        base = REGISTRY["SP"].params if name == "FP" else None
         for f in fields(model.params):
             if base is None or f.name not in {g.name for g in fields(base)}:
                 assert f"| `{f.name}` |" in section, (name, f.name)

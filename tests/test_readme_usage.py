@@ -92,13 +92,13 @@ def test_runtime_needs_are_stated_once_and_alike(build_fmus, fmu_paths):
 
 
 def test_the_fmu_table_is_generated_from_the_specs(tmp_path):
-    """The README's FMU table is fmu_spec.readme_fmu_table() of today's specs (every FMU, every
-    input and output with its unit): `python -m invdyn.fmu_spec --readme README.md` rewrites it."""
-    from invdyn import fmu_spec
+    """The README's FMU table is registry.readme_fmu_table() of today's specs (every FMU, every
+    input and output with its unit): `python -m invdyn.registry --readme README.md` rewrites it."""
+    from invdyn import registry
     text = (ROOT / "README.md").read_text()
-    block = text.split(fmu_spec.README_BEGIN, 1)[1].split(fmu_spec.README_END, 1)[0]
-    assert block.strip() == fmu_spec.readme_fmu_table()
-    assert all(f"`{name}`" in block for name in fmu_spec.SPECS)
+    block = text.split(registry.README_BEGIN, 1)[1].split(registry.README_END, 1)[0]
+    assert block.strip() == registry.readme_fmu_table()
+    assert all(f"`{name}`" in block for name in registry.SPECS)
     copy = tmp_path / "README.md"
     copy.write_text(text.replace("`v_ref` [m/s]", "`v_ref`", 1))
-    assert fmu_spec.write_readme_table(str(copy)) and copy.read_text() == text
+    assert registry.write_readme_table(str(copy)) and copy.read_text() == text

@@ -11,13 +11,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
 from . import sp
 from .cycles import BUILTIN, CycleError, altitude_gained, load_cycle, rest_notes, with_rest_at_ends
-from .results import FP_INVERSE_OUTPUTS, INVERSE_OUTPUTS
+from .registry import POWERTRAINS, REGISTRY
 from .sweep import SweepError
 
 DEFAULT_FMU_DIR = Path("dist") / "fmus"
@@ -25,6 +26,14 @@ KMH = 3.6
 DEFAULT_DT = 0.1         # [s] the power trains' output and gear-selector grid
 DE_DEFAULT_A = 1.0       # [s] the DE's set-point smoothing (its set-points change within seconds)
 DE_DEFAULT_DT = 0.005    # [s] the DE's grid: its zero dynamics have eigenvalues of -6.8 and +15.8 1/s
+
+def _model_help(names) -> str:
+    """``--model`` help from the registry: each model's name and the head of its description."""
+    return "; ".join(f"{n}: {REGISTRY[n].definition.description.split(':')[0].split(' (')[0]}" for n in names) + \
+        " (default SP)"
+
+
+_MODEL_HELP = _model_help(tuple(REGISTRY))
 
 _SET_HELP = ("parameter values NAME=VALUE in SI units (tuples comma separated), e.g. vehicle_mass=1700 "
              "wheel_radius=0.45; driver: a [s] (implicit driver), kp ki kd brake_gain (forward PID). "
@@ -93,20 +102,19 @@ def _gears_summary(c) -> str:
     return f"gears: prescribed (gear column), {c.gear.min()}..{c.gear.max()}, {shifts} shifts; {fits}"
 
 
-def _de_parameter_table() -> list[tuple]:
-    """(name, unit, default, min, max, description) of the DE's parameters and its driver's."""
-    from dataclasses import fields
-
-    from . import de
+def _setpoint_parameter_table(model: str) -> list[tuple]:
+    """(name, unit, default, min, max, description) of a set-point driven model's parameters
+    (DE's) and its driver's."""
     rows = [(f.name, f.metadata["unit"], f.default, f.metadata.get("min"), f.metadata.get("max"),
-             f.metadata["description"]) for f in fields(de.DEParams)]
+             f.metadata["description"]) for f in fields(REGISTRY[model].params)]
     return rows + [("a", "s", DE_DEFAULT_A, None, None, "driver: half-width of the set-point smoothing kernel")]
 
 
 def _cmd_params(args) -> int:
     from .sweep import parameter_table
     print(f"{'name':24s} {'unit':12s} {'default':>22s} {'range':>22s}  description")
-    for name, unit, default, lo, hi, doc in (_de_parameter_table() if args.model == "DE" else parameter_table(args.model)):
+    table = parameter_table(args.model) if args.model in POWERTRAINS else _setpoint_parameter_table(args.model)
+    for name, unit, default, lo, hi, doc in table:
         rng = f"[{lo:g}, {hi:g}]" if lo is not None and hi is not None else ""
         dflt = ",".join(f"{x:g}" for x in default) if isinstance(default, tuple) else f"{default:g}"
         print(f"{name:24s} {unit:12s} {dflt:>22s} {rng:>22s}  {doc}")
@@ -123,8 +131,8 @@ def _write_table(path: Path, columns: dict, units: dict):
             import pyarrow.parquet as pq
         except ImportError:
             raise ValueError("writing Parquet needs pyarrow (pip install pyarrow); or write .csv") from None
-        fields = [pa.field(n, pa.array(np.asarray(columns[n])).type, metadata={"unit": units[n]}) for n in names]
-        pq.write_table(pa.table({n: np.asarray(columns[n]) for n in names}, schema=pa.schema(fields)), path)
+        schema = [pa.field(n, pa.array(np.asarray(columns[n])).type, metadata={"unit": units[n]}) for n in names]
+        pq.write_table(pa.table({n: np.asarray(columns[n]) for n in names}, schema=pa.schema(schema)), path)
     else:
         data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
         header = ",".join(f"{n} [{units[n]}]" for n in names)
@@ -244,7 +252,7 @@ def _cmd_simulate_de(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    if args.model == "DE":
+    if REGISTRY[args.model].driven_by == "setpoints":
         return _cmd_simulate_de(args)
     if args.setpoints is not None:
         raise ValueError("--setpoints is for --model DE; the power trains take --cycle")
@@ -259,7 +267,7 @@ def _cmd_simulate(args) -> int:
         print("  " + note)
     out = args.out or args.csv
     if out:
-        outputs = FP_INVERSE_OUTPUTS if args.model == "FP" else INVERSE_OUTPUTS
+        outputs = REGISTRY[args.model].outputs
         cols, units = {"time": result.t}, {"time": "s"}
         for n, unit, _ in outputs:
             value = getattr(result, n, None)
@@ -489,19 +497,16 @@ def main(argv: list[str] | None = None) -> int:
     cyc.set_defaults(func=_cmd_cycles)
 
     par = sub.add_parser("params", help="list a model's parameters with units, defaults and ranges")
-    par.add_argument("--model", choices=("SP", "FP", "DE"), default="SP",
-                     help="SP stiff (default) or FP flexible power train, or DE diesel gas flow")
+    par.add_argument("--model", choices=tuple(REGISTRY), default="SP", help=_MODEL_HELP)
     par.set_defaults(func=_cmd_params)
 
-    def case_options(p, models=("SP", "FP")):
-        p.add_argument("--model", choices=models, default="SP",
-                       help="SP stiff (default) or FP flexible power train" + (", or DE diesel gas flow (EGR/VGT)"
-                                                                              if "DE" in models else ""))
+    def case_options(p, models=POWERTRAINS):
+        p.add_argument("--model", choices=models, default="SP", help=_model_help(models))
         p.add_argument("--cycle", default="NEDC", help="built-in name or CSV path (default NEDC)")
         p.add_argument("--a", type=float, default=None,
                        help="tracking time constant of the implicit driver [s] (default 5; DE: 1)")
         p.add_argument("--dt", type=float, default=None, help=f"output and gear-selector grid [s] (default {DEFAULT_DT:g}"
-                       + (f"; DE: {DE_DEFAULT_DT:g})" if "DE" in models else ")"))
+                       + (f"; DE: {DE_DEFAULT_DT:g})" if models != POWERTRAINS else ")"))
         p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help=_SET_HELP)
         p.add_argument("--plot", metavar="PNG", help="write a plot to this PNG file")
 
@@ -509,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
                          description="Simulate one case and print fuel [L/100 km], CO2 [g/km], tracking error and run "
                                      "time. --model DE: the diesel gas flow over a set-point table (--setpoints), its "
                                      "stable inversion checked by a forward replay.")
-    case_options(sim, models=("SP", "FP", "DE"))
+    case_options(sim, models=tuple(REGISTRY))
     sim.add_argument("--setpoints", metavar="NAME|CSV", default=None,
                      help="DE only: built-in set-point table (DE_DEMO, the default) or a CSV of time, lambda, x_egr")
     sim.add_argument("--method", choices=("inverse", "forward"), default="inverse",
@@ -541,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
                                      "cases run on the compiled batch path, the rest solo. Example: invdyn sweep --grid "
                                      "a=4,5 wheel_radius=0.28:0.36:5 --out sweep.csv",
                          )
-    swp.add_argument("--model", choices=("SP", "FP"), default="SP", help="SP stiff (default) or FP flexible power train")
+    swp.add_argument("--model", choices=POWERTRAINS, default="SP", help=_model_help(POWERTRAINS))
     swp.add_argument("--method", choices=("inverse", "forward"), default="inverse", help="inverse (default) or forward (PID)")
     swp.add_argument("--cycle", action="append", metavar="CYCLE",
                      help="built-in name or CSV path; repeat for several cycles (default NEDC)")

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import sympy as sp
@@ -31,8 +33,11 @@ from sympy.matrices.utilities import dotprodsimp
 from sympy.printing.numpy import NumPyPrinter
 from sympy.printing.pycode import PythonCodePrinter
 
+from . import forward_kernel
 from .inversion import ModeAnalysis, analyse
-from .modeldef import ModelDefinition
+from .modeldef import ModelDefinition, SymbolicParams
+from .ops import SYMBOLIC
+from .registry import REGISTRY
 
 GENERATED_DIR = Path(__file__).resolve().parent / "generated"
 
@@ -81,7 +86,6 @@ def _function(name: str, doc: str, exprs: list, analysis: ModeAnalysis) -> str:
 
 
 def analysis_param_names(model: ModelDefinition):
-    from dataclasses import fields
     return [f.name for f in fields(model.params) if not isinstance(f.default, tuple)]
 
 
@@ -177,12 +181,6 @@ def generate_compiled_source(model: ModelDefinition) -> str:
     """The text of the compiled forward module of a model with a driveline (deterministic): per
     driveline state its rates with the fuel flow, its drive force from rest, its lock-up margin
     and reset; the same chosen by state index; and :mod:`invdyn.forward_kernel`'s kernel."""
-    import inspect
-
-    from . import forward_kernel
-    from .modeldef import SymbolicParams
-    from .ops import SYMBOLIC
-
     P = SymbolicParams(model.params)
     x = {n: sp.Symbol(n, real=True) for n in model.state_names}
     u = {n: sp.Symbol(n, real=True) for n in model.input_names}
@@ -243,8 +241,7 @@ def write(model: ModelDefinition, path: Path) -> Path:
 
 
 def builtin_models() -> list[ModelDefinition]:
-    from .models import MODELS
-    return list(MODELS.values())
+    return [e.definition for e in REGISTRY.values()]
 
 
 def generated_path(model: ModelDefinition) -> Path:

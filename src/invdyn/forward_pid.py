@@ -20,16 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import fp, sp
+from . import sp
 from .cycles import Cycle, with_rest_at_ends
-from .forward import ForwardStepper, SPForwardStepper, road_grade_steps
+from .forward import ForwardStepper, road_grade_steps
 from .forward_kernel import MAX_SUBSTEP, PID_DRIVER
-from .fp_forward import FPForwardStepper
+from .registry import entry_for
 from .results import SimulationResult
 from .tracking import check_tracking
 
-#: the forward stepper of each power train, by its parameter type
-STEPPERS: dict[type, type[ForwardStepper]] = {sp.SPParams: SPForwardStepper, fp.FPParams: FPForwardStepper}
 #: the PID driver's sample period [s]: the loop's bandwidth is about 0.1 rad/s (Kp over the
 #: vehicle's mass), so a 10 ms hold changes the tracked speed by far less than the solver noise
 #: the continuous loop had (measured in tests/test_forward_pid.py: halving it moves NEDC's fuel
@@ -38,12 +36,12 @@ CONTROL_PERIOD = 0.01
 
 
 def forward_stepper(params, max_substep: float = MAX_SUBSTEP) -> ForwardStepper:
-    """The forward stepper of the power train whose parameter set ``params`` is."""
-    try:
-        stepper_type = STEPPERS[type(params)]
-    except KeyError:
-        raise TypeError(f"no forward model for parameters of type {type(params).__name__}; known: "
-                        + ", ".join(t.__name__ for t in STEPPERS)) from None
+    """The forward stepper of the power train whose parameter set ``params`` is (its registry
+    entry's)."""
+    stepper_type = entry_for(params).forward_stepper
+    if stepper_type is None:
+        raise TypeError(f"no forward stepper for parameters of type {type(params).__name__}: "
+                        f"{entry_for(params).name} is not a power train")
     return stepper_type(params, max_substep)
 
 

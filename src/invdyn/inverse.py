@@ -46,7 +46,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from . import fp, models, sp
+from . import sp
 # imported now, not on first use: a host may delete an FMU's extracted package folder after
 # loading it, and a later import from there fails (see fmu_src/_slave_support.py)
 from .generated import fp_inverse, sp_inverse  # noqa: F401
@@ -54,6 +54,7 @@ from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import GAUSS3_NODES, GAUSS3_WEIGHTS, ImplicitDriver, SignalSmoother, smooth_step_down, smoothed_grade
 from .forward_kernel import DrivelineStepper
 from .modeldef import ModelDefinition
+from .registry import REGISTRY
 from .results import SimulationResult, Interval
 from .tracking import check_tracking
 
@@ -497,9 +498,9 @@ class _Rules:
 
 def _rules_for(params):
     """The model whose parameter type ``params`` is, with its hybrid rules."""
-    for model in models.MODELS.values():
-        if type(params) is model.params and model.hybrid is not None:
-            return _Rules(model, params)
+    for e in REGISTRY.values():
+        if type(params) is e.params and e.definition.hybrid is not None:
+            return _Rules(e.definition, params)
     raise TypeError(f"no power-train model takes parameters of type {type(params).__name__} "
                     f"(DE: invdyn.de_simulation; a model of your own: invdyn.generic)")
 

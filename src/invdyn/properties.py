@@ -38,8 +38,9 @@ import numpy as np
 
 from . import fp, sp
 from .cycles import KMH, Cycle
-from .forward_pid import STEPPERS, forward_stepper
+from .forward_pid import forward_stepper
 from .inverse import MAX_REJOIN_DEPARTURE
+from .registry import entry_for
 from .results import SimulationResult
 
 #: [s] a gear that comes back within this time after leaving is chatter (one that comes back
@@ -254,7 +255,7 @@ def check_run(result: SimulationResult, cycle: Cycle, params, *, replay: bool = 
                                                   f"{result.v_ref[-1] / KMH:.2f} km/h), not at rest", float(result.t[-1])))
     else:
         check.notes.append(f"the cycle ends moving at {cycle.speed[-1] / KMH:.1f} km/h")
-    if replay and type(params) in STEPPERS:
+    if replay and entry_for(params).forward_stepper is not None:
         try:
             v_fwd = replay_forward(result, params)
         except ValueError as exc:          # an input the forward model (and FMU) rejects

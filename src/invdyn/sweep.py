@@ -29,14 +29,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import fp, sp
 from .cycles import load_cycle, with_rest_at_ends
+from .registry import POWERTRAINS, REGISTRY
 from .results import co2_per_km, fuel_per_100km
 from .tracking import check_tracking
 
 KMH = 1 / 3.6
 
-MODELS = {"SP": sp.SPParams, "FP": fp.FPParams}
+#: the models a sweep runs, by name: the power trains of the registry (their parameter types)
+MODELS = {name: REGISTRY[name].params for name in POWERTRAINS}
 METHODS = ("inverse", "forward")
 #: Driver parameters a case may set besides the model's: name -> (unit, description, default, methods)
 DRIVER_PARAMS = {
@@ -416,7 +417,8 @@ def _batchable(case, engine) -> bool:
     """Whether the compiled SP batch runs the case: SP inverse on a level cycle whose gears the
     selector chooses (the kernel has neither prescribed gears nor a road grade; those cases run
     solo)."""
-    cycle = _cycle(case.cycle) if engine != "solo" and case.model == "SP" and case.method == "inverse" else None
+    batch = MODELS.get(case.model) is not None and REGISTRY[case.model].batch_inverse
+    cycle = _cycle(case.cycle) if engine != "solo" and batch and case.method == "inverse" else None
     return cycle is not None and cycle.gear is None and cycle.road_grade is None
 
 
