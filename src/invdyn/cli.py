@@ -439,7 +439,9 @@ def _cmd_fmu_run(args) -> int:
     if not (np.isfinite(args.step) and args.step > 0.0):
         raise ValueError(f"--step must be a positive number of seconds, got {args.step:g}")
     fmu_dir = Path(args.fmu_dir)
-    inverse_fmu = fmu_dir / "StiffPowertrainInverse.fmu"
+    model = REGISTRY[args.model]
+    outputs = model.outputs
+    inverse_fmu, forward_fmu = (fmu_dir / f"{spec.model_identifier}.fmu" for spec in model.fmus)
     if not inverse_fmu.exists():
         raise FileNotFoundError(f"{inverse_fmu} not found: run `python build_fmus.py` in the project folder, or "
                                 f"point --fmu-dir at the folder that holds the FMUs")
@@ -450,21 +452,20 @@ def _cmd_fmu_run(args) -> int:
     simulated = with_rest_at_ends(cycle, max(args.a, 0.0))
     started = time.perf_counter()
     inv = _run_fmu(inverse_fmu, float(simulated.time[-1]), args.step, start_values={"cycle": args.cycle, "a": args.a},
-                   output=[n for n, _, _ in INVERSE_OUTPUTS])
+                   output=[n for n, _, _ in outputs])
     elapsed = time.perf_counter() - started
     fuel_mass, distance = float(inv["fuel_mass"][-1]), float(inv["distance"][-1])
-    fuel = fuel_per_100km(fuel_mass, distance, sp.SPParams().fuel_density)
+    fuel = fuel_per_100km(fuel_mass, distance, model.params().fuel_density)
     print(f"{inverse_fmu.name} on {cycle.name} (a = {args.a:g} s, step {args.step:g} s) through fmpy: "
           f"{fuel:.3f} L/100 km ({co2_per_km(fuel_mass, distance):.1f} g CO2/km), {distance / 1000:.3f} km, "
           f"{elapsed:.2f} s")
     for note in rest_notes(simulated, args.a):
         print(f"  {note} (the FMU's time axis includes it)")
     print("  tracking: " + check_tracking(simulated, inv["time"], inv["v"]).summary())
-    columns = {"time": inv["time"], **{n: inv[n] for n, _, _ in INVERSE_OUTPUTS}}
-    units = {"time": "s", **{n: u for n, u, _ in INVERSE_OUTPUTS}}
+    columns = {"time": inv["time"], **{n: inv[n] for n, _, _ in outputs}}
+    units = {"time": "s", **{n: u for n, u, _ in outputs}}
     series = [("reference", inv["time"], inv["v_ref"] * KMH, "-"), ("inverse FMU", inv["time"], inv["v"] * KMH, "--")]
     if args.round_trip:
-        forward_fmu = fmu_dir / "StiffPowertrainForward.fmu"
         started = time.perf_counter()
         fwd = _run_fmu(forward_fmu, float(inv["time"][-1]), args.step, input=forward_input_signal(inv),
                        output=list(_ROUND_TRIP_OUTPUTS))
@@ -582,6 +583,7 @@ def main(argv: list[str] | None = None) -> int:
     rep.set_defaults(func=_cmd_report)
 
     run = sub.add_parser("fmu-run", help="run the inverse FMU through fmpy and print the fuel consumption")
+    run.add_argument("--model", choices=POWERTRAINS, default="SP", help=_model_help(POWERTRAINS))
     run.add_argument("--cycle", default="NEDC", help="built-in name or CSV path (default NEDC)")
     run.add_argument("--a", type=float, default=5.0, help="tracking time constant of the implicit driver [s]")
     run.add_argument("--step", type=float, default=0.1, help="communication step [s]")
