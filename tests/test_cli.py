@@ -170,14 +170,17 @@ def test_fmu_run_without_fmus_points_to_the_build_and_fmu_dir(capsys, tmp_path, 
     assert "python build_fmus.py" in err and "--fmu-dir" in err and err.count("\n") == 1
 
 
-def test_fmu_run_round_trip_writes_both_results_with_units(fmu_paths, tmp_path, capsys):
+@pytest.mark.parametrize("model", ["SP", "FP"])
+def test_fmu_run_round_trip_writes_both_results_with_units(fmu_paths, tmp_path, capsys, model):
     """--csv holds the inverse FMU's outputs in simulate --out's order, then the forward FMU's;
-    every header names its unit; the console gives fuel, CO2 and both FMUs' run times."""
+    every header names its unit; the console gives fuel, CO2 and both FMUs' run times. Each
+    power train runs its own pair of FMUs (--model)."""
     csv_path, png = tmp_path / "fmu.csv", tmp_path / "fmu.png"
-    assert main(["fmu-run", "--cycle", str(_short_cycle(tmp_path)), "--round-trip", "--csv", str(csv_path),
+    assert main(["fmu-run", "--model", model, "--cycle", str(_short_cycle(tmp_path)), "--round-trip", "--csv", str(csv_path),
                  "--plot", str(png), "--fmu-dir", str(next(iter(fmu_paths.values())).parent)]) == 0
     text = capsys.readouterr().out
     assert "L/100 km" in text and "g CO2/km" in text and "round trip" in text
+    assert ("Flexible" if model == "FP" else "Stiff") + "PowertrainForward.fmu" in text
     assert text.count(" s") >= 2 and png.stat().st_size > 1000
     header = _header(csv_path)
     assert header[:3] == ["time [s]", "v_ref [m/s]", "v [m/s]"]
@@ -186,7 +189,7 @@ def test_fmu_run_round_trip_writes_both_results_with_units(fmu_paths, tmp_path, 
     # the open-loop replay follows the inverse speed (the round-trip tests bound it at 0.5 km/h)
     assert max(abs(float(r["forward_v [m/s]"]) - float(r["v [m/s]"])) for r in rows) < 0.5 / 3.6
     sim = tmp_path / "sim.csv"
-    assert main(["simulate", "--cycle", str(_short_cycle(tmp_path)), "--out", str(sim)]) == 0
+    assert main(["simulate", "--model", model, "--cycle", str(_short_cycle(tmp_path)), "--out", str(sim)]) == 0
     assert _header(sim) == [h for h in header if not h.startswith("forward_")]
 
 
