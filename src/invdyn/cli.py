@@ -519,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
     sim.add_argument("--setpoints", metavar="NAME|CSV", default=None,
                      help="DE only: built-in set-point table (DE_DEMO, the default) or a CSV of time, lambda, x_egr")
     sim.add_argument("--method", choices=("inverse", "forward"), default="inverse",
-                     help="inverse (default) or forward with the paper's PID driver (slow on purpose)")
+                     help="inverse (default) or forward with the paper's PID driver")
     sim.add_argument("--out", metavar="FILE", help="write the time series to FILE (.csv, or .parquet with pyarrow)")
     sim.add_argument("--csv", metavar="FILE", help=argparse.SUPPRESS)
     sim.set_defaults(func=_cmd_simulate)
