@@ -264,30 +264,8 @@ def _hermite(s, dt, a0, a1, b0, b1):
     return h00 * a0 + h10 * dt * a1 + h01 * b0 + h11 * dt * b1
 
 
-@_njit(cache=True, fastmath=True)
-def _select_gear(gear, kmh, braking, wants, stopping, ng, up, down, declutch, blocked):
-    """sp.select_gear on arrays of shift speeds [km/h], with its gear hold (``blocked``)."""
-    new = _shift(gear, kmh, braking, wants, stopping, ng, up, down, declutch)
-    return gear if gear > 0 and new > 0 and new == blocked else new
-
-
-@_njit(cache=True, fastmath=True)
-def _shift(gear, kmh, braking, wants, stopping, ng, up, down, declutch):
-    """sp._shift: the speed-based rule."""
-    if gear == 0:
-        if not wants:
-            return 0
-        g = 1
-        while g < ng and kmh > up[g - 1]:
-            g += 1
-        return g
-    if braking and stopping and (kmh < declutch or (gear == 2 and kmh < down[0])):
-        return 0
-    if gear < ng and kmh > up[gear - 1]:
-        return gear + 1
-    if gear > 1 and kmh < down[gear - 2]:
-        return gear - 1
-    return gear
+#: sp.select_gear's rule, compiled (on arrays of shift speeds [km/h])
+_select_gear = _njit(cache=True, fastmath=True)(sp.shift_rule)
 
 
 @_njit(cache=True, fastmath=True)

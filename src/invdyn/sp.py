@@ -301,10 +301,8 @@ def idle_state(P: SPParams):
 # ----------------------------------------------------------------------------- gear selector
 def gear_for_speed(v: float, P: SPParams) -> int:
     """Lowest gear whose upshift speed lies above v (the gear engaged from neutral)."""
-    kmh, gear = 3.6 * v, 1
-    while gear < P.n_gears and kmh > P.upshift_speeds[gear - 1]:
-        gear += 1
-    return gear
+    return shift_rule(0, 3.6 * v, False, True, False, P.n_gears, P.upshift_speeds, P.downshift_speeds,
+                      P.declutch_speed, -1)
 
 
 def check_prescribed_gears(cycle: Cycle, P: SPParams) -> None:
@@ -370,8 +368,8 @@ def select_gear(gear: int, v: float, braking: bool, wants_drive: bool, P: SPPara
     blocked : a gear (> 0) he may not shift into now: the one he left less than
         :data:`SHORTEST_GEAR_HOLD` ago (:func:`blocked_gear`); -1: none
     """
-    new = _shift(gear, v, braking, wants_drive, P, stopping)
-    return gear if gear > 0 and new > 0 and new == blocked else new
+    return shift_rule(gear, 3.6 * v, braking, wants_drive, not wants_drive if stopping is None else stopping,
+                      P.n_gears, P.upshift_speeds, P.downshift_speeds, P.declutch_speed, blocked)
 
 
 def blocked_gear(left: int, since: float) -> int:
@@ -381,24 +379,30 @@ def blocked_gear(left: int, since: float) -> int:
     return left if since < SHORTEST_GEAR_HOLD - 1e-9 else -1
 
 
-def _shift(gear, v, braking, wants_drive, P, stopping):
-    """The speed-based rule of :func:`select_gear`, before the gear hold."""
-    kmh = 3.6 * v
+def shift_rule(gear, kmh, braking, wants_drive, stopping, n_gears, upshift, downshift, declutch, blocked):
+    """The rule of :func:`select_gear` on plain numbers, written once: Python calls it through
+    :func:`select_gear`, the compiled batch kernel (:mod:`invdyn.batch`) compiles it with numba.
+    ``kmh``: the speed [km/h]; ``upshift``, ``downshift``: the shift speeds [km/h] (a sequence);
+    ``declutch`` [km/h]; ``blocked``: the gear hold's (:func:`blocked_gear`)."""
     if gear == 0:
-        return gear_for_speed(v, P) if wants_drive else 0
+        new = 0
+        if wants_drive:                             # engage the gear for the speed
+            new = 1
+            while new < n_gears and kmh > upshift[new - 1]:
+                new += 1
     # a driver braking to a stop opens the clutch below declutch_speed, and instead of shifting
     # down into first (the engine braking would jump, and he declutches right after: first,
     # neutral, then first again when he drives on); one who only checks his speed in a crawl
     # and drives on keeps his gear (in first, the clutch slips if the engine would stall)
-    if stopping is None:
-        stopping = not wants_drive
-    if braking and stopping and (kmh < P.declutch_speed or (gear == 2 and kmh < P.downshift_speeds[0])):
-        return 0
-    if gear < P.n_gears and kmh > P.upshift_speeds[gear - 1]:
-        return gear + 1
-    if gear > 1 and kmh < P.downshift_speeds[gear - 2]:
-        return gear - 1
-    return gear
+    elif braking and stopping and (kmh < declutch or (gear == 2 and kmh < downshift[0])):
+        new = 0
+    elif gear < n_gears and kmh > upshift[gear - 1]:
+        new = gear + 1
+    elif gear > 1 and kmh < downshift[gear - 2]:
+        new = gear - 1
+    else:
+        new = gear
+    return gear if gear > 0 and new > 0 and new == blocked else new
 
 
 def brakes_to_a_stop(wants_drive: np.ndarray, v_d: np.ndarray, dt: float) -> np.ndarray:
