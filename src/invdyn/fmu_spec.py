@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import cached_property
 from typing import Mapping
 
 from .fp import FPParams
@@ -187,15 +188,16 @@ class FmuSpec:
         """The variables of one causality, in order."""
         return tuple(v for v in self.variables if v.causality == causality)
 
-    @property
+    # cached: a slave reads its inputs and outputs at every step
+    @cached_property
     def parameters(self) -> tuple[Var, ...]:
         return self.of("parameter")
 
-    @property
+    @cached_property
     def inputs(self) -> tuple[Var, ...]:
         return self.of("input")
 
-    @property
+    @cached_property
     def outputs(self) -> tuple[Var, ...]:
         return self.of("output")
 

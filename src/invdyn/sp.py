@@ -185,6 +185,8 @@ def engine_torque(omega_e, p_i, P: SPParams, ops=NUMERIC):
 # ----------------------------------------------------------------------------- driveline
 def total_ratio(gear, P: SPParams):
     """Gearbox times final drive ratio; 0 in neutral. [1]"""
+    if isinstance(gear, (int, np.integer)) and 0 <= gear <= P.n_gears:     # one gear: no arrays
+        return P.gear_ratios[gear - 1] * P.final_drive_ratio if gear > 0 else 0.0
     ratios = np.concatenate([[0.0], np.asarray(P.gear_ratios, dtype=float)]) * P.final_drive_ratio
     return ratios[np.asarray(gear, dtype=int)]
 
