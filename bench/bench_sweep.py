@@ -1,4 +1,4 @@
-"""Benchmark: cases per minute of SP inverse NEDC sweeps, solo vs batch vs Dask, in one run.
+"""Benchmark: cases per minute of SP and FP inverse NEDC sweeps, solo vs batch vs Dask, in one run.
 
 Everything is measured in one run, on one machine, so that the ratios are meaningful (never
 compare with numbers from another run: the machines here are shared and noisy; the load
@@ -7,7 +7,8 @@ average is printed with the figures). The baseline is the solo walker
 
 Usage (from the project root)::
 
-    .venv/bin/python bench/bench_sweep.py [--cases 4000] [--solo 6] [--dask-cases 4000] [--workers 2] [--json PATH]
+    .venv/bin/python bench/bench_sweep.py [--cases 4000] [--solo 6] [--fp-cases 8] [--dask-cases 4000] [--workers 2]
+                                          [--json PATH]  (default bench/results/sweep.json)
 
 Measured:
 
@@ -19,6 +20,11 @@ Measured:
   sets built and validated, rows written to CSV): what ``invdyn sweep`` costs per case.
 * ``sweep, Dask``: ``--dask-cases`` cases on a LocalCluster of ``--workers`` processes
   (1 thread each), cluster start-up timed apart.
+* ``FP sweep, this process``: ``--fp-cases`` FP cases through :func:`invdyn.sweep.run_sweep`
+  (FP has no batch kernel: they run solo on ``--workers`` local processes).
+
+The JSON's ``throughput_per_min`` holds what ``invdyn sweep`` achieves per model (the
+``sweep, this process`` rows): ``bench/benchmark.py`` reads it for the targets table.
 
 The cases are a grid over vehicle mass, wheel radius and final drive ratio that never
 saturates (saturating cases rerun solo and would measure the solo walker again).
@@ -44,12 +50,12 @@ from invdyn.cycles import load_cycle  # noqa: E402
 from invdyn.inverse import simulate_inverse  # noqa: E402
 
 
-def grid(n: int) -> list:
+def grid(n: int, model: str = "SP") -> list:
     """About n cases: mass x wheel radius x final drive (cube root of n values each)."""
     k = max(2, int(round(n ** (1 / 3))))
     axes = [("vehicle_mass", list(np.linspace(1100.0, 1700.0, k))), ("wheel_radius", list(np.linspace(0.28, 0.36, k))),
             ("final_drive_ratio", list(np.linspace(3.6, 4.4, k)))]
-    return sweep.grid_cases("SP", ["NEDC"], "inverse", axes)
+    return sweep.grid_cases(model, ["NEDC"], "inverse", axes)
 
 
 def main(argv=None) -> int:
@@ -58,7 +64,9 @@ def main(argv=None) -> int:
     ap.add_argument("--solo", type=int, default=6, help="solo walker runs (default 6)")
     ap.add_argument("--dask-cases", type=int, default=4000, help="Dask sweep cases (default 4000; 0 skips)")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default 2)")
-    ap.add_argument("--json", help="also write the figures to this JSON file")
+    ap.add_argument("--fp-cases", type=int, default=8, help="FP sweep cases (default 8; 0 skips)")
+    ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "sweep.json"),
+                    help="write the figures to this JSON file (default bench/results/sweep.json)")
     args = ap.parse_args(argv)
 
     cycle = load_cycle("NEDC")
@@ -89,6 +97,14 @@ def main(argv=None) -> int:
         s = sweep.run_sweep(cases, Path(tmp) / "serial.csv", progress=False)
         record("sweep, this process", s.computed, time.perf_counter() - started, time.process_time() - cpu0,
                "incl. parameter validation and CSV")
+        throughput = {"SP": rows[-1]["cases_per_min"]}
+        if args.fp_cases:
+            fcases = grid(args.fp_cases, "FP")[: args.fp_cases]
+            started = time.perf_counter()
+            f = sweep.run_sweep(fcases, Path(tmp) / "fp.csv", progress=False, workers=args.workers)
+            record("FP sweep, this process", f.computed, time.perf_counter() - started,
+                   note=f"solo walker on {args.workers} local processes (FP has no batch kernel)")
+            throughput["FP"] = rows[-1]["cases_per_min"]
         if args.dask_cases:
             from distributed import LocalCluster
             dcases = grid(args.dask_cases)
@@ -104,7 +120,7 @@ def main(argv=None) -> int:
 
     base = rows[0]["cases_per_min"]
     load = os.getloadavg()
-    print(f"SP inverse NEDC, dt = 0.1 s; {os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
+    print(f"inverse NEDC, dt = 0.1 s; {os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
     print("| run | cases | wall s | cases/min | vs solo | CPU ms/case | note |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
@@ -112,7 +128,9 @@ def main(argv=None) -> int:
         print(f"| {r['name']} | {r['cases']} | {r['wall_s']:.2f} | {r['cases_per_min']:.0f} | "
               f"{r['cases_per_min'] / base:.0f}x | {cpu} | {r['note']} |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"load_average": load, "rows": rows}, indent=2))
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"load_average": load, "rows": rows, "throughput_per_min": throughput},
+                                              indent=2))
     return 0
 
 

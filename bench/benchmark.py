@@ -10,7 +10,11 @@ set-ups (stable inversion against a forward replay of the inverse inputs) = 27.
 For every run: wall time (median of the repeats), integration steps, right-hand-side
 evaluations, the solver, fuel and tracking; for every combination the forward/inverse ratio
 of wall time and steps, measured in the same run (the machines are noisy: never compare with
-numbers from another run). Inverse and forward use the same relative tolerance (``--rtol``).
+numbers from another run). The forward PID runs on the compiled forward step (RK4 sub-steps of
+at most 10 ms, the driver sampled every 10 ms), as the compiled inverse is compiled: the
+like-for-like pair. The continuous PID integrated by LSODA in Python (the oracle of
+``tests/_lsoda_oracle.py``, the path the headline ratio used to quote) is a secondary row, SP
+sedan on NEDC with the paper's tuning only. The walker's brake phases use ``--rtol``.
 Then the FMUs through fmpy, each in a fresh Python process (``FMU2Slave``; the clock runs
 from ``fmi2Instantiate`` through the last ``fmi2DoStep``, initialisation included, unzipping
 and loading the binary excluded): the first run in the process ("cold", the FMU imports the
@@ -130,12 +134,23 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
                           "grid_points": st["grid_points"], "engine": st["engine"],
                           "grid_kept_wall_s": statistics.median(kept), **_tracking(r, cycle)}))
     driver = PIDDriver(kp=tuning.kp, ki=tuning.ki, kd=0.0)
+    simulate_forward_pid(cycle, P, driver)          # compile or load the numba cache
     times, r = timed(lambda: simulate_forward_pid(cycle, P, driver), repeats)
     st = r.stats
     rows.append(_row(case, "forward PID", times, st["ode_steps"], st["ode_rhs_evaluations"], st["solver"],
                      {"driver": f"Kp = {tuning.kp:g}, Ki = {tuning.ki:g}, Kd = 0",
                       "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density), "grid_points": st["grid_points"],
                       **_tracking(r, cycle)}))
+    if label == "SP sedan" and tuning.name == "D1" and cycle_name == "NEDC":
+        sys.path.insert(0, str(ROOT / "tests"))
+        from _lsoda_oracle import continuous_pid_sp
+        times, r = timed(lambda: continuous_pid_sp(cycle, P, driver, rtol=rtol), 1)
+        st = r.stats
+        rows.append(_row(case, "forward PID, LSODA", times, st["ode_steps"], st["ode_rhs_evaluations"],
+                         f"LSODA rtol {rtol:g}, continuous PID in Python (tests/_lsoda_oracle.py)",
+                         {"driver": f"Kp = {tuning.kp:g}, Ki = {tuning.ki:g}, Kd = 0",
+                          "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density), "grid_points": st["grid_points"],
+                          **_tracking(r, cycle)}))
     return rows
 
 
@@ -180,6 +195,10 @@ def combinations(rows: list) -> list:
                 entry[f"forward_over_{key}_wall"] = fwd["wall_s"] / inv["wall_s"]
                 entry[f"forward_over_{key}_steps"] = fwd["steps"] / max(inv["steps"], 1)
         entry["forward_wall_s"] = fwd["wall_s"]
+        if "forward PID, LSODA" in c and "inverse compiled" in c:      # the secondary, Python-forward ratio
+            entry["lsoda_forward_wall_s"] = c["forward PID, LSODA"]["wall_s"]
+            entry["lsoda_forward_over_inverse_compiled_wall"] = (c["forward PID, LSODA"]["wall_s"]
+                                                                 / c["inverse compiled"]["wall_s"])
         table.append(entry)
     return table
 
@@ -196,7 +215,8 @@ def fmu_plan(quick: bool) -> list:
 
 
 #: forward input <- inverse output (the step means where the inverse has them)
-_WIRING = {"A_eff": "A_eff_hold", "brake_force": "brake_force_hold", "gear": "gear", "u_egr": "u_egr", "A_vgt": "A_vgt"}
+_WIRING = {"A_eff": "A_eff_hold", "brake_force": "brake_force_hold", "gear": "gear", "road_grade": "road_grade_hold",
+           "u_egr": "u_egr", "A_vgt": "A_vgt"}
 
 
 def _fmu_worker(spec: dict) -> dict:
@@ -270,6 +290,8 @@ def _fmu_worker(spec: dict) -> dict:
                         "inverse_cold_s": inv_times[0], "inverse_warm_s": statistics.median(inv_times[1:] or inv_times),
                         "inverse_all_s": inv_times, "forward_cold_s": fwd_times[0],
                         "forward_warm_s": statistics.median(fwd_times[1:] or fwd_times), "forward_all_s": fwd_times,
+                        # one step: set the inputs, fmi2DoStep, get an output
+                        "forward_step_us": statistics.median(fwd_times[1:] or fwd_times) / round(stop / step) * 1e6,
                         "round_trip": {"quantity": check[0], "max_abs_difference": float(
                             np.max(np.abs(replay[check[0]] - outputs[check[1]])))}})
     return {"runs": out}
@@ -290,51 +312,46 @@ def run_fmus(plan: list, repeats: int) -> dict:
 # --------------------------------------------------------------------------- targets
 
 def targets(rows: list, combos: list, fmus: dict) -> list:
-    """The issue's performance targets against the measured values."""
+    """The performance targets of the one-engine issue against the measured values (sweeps,
+    FASTSim and the re-initialisation memory come from their own scripts' results, where run)."""
     def row(vehicle, cycle, method, tuning="D1"):
         return next((r for r in rows if r["vehicle"] == vehicle and r["cycle"] == cycle and r["method"] == method
                      and r["tuning"] == tuning), None)
-
-    def combo(name):
-        return next((c for c in combos if c["combination"] == name), None)
 
     out = []
 
     def add(target, measured, ok, how):
         out.append({"target": target, "measured": measured, "met": ok, "how": how})
 
-    for model, need in (("SP", 100.0), ("FP", 30.0)):
-        c = combo(f"{model} sedan / D1 / NEDC")
-        if c:
-            for key, label in (("inverse", "walker"), ("inverse_compiled", "compiled")):
-                ratio = c.get(f"forward_over_{key}_wall")
-                if ratio is not None:
-                    add(f"{model} inverse vs forward PID wall time >= {need:g}x ({label})", f"{ratio:.1f}x",
-                        ratio >= need, "NEDC, tuning D1, same rtol, median wall times of this run")
-    for vehicle, method, limit in (("SP sedan", "inverse compiled", 0.005), ("SP sedan", "inverse", 0.005),
-                                   ("FP sedan", "inverse", 0.030)):
+    for vehicle, method, limit in (("SP sedan", "inverse compiled", 0.002), ("FP sedan", "inverse", 0.010)):
         r = row(vehicle, "NEDC", method)
         if r:
-            add(f"{vehicle.split()[0]} inverse of NEDC at 10 Hz <= {limit * 1e3:g} ms ({method})",
-                f"{r['wall_s'] * 1e3:.1f} ms", r["wall_s"] <= limit, "in process, median, warm")
-    de = next((r for r in rows if r["model"] == "DE" and r["method"] == "inverse"), None)   # DE_SETUPS[0]: Fig. 10
-    if de:
-        add("DE inverse (Fig. 10 case) <= 0.5 s", f"{de['wall_s']:.3f} s", de["wall_s"] <= 0.5,
-            f"{de['combination']}, in process, median")
-    for run in fmus.get("runs", []):
-        if run["inverse_fmu"] != "DieselGasFlowInverse":
-            add(f"{run['inverse_fmu']} through fmpy, NEDC at {run['step_s']:g} s <= 0.5 s",
-                f"warm {run['inverse_warm_s']:.3f} s, cold {run['inverse_cold_s']:.3f} s",
-                run["inverse_warm_s"] <= 0.5, "fmi2Instantiate .. last fmi2DoStep, fresh process; cold = first run "
-                                              "(imports the package), warm = median of the later runs")
+            add(f"{vehicle.split()[0]} inverse, NEDC at 10 Hz, one call with the grid <= {limit * 1e3:g} ms",
+                f"{r['wall_s'] * 1e3:.1f} ms ({method})", r["wall_s"] <= limit,
+                "in process, median of the repeats, warm (numba cache loaded)")
     peer = RESULTS / "fastsim.json"
     if peer.is_file():
         data = json.loads(peer.read_text())
-        add("SP inverse per simulated second no slower than FASTSim on UDDS", data.get("verdict", "see fastsim.json"),
-            data.get("target_met"), "bench/fastsim_peer.py (its own run: both measured there, interleaved)")
-    else:
-        add("SP inverse per simulated second no slower than FASTSim on UDDS", "not measured", None,
-            "run bench/fastsim_peer.py (optional dependency: pip install -e '.[bench]')")
+        ratio = next((x["ratio_vs_fastsim"] for x in data.get("rows", []) if "grid built per call" in x.get("label", "")), None)
+        add("SP inverse on UDDS per simulated second, grid built per call, vs FASTSim <= 0.5x",
+            "see fastsim.json" if ratio is None else f"{ratio:.2f}x", None if ratio is None else ratio <= 0.5,
+            "bench/fastsim_peer.py (its own run, both measured there)")
+    for run in fmus.get("runs", []):
+        if "Powertrain" not in run["forward_fmu"]:
+            continue
+        add(f"{run['forward_fmu']}: one 0.1 s step through fmpy <= 20 us", f"{run['forward_step_us']:.0f} us",
+            run["forward_step_us"] <= 20.0, "set the inputs, fmi2DoStep, get v; NEDC replay, median of the warm runs")
+        add(f"{run['inverse_fmu']}: NEDC at 0.1 s, first run in a fresh process <= 0.5 s",
+            f"{run['inverse_cold_s']:.2f} s (warm {run['inverse_warm_s']:.2f} s)", run["inverse_cold_s"] <= 0.5,
+            "fmi2Instantiate .. last fmi2DoStep, fresh process (imports the package, loads numba's cache)")
+    sweep = RESULTS / "sweep.json"
+    if sweep.is_file():
+        data = json.loads(sweep.read_text())
+        for model, need in (("SP", 100000), ("FP", 20000)):
+            value = data.get("throughput_per_min", {}).get(model)
+            if value is not None:
+                add(f"{model} sweep throughput, NEDC, 2 cores >= {need:,} cases/min", f"{value:,.0f} cases/min",
+                    value >= need, "bench/bench_sweep.py")
     return out
 
 
@@ -348,7 +365,7 @@ def markdown(data: dict) -> str:
     m = data["machine"]
     lines = [f"Machine: {m['cpu'] or m['platform']}, {m['cpu_count']} CPUs, load {m['load_average_1min']:.1f} at the start; "
              f"Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}, fmpy {m['fmpy']}; "
-             f"{m['date']}. {data['repeats']} repeat(s), median; rtol {data['rtol']:g} for inverse and forward.",
+             f"{m['date']}. {data['repeats']} repeat(s), median; rtol {data['rtol']:g} for the walker's brake phases.",
              "", "### Every run", "",
              "| combination | method | driver | wall [ms] | steps | RHS evals | solver | fuel [L/100 km] | in band |",
              "|---|---|---|---:|---:|---:|---|---:|---|"]
@@ -367,6 +384,14 @@ def markdown(data: dict) -> str:
                 if "inverse_compiled_wall_s" in c else "– | –")
         lines.append(f"| {c['combination']} | {_ms(c['forward_wall_s'])} | {_ms(c['inverse_wall_s'])} | "
                      f"{c['forward_over_inverse_wall']:.1f}x | {c['forward_over_inverse_steps']:.1f}x | {comp} |")
+    lines += ["", "Forward is the PID on the compiled forward step (RK4, 10 ms sub-steps, the driver sampled every "
+              "10 ms); inverse is the walker; compiled is the SP batch kernel with the grid built in the call. "
+              "Forward and compiled are the like-for-like pair: both compiled, same model, same cycle."]
+    for c in data["combinations"]:
+        if "lsoda_forward_wall_s" in c:
+            lines.append(f"Secondary row, {c['combination']}: the continuous PID integrated by LSODA in Python "
+                         f"(the former forward path, now the tests' oracle) takes {_ms(c['lsoda_forward_wall_s'])} ms, "
+                         f"{c['lsoda_forward_over_inverse_compiled_wall']:.0f}x the compiled inverse.")
     fmus = data["fmus"]
     lines += ["", "### Through the FMUs (fmpy FMU2Slave, fresh process)", ""]
     if "skipped" in fmus:

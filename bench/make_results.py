@@ -25,7 +25,8 @@ FIGURES = ROOT / "docs" / "figures"
 PAGE = ROOT / "docs" / "results.md"
 
 #: (script, its arguments in a quick run) in the order --run makes them
-SCRIPTS = (("bench/fastsim_peer.py", ["--quick"]), ("bench/benchmark.py", ["--quick"]),   # the benchmark reads fastsim.json
+SCRIPTS = (("bench/fastsim_peer.py", ["--quick"]), ("bench/bench_sweep.py", ["--cases", "2000", "--dask-cases", "0"]),
+           ("bench/benchmark.py", ["--quick"]),   # the benchmark reads fastsim.json and sweep.json
            ("bench/consistency.py", ["--quick"]), ("bench/figures.py", []))
 
 #: figure keys of figures.json in page order, with the section each belongs to
