@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-from invdyn import inverse  # noqa: E402
+from invdyn import inverse, zero_dynamics  # noqa: E402
 from invdyn.cycles import load_cycle  # noqa: E402
 from invdyn.fp import FPParams  # noqa: E402
 from invdyn.sp import SPParams  # noqa: E402
@@ -126,7 +126,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--cprofile", type=int, default=0, metavar="N")
     ap.add_argument("--accuracy", action="store_true")
-    ap.add_argument("--step", type=float, nargs="+", default=[inverse._GridZeroDynamics.step])
+    ap.add_argument("--step", type=float, nargs="+", default=[zero_dynamics.GridZeroDynamics.step])
     args = ap.parse_args(argv)
     cycle = load_cycle(args.cycle)
     if args.accuracy:
@@ -169,7 +169,7 @@ FIELDS = ("brake_force", "brake_force_hold", "p_i", "fuel_mass", "v", "omega_e")
 
 
 def accuracy(cycle, args):
-    grid = inverse._GridZeroDynamics
+    grid = zero_dynamics.GridZeroDynamics
     iterations, step = grid.iterations, grid.step
     print(f"max |run - reference| on {args.cycle}; reference: brake phases by LSODA at rtol 1e-11")
     print("| model | brake phases | " + " | ".join(FIELDS) + " |\n|---|---|" + "---:|" * len(FIELDS))

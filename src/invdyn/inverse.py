@@ -36,7 +36,6 @@ with all derivatives continuous; the inversion then follows that blend.
 """
 from __future__ import annotations
 
-import importlib
 import math
 import time as _time
 from dataclasses import dataclass
@@ -44,7 +43,6 @@ from types import SimpleNamespace
 
 import numpy as np
 from scipy.integrate import solve_ivp
-from scipy.optimize import brentq
 
 from . import sp
 # imported now, not on first use: a host may delete an FMU's extracted package folder after
@@ -53,10 +51,10 @@ from .generated import fp_inverse, sp_inverse  # noqa: F401
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import GAUSS3_NODES, GAUSS3_WEIGHTS, ImplicitDriver, SignalSmoother, smooth_step_down, smoothed_grade
 from .forward_kernel import DrivelineStepper
-from .modeldef import ModelDefinition
-from .registry import REGISTRY
+from .hybrid import BoundRules, rules_for
 from .results import SimulationResult, Interval
 from .tracking import check_tracking
+from .zero_dynamics import GridHermite, GridZeroDynamics, NoConvergence, linear_recurrence, phi_functions
 
 THROTTLE, BRAKE, SATURATED, CLOSED = "throttle", "brake", "saturated", "closed"
 _CHUNK = 512            # grid points inverted per vectorised block
@@ -109,402 +107,6 @@ class Blend:
         return out
 
 
-class _GridHermite:
-    """y(t) and y'(t) between the points of a uniform grid, from y, y', y'' on the grid."""
-
-    def __init__(self, t0, dt, y, y1, y2):
-        self.t0, self.dt = t0, dt
-        self.y, self.y1, self.y2 = (np.asarray(arr, dtype=float) for arr in (y, y1, y2))
-        self.last = len(self.y) - 2
-
-    def __call__(self, tt):
-        if self.last < 0:
-            return float(self.y[0]), float(self.y1[0])
-        dt = self.dt
-        j = min(max(int((tt - self.t0) / dt), 0), self.last)
-        s = (tt - self.t0) / dt - j
-        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-        y, y1, y2 = self.y, self.y1, self.y2
-        value = h00 * y[j] + h10 * dt * y1[j] + h01 * y[j + 1] + h11 * dt * y1[j + 1]
-        rate = h00 * y1[j] + h10 * dt * y2[j] + h01 * y1[j + 1] + h11 * dt * y2[j + 1]
-        return float(value), float(rate)
-
-    def many(self, tt):
-        """The same at an array of times: (y, y') arrays."""
-        tt = np.asarray(tt, dtype=float)
-        if self.last < 0:
-            return np.full(tt.shape, float(self.y[0])), np.full(tt.shape, float(self.y1[0]))
-        dt = self.dt
-        j = np.clip(((tt - self.t0) / dt).astype(int), 0, self.last)
-        s = (tt - self.t0) / dt - j
-        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-        y, y1, y2 = self.y, self.y1, self.y2
-        value = h00 * y[j] + h10 * dt * y1[j] + h01 * y[j + 1] + h11 * dt * y1[j + 1]
-        rate = h00 * y1[j] + h10 * dt * y2[j] + h01 * y1[j + 1] + h11 * dt * y2[j + 1]
-        return value, rate
-
-
-def _phi(z):
-    """phi_1, phi_2, phi_3 of the exponential integrator, stable for small |z| (there the
-    series phi_k(z) = sum_j z^j / (j + k)!, to z^7: truncation error below 1e-15)."""
-    z = np.asarray(z, dtype=float)
-    small = np.abs(z) < 0.05
-    zs = np.where(small, 1.0, z)
-    em1 = np.expm1(zs)
-    p = [em1 / zs, (em1 - zs) / zs**2, (em1 - zs - zs**2 / 2) / zs**3]
-    if np.any(small):
-        zz = z[small]
-        for k in (1, 2, 3):
-            acc = np.full(zz.shape, 1.0 / math.factorial(k + 7))
-            for j in range(6, -1, -1):
-                acc = acc * zz + 1.0 / math.factorial(k + j)
-            p[k - 1] = np.where(small, 0.0, p[k - 1])
-            p[k - 1][small] = acc
-    return tuple(p)
-
-
-def _scalar_step(a, s, n0, n1, n2):
-    """exp(a s) and the forced response at s of eta' = a eta + n0 + n1 t + n2 t^2 / 2
-    from eta = 0 (arrays over steps): the scalar case of the augmented matrix exponential."""
-    p1, p2, p3 = _phi(a * s)
-    return np.exp(a * s), s * p1 * n0 + s**2 * p2 * n1 + s**3 * p3 * n2
-
-
-def _expm_stack(M):
-    """exp(M) for a stack of small square matrices (..., m, m): scaling and squaring with the
-    degree-12 Taylor polynomial, vectorised over the stack (one scaling for all; relative
-    truncation error about 2e-14 once the scaled 1-norm is at most 1/2). The polynomial is
-    evaluated as B0 + X^4 (B1 + X^4 B2), B_i of degree 3 in X (Paterson-Stockmeyer: five
-    matrix products instead of twelve)."""
-    norm = float(np.max(np.sum(np.abs(M), axis=-2))) if M.size else 0.0
-    s = int(np.ceil(np.log2(norm / 0.5))) if norm > 0.5 else 0
-    X = M / 2.0**s
-    eye = np.eye(M.shape[-1])
-    X2 = X @ X
-    X3 = X2 @ X
-    X4 = X2 @ X2
-    c = [1.0 / math.factorial(j) for j in range(13)]
-
-    def block(i):           # sum_{j<4} c[4i + j] X^j
-        return c[4 * i] * eye + c[4 * i + 1] * X + c[4 * i + 2] * X2 + c[4 * i + 3] * X3
-
-    P = block(0) + X4 @ (block(1) + X4 @ (block(2) + c[12] * X4))
-    for _ in range(s):
-        P = P @ P
-    return P
-
-
-def _linear_recurrence(E, g, w0):
-    """w_1 .. w_M of w_{j+1} = E_j w_j + g_j from w_0 (E: (M, d, d), g: (M, d)), by a
-    parallel prefix: log2 M batched compositions of the affine maps instead of M steps."""
-    E, g = E.copy(), g.copy()           # row j: the map w_{j+1-span} -> w_{j+1}
-    scalar = E.shape[1:] == (1, 1)
-    span = 1
-    while span < len(E):
-        if scalar:                      # the same with products of numbers
-            g[span:] = E[span:, 0] * g[:-span] + g[span:]
-            E[span:] = E[span:] * E[:-span]
-        else:
-            g[span:] = np.einsum("kij,kj->ki", E[span:], g[:-span]) + g[span:]
-            E[span:] = E[span:] @ E[:-span]
-        span *= 2
-    return (E[:, 0] * w0 if scalar else np.einsum("kij,j->ki", E, w0)) + g
-
-
-class _NoConvergence(RuntimeError):
-    """The grid iteration of a brake phase's zero dynamics did not converge."""
-
-
-class _GridZeroDynamics:
-    """The zero dynamics eta' = s(t, eta) of a brake mode on the grid, vectorised in time.
-
-    The steps are the grid intervals cut into equal steps no longer than ``step`` (the first
-    interval runs from the phase start to the next grid point), each step with its midpoint
-    as a third node.
-    On a step, eta' = A eta + N(t) with A the generated Jacobian ds/deta
-    (``<mode>_zd_jacobian``) at the midpoint and N = s - A eta replaced by the quadratic
-    through its values at the three nodes; that linear ODE is solved exactly (the matrix
-    exponential of the system augmented with N's Taylor coefficients; phi functions for a
-    scalar eta): stable for any stiffness and exact for the linear part, the shuffle
-    oscillation included, so the error is set by N''' alone (N is smooth: A takes up the
-    fast linear part). The states at all nodes of a window of steps are found together by
-    a Newton-like iteration: s and A evaluated at all nodes in one vectorised call each,
-    then a sweep of the linear recurrence (a parallel prefix). Windows start short (a
-    release usually comes within seconds) and double. Between the nodes the state is the
-    step's exact solution (dense output). A window that does not converge raises
-    ``_NoConvergence``.
-    """
-
-    #: iteration converged when no node state changes by more than this share of the
-    #: solver tolerance atol + rtol |eta| (the discretisation error is below the tolerance)
-    converged = 1e-2
-    iterations = 20
-    #: longest step [s]: with 0.025 (4 per interval of the 0.1 s grid), the error against
-    #: LSODA at rtol 1e-11 is about that of LSODA at rtol 1e-8 on NEDC and FTP-75, SP and FP
-    #: (bench/profile_walker.py --accuracy; with 0.05 up to 20 times that, with 0.1 up to
-    #: some hundred times)
-    step = 0.025
-    windows = (128, 1024)        # steps in the first window, and at most (each doubles)
-
-    def __init__(self, walker, mode, held, names, atol):
-        self.w, self.mode, self.held, self.names = walker, mode, held, tuple(names)
-        self.atol, self.rtol = np.asarray(atol, dtype=float), walker.rtol
-        self.d = len(names)
-
-    def _eval(self, Z, T, Y):
-        """s at all nodes, rows; the state dicts for the generated code from Z (rows = nodes)."""
-        held = self.w.held_at(self.held, T)
-        x = self.mode.state(dict(zip(self.names, Z.T)), Y, held)
-        n = len(T)
-        S = np.empty((n, self.d))
-        for i, r in enumerate(self.mode.eta_rate(x, Y, held)):
-            S[:, i] = r                                 # broadcasts a constant rate
-        return x, S
-
-    def _window(self, X, z0):
-        """States at the major nodes X (z0 at X[0]) and at the step midpoints; the scaled
-        augmented step matrices (for the dense output)."""
-        d, M, D = self.d, len(X) - 1, self.scale
-        h = np.diff(X)
-        T = np.concatenate([X, X[:-1] + 0.5 * h])            # major nodes, then midpoints
-        Y = [list(self.w.ref(T, 1))]
-        Ym = [[a[M + 1:] for a in Y[0]]]
-        held_m = self.w.held_at(self.held, T[M + 1:])
-        Z = np.tile(np.asarray(z0, dtype=float), (len(T), 1))
-        aug = np.zeros((M, d + 3, d + 3))
-        # in the time sigma = s / h across the step and the state eta / D: u = (sigma^2/2, sigma, 1)
-        aug[:, d, d + 1] = aug[:, d + 1, d + 2] = 1.0            # u1' = u2, u2' = u3
-        w0 = np.asarray(z0, dtype=float) / D
-        previous = np.inf
-        for sweep in range(1, self.iterations + 1):
-            x, S = self._eval(Z, T, Y)
-            xm = {key: (val[M + 1:] if np.ndim(val) else val) for key, val in x.items()}
-            A = np.empty((M, d * d))
-            for i, e in enumerate(self.mode.jacobian(xm, Ym, held_m)):
-                A[:, i] = e                             # row by row; constants broadcast
-            A = A.reshape(M, d, d)
-            N0 = S[:M] - np.einsum("kij,kj->ki", A, Z[:M])
-            N1 = S[1:M + 1] - np.einsum("kij,kj->ki", A, Z[1:M + 1])
-            Nm = S[M + 1:] - np.einsum("kij,kj->ki", A, Z[M + 1:])
-            hh = h[:, None]
-            aug[:, :d, :d] = hh[:, :, None] * A * D[None, None, :] / D[None, :, None]
-            aug[:, :d, d] = 4.0 * hh * (N0 - 2.0 * Nm + N1) / D       # h^3 N''
-            aug[:, :d, d + 1] = hh * (-3.0 * N0 + 4.0 * Nm - N1) / D    # h^2 N'(0)
-            aug[:, :d, d + 2] = hh * N0 / D
-            # the maps over each step and over its first half: w -> E w + g
-            if d == 1:                                                  # in closed form
-                coeffs = aug[:, 0, 0], aug[:, 0, 3], aug[:, 0, 2], aug[:, 0, 1]
-                Eh, gh = _scalar_step(coeffs[0], 0.5, *coeffs[1:])
-                Ef, gf = _scalar_step(coeffs[0], 1.0, *coeffs[1:])
-                Eh, gh, Ef, gf = Eh[:, None, None], gh[:, None], Ef[:, None, None], gf[:, None]
-            else:
-                half = _expm_stack(0.5 * aug)
-                full = half @ half
-                Eh, gh, Ef, gf = half[:, :d, :d], half[:, :d, d + 2], full[:, :d, :d], full[:, :d, d + 2]
-            W = np.concatenate([w0[None, :], _linear_recurrence(Ef, gf, w0)])
-            Wm = np.einsum("kij,kj->ki", Eh, W[:M]) + gh
-            Znew = np.concatenate([W, Wm]) * D
-            if not np.all(np.isfinite(Znew)):
-                break
-            change = float(np.max(np.abs(Znew - Z) / (self.atol + self.rtol * np.abs(Znew))))
-            Z = Znew
-            # the error left: this change, or (converging at the rate of the last two sweeps)
-            # rate / (1 - rate) times it, as in Newton iterations of implicit Runge-Kutta solvers
-            rate = change / previous if sweep > 1 and previous > 0.0 else 1.0
-            previous = change
-            if change <= self.converged or (rate < 0.5 and rate / (1.0 - rate) * change <= self.converged):
-                self.w.stats["grid_solver_sweeps"] += sweep
-                self.w.stats["grid_solver_windows"] += 1
-                self.w.stats["grid_solver_steps"] += M
-                # each sweep evaluates the rates at every node (and the Jacobian at the midpoints)
-                self.w.stats["grid_solver_rhs_evaluations"] += sweep * len(T)
-                return T, Z, aug.copy(), Y
-        raise _NoConvergence(f"zero dynamics on the grid from t = {X[0]:.2f} s")
-
-    def solve(self, t_cur, z0, major, release=None):
-        """From z0 at t_cur through the major nodes (t_cur first, then grid points); stops at
-        the first downward zero of ``release(t, eta)`` (checked at every node with
-        ``release.nodes(x, Y)``, then located by brentq on the dense output). Sets t_end,
-        z_end, ended."""
-        z0 = np.asarray(z0, dtype=float)
-        self.scale = np.maximum(np.abs(z0), 1e3 * self.atol)
-        self.X, self.Zmaj, self.Zmid, self.aug, self.h = [], [], [], [], []
-        self.ended, self.t_end, self.z_end = False, float(major[-1]), z0
-        first, size = 0, self.windows[0]
-        while first < len(major) - 1:
-            last = min(first + size, len(major) - 1)
-            X = major[first:last + 1]
-            M = len(X) - 1
-            T, Z, aug, Y = self._window(X, z0)
-            self.X.append(X[:-1]), self.Zmaj.append(Z[:M]), self.Zmid.append(Z[M + 1:])
-            self.aug.append(aug), self.h.append(np.diff(X))
-            z0 = Z[M]
-            if release is not None:
-                held = self.w.held_at(self.held, T)
-                x = self.mode.state(dict(zip(self.names, Z.T)), Y, held)
-                G = np.broadcast_to(np.asarray(release.nodes(x, Y, held), dtype=float), (len(T),))
-                g = np.empty(2 * M + 1)                          # in time order: X0, mid0, X1, ...
-                g[0::2], g[1::2] = G[:M + 1], G[M + 1:]
-                down = np.flatnonzero((g[:-1] >= 0.0) & (g[1:] <= 0.0))
-                if len(down):
-                    q = np.empty(2 * M + 1)
-                    q[0::2], q[1::2] = T[:M + 1], T[M + 1:]
-                    i = down[0]
-                    self._pack()
-                    def f(tt):
-                        return release(tt, self.states_at([tt])[:, 0])
-
-                    # release() takes the reference from the grid's Hermite interpolant, g the
-                    # exact one: within a whisker of zero their signs can differ at a node
-                    fa, fb = (1.0, 0.0) if g[i + 1] == 0.0 else (f(q[i]), f(q[i + 1]))
-                    if fa <= 0.0:
-                        t_e = q[i]
-                    elif fb >= 0.0:
-                        t_e = q[i + 1]
-                    else:
-                        t_e = brentq(f, q[i], q[i + 1], xtol=4 * np.finfo(float).eps, rtol=4 * np.finfo(float).eps)
-                    self.ended, self.t_end = True, float(t_e)
-                    self.z_end = self.states_at([t_e])[:, 0]
-                    return self
-            first, size = last, min(2 * size, self.windows[1])
-        self.X.append(major[-1:]), self.Zmaj.append(z0[None, :])
-        self._pack()
-        self.z_end = z0
-        return self
-
-    def _pack(self):
-        self.Xa, self.Za = np.concatenate(self.X), np.concatenate(self.Zmaj)
-        self.Zma = np.concatenate(self.Zmid) if self.Zmid else np.zeros((0, self.d))
-        self.auga = np.concatenate(self.aug) if self.aug else np.zeros((0, self.d + 3, self.d + 3))
-        self.ha = np.concatenate(self.h) if self.h else np.zeros(0)
-
-    def states_at(self, times):
-        """eta at ``times`` within the solved span, columns: node values where a time is a node
-        (to 1e-9 of a step), the step's exact solution elsewhere."""
-        times = np.asarray(times, dtype=float)
-        d, tol, X, n_steps = self.d, 1e-9 * self.w.dt, self.Xa, len(self.auga)
-        j = np.clip(np.searchsorted(X, times + tol, side="right") - 1, 0, len(X) - 1)
-        s = times - X[j]
-        h = np.where(j + 1 < len(X), X[np.minimum(j + 1, len(X) - 1)] - X[j], np.inf)
-        at_node = (np.abs(s) <= tol) | (j >= n_steps)
-        at_mid = ~at_node & (np.abs(s - 0.5 * h) <= tol)
-        out = self.Za[j].T.copy()
-        out[:, at_mid] = self.Zma[j[at_mid]].T
-        c = np.flatnonzero(~at_node & ~at_mid)
-        if c.size:                      # the exact solution from the step's start, all at once
-            E = _expm_stack((s[c] / self.ha[j[c]])[:, None, None] * self.auga[j[c]])
-            w = np.einsum("kij,kj->ki", E[:, :d, :d], self.Za[j[c]] / self.scale) + E[:, :d, d + 2]
-            out[:, c] = (w * self.scale).T
-        return out
-
-
-# ----------------------------------------------------------------------------- generated modes
-class _Mode:
-    """The generated inverse of one mode, bound to a parameter set."""
-
-    def __init__(self, gen, name: str, P):
-        meta = gen.MODES[name]
-        self.name, self.P = name, P
-        self.r = meta["relative_degree"][0]
-        self.eta = meta["eta"]
-        self.eta_affine = meta["eta_affine"]
-        self.solved = meta["solved"]
-        self.held_states = meta["held_states"]
-        self._state = getattr(gen, f"{name}_state")
-        self._inputs = getattr(gen, f"{name}_inputs")
-        self._eta_rate = getattr(gen, f"{name}_eta_rate", None)
-        self._xi = getattr(gen, f"{name}_xi")
-        self._jac = getattr(gen, f"{name}_zd_jacobian", None)
-
-    def state(self, eta: dict, Y, held) -> dict:
-        """The whole state from eta and Y (psi^-1), held states included."""
-        x = dict(zip(self.solved, self._state(eta, Y, held, self.P)))
-        x.update(eta)
-        for name in self.held_states:
-            x[name] = held[name]
-        return x
-
-    def input(self, x, Y, held):
-        return self._inputs(x, Y, held, self.P)[0]
-
-    def eta_rate(self, x, Y, held):
-        return self._eta_rate(x, Y, held, self.P)
-
-    def xi(self, x, held) -> list:
-        return [float(v) for v in self._xi(x, [[0.0] * (self.r + 1)], held, self.P)]
-
-    def jacobian(self, x, Y, held):
-        return self._jac(x, Y, held, self.P)
-
-
-# ----------------------------------------------------------------------------- power trains
-class _Rules:
-    """A power train's hybrid rules (:class:`invdyn.modeldef.HybridRules`, declared in its model
-    module) bound to a parameter set, with its generated modes and its driveline states."""
-
-    def __init__(self, model: ModelDefinition, P):
-        self.model, self.P = model, P
-        h = self.hybrid = model.hybrid
-        gen = importlib.import_module(model.generated)
-        self.modes = {name: _Mode(gen, name, P) for name in gen.MODES}
-        self.omega_idle, self.p_idle, self.A_idle = h.idle_state(P)
-        self.driveline = {d.name: d for d in model.driveline}
-        self.throttle_modes, self.brake_modes = h.throttle_modes, h.brake_modes
-        self.rejoin_time, self.outputs = h.rejoin_time, h.outputs
-
-    def initial_state(self) -> dict:
-        return dict(self.hybrid.initial_state(self.P))
-
-    def engine_speed(self, x, ratio):
-        return self.hybrid.engine_speed(x, ratio, self.P)
-
-    def held_states(self, clutch) -> dict:
-        """The states the idle controller holds at idle in the clutch state ``clutch``."""
-        return {name: self.omega_idle for name in self.hybrid.held_at_idle.get(clutch, ())}
-
-    def driveline_state(self, clutch) -> str:
-        """The model's driveline state (its compiled forward step's) for the clutch state
-        ``clutch`` ("open" only in neutral, where the drive ratio is 0)."""
-        return self.hybrid.driveline_of[clutch]
-
-    def clutch_of(self, driveline_state) -> str:
-        return self.hybrid.clutch_of[driveline_state]
-
-    def change_gear(self, x, clutch, old_ratio, new_ratio):
-        """State and clutch state after a gear change (total ratios, 0 = neutral)."""
-        return self.hybrid.change_gear(x, clutch, old_ratio, new_ratio, self.P)
-
-    def closed_area(self, clutch):
-        """The closed throttle [m2]: ``throttle_area_min`` with the clutch locked; the idle area
-        where it slips or is open, because the idle controller holds the engine at idle there
-        (below it the engine would have to be driven through the clutch, which a slipping
-        friction clutch cannot do while the engine turns faster than the gearbox)."""
-        return self.P.throttle_area_min if clutch == "locked" else self.A_idle
-
-    def switch_margin(self, x, held, clutch, brake_force=0.0):
-        """Where the driveline state ``clutch`` switches by itself (where this rises through 0),
-        the model's ``DrivelineState.switch_margin``; None if it never does."""
-        d = self.driveline.get(clutch)
-        if d is None or d.switch_margin is None:
-            return None
-        return d.switch_margin(x, {"A_eff": 0.0, "brake_force": brake_force, "drive_ratio": held["drive_ratio"],
-                                   "road_grade": held.get("road_grade", 0.0)}, self.P)
-
-    def switch(self, x, clutch):
-        """The state and the clutch state after that switch."""
-        d = self.driveline[clutch]
-        return {key: float(val) for key, val in d.on_switch(x, self.P).items()}, d.switches_to
-
-
-def _rules_for(params):
-    """The model whose parameter type ``params`` is, with its hybrid rules."""
-    for e in REGISTRY.values():
-        if type(params) is e.params and e.definition.hybrid is not None:
-            return _Rules(e.definition, params)
-    raise TypeError(f"no power-train model takes parameters of type {type(params).__name__} "
-                    f"(DE: invdyn.de_simulation; a model of your own: invdyn.generic)")
-
-
 def _held_at_rest(F, y):
     """The brake force a brake mode requires, ``F`` [N], where the reference speed ``y`` is at
     rest taken as its size: the dry-friction brake holds a vehicle at rest both ways, and on an
@@ -528,7 +130,7 @@ CLAMPED_SUBSTEP = 1e-3
 class _Walker:
     """Walks the grid phase by phase; fills the output arrays of one inverse simulation."""
 
-    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: _Rules, rejoin_time: float, rtol: float,
+    def __init__(self, driver: ImplicitDriver, t: np.ndarray, rules: BoundRules, rejoin_time: float, rtol: float,
                  prescribed: np.ndarray | None = None, grade: SignalSmoother | None = None):
         self.drv, self.t, self.rules, self.P = driver, t, rules, rules.P
         self.prescribed = prescribed        # the cycle's gear on the grid, or None: the selector
@@ -787,13 +389,13 @@ class _Walker:
         c1 = (-3 * b0 + 4 * bm - b1) / hs
         c2 = 2 * (b0 - 2 * bm + b1) / hs**2
         z = Jm * h
-        p1, p2, p3 = _phi(z)
+        p1, p2, p3 = phi_functions(z)
         E = np.exp(z)
         forcing = h * p1 * b0 + h**2 * p2 * c1 + 2 * h**3 * p3 * c2
         if from_start:
             eta = E * float(eta0) + forcing
         else:
-            eta = _linear_recurrence(E[:, None, None], forcing[:, None], np.array([float(eta0)]))[:, 0]
+            eta = linear_recurrence(E[:, None, None], forcing[:, None], np.array([float(eta0)]))[:, 0]
         self.stats["exponential_steps"] += n
         x = mode.state({name: eta}, [Y], at_times)
         return x, mode.input(x, [Y], at_times)
@@ -976,7 +578,7 @@ class _Walker:
         # evaluating the driver. A blend's derivatives are too large for that (FP's rejoin
         # is short): while one is active the reference is evaluated exactly.
         lo_i, hi_i = max(k - 1, 0), min(n, j_gear + 1)
-        ref_at = grid_ref = _GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
+        ref_at = grid_ref = GridHermite(self.t[lo_i], self.dt, *self.ref_grid(lo_i, hi_i, 2))
         blend_end = -np.inf
         if self.blend is not None and self.blend.t0 + self.blend.duration > t_cur:
             blend_end = self.blend.t0 + self.blend.duration
@@ -1073,20 +675,20 @@ class _Walker:
 
     def _brake_path(self, mode, held, names, t_cur, t_stop, j_gear, z0, full, released):
         """The zero dynamics of a brake phase from z0 at t_cur to t_stop or the release:
-        on the grid (:class:`_GridZeroDynamics`); with LSODA if that does not converge.
+        on the grid (:class:`GridZeroDynamics`); with LSODA if that does not converge.
         Either way the result has ``ended``, ``t_end``, ``z_end`` and ``states_at(times)``."""
         atol = self._atol(names)
         j_last = min(j_gear, len(self.t) - 1)
         grid = self.t[self.first_grid_at_or_after(t_cur): j_last + 1]
         grid = grid[grid > t_cur + 1e-9 * self.dt]
         major = np.concatenate([[t_cur], grid])
-        sub = max(1, int(np.ceil(self.dt / _GridZeroDynamics.step - 1e-9)))    # steps per interval
+        sub = max(1, int(np.ceil(self.dt / GridZeroDynamics.step - 1e-9)))    # steps per interval
         if sub > 1 and len(major) > 1:
             frac = np.arange(sub) / sub
             major = np.concatenate([(major[:-1, None] + np.diff(major)[:, None] * frac).ravel(), major[-1:]])
         try:
-            return _GridZeroDynamics(self, mode, held, names, atol).solve(t_cur, z0, major, released)
-        except _NoConvergence:
+            return GridZeroDynamics(self, mode, held, names, atol).solve(t_cur, z0, major, released)
+        except NoConvergence:
             self.stats["grid_solver_fallbacks"] += 1
 
         def rates(tt, z):
@@ -1361,14 +963,14 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     rejoin_time : duration of the blend back onto the smoothed cycle after a disturbance
         (default: the model's, SP 2 s, FP 0.5 s). [s]
     rtol : relative tolerance of the grid solver's iteration in brake phases (its steps are
-        fixed: see ``_GridZeroDynamics.step``) and of the LSODA solve where that does not
+        fixed: see ``GridZeroDynamics.step``) and of the LSODA solve where that does not
         converge; the clamped phases run on fixed sub-steps (:data:`CLAMPED_SUBSTEP`).
     """
     P = params or sp.SPParams()
     if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
         raise ValueError(f"dt must be in (0, 1] s, got {dt}")
     started = _time.perf_counter()
-    rules = _rules_for(P)
+    rules = rules_for(P)
     rejoin_time = rules.rejoin_time if rejoin_time is None else rejoin_time
     if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
         raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
