@@ -100,5 +100,7 @@ def test_committed_generated_code_is_current(model):
     # the FMUs and the runtime import these files; a model edit without
     # `python -m invdyn.codegen` would leave them stale
     assert codegen.generated_path(model).read_text() == codegen.generate_source(model)
+    # the modes as scalar numba code (for the compiled engine), from the same analysis
+    assert codegen.inverse_compiled_path(model).read_text() == codegen.generate_inverse_compiled_source(model)
     if model.driveline:     # and the compiled forward equations with the forward kernel
         assert codegen.compiled_path(model).read_text() == codegen.generate_compiled_source(model)

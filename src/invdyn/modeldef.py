@@ -240,6 +240,12 @@ class ModelDefinition:
                 raise ValueError(f"{self.name}: hybrid rules name unknown driveline states {sorted(unknown)}")
 
     @property
+    def inverse_compiled(self) -> str:
+        """Importable name of the compiled inverse module codegen writes (every mode as scalar
+        numba code)."""
+        return self.generated + "_compiled"
+
+    @property
     def compiled(self) -> str:
         """Importable name of the compiled forward module codegen writes for a driveline."""
         return self.generated.rsplit(".", 1)[0] + "." + self.generated.rsplit(".", 1)[1].replace("_inverse", "") + "_compiled"
