@@ -344,6 +344,12 @@ def targets(rows: list, combos: list, fmus: dict) -> list:
         add(f"{run['inverse_fmu']}: NEDC at 0.1 s, first run in a fresh process <= 0.5 s",
             f"{run['inverse_cold_s']:.2f} s (warm {run['inverse_warm_s']:.2f} s)", run["inverse_cold_s"] <= 0.5,
             "fmi2Instantiate .. last fmi2DoStep, fresh process (imports the package, loads numba's cache)")
+    memory = RESULTS / "memory.json"
+    if memory.is_file():
+        for run in json.loads(memory.read_text())["runs"]:
+            add(f"{run['fmu']} re-initialised on full cycles {run['cycles']} times: flat (<= 1 MB)",
+                f"{run['growth_mb']:+.2f} MB from cycle 20 to {run['cycles']}", run["growth_mb"] <= 1.0,
+                "bench/fmu_memory.py: instantiate, initialise on NEDC, 10 steps, free; resident set size")
     sweep = RESULTS / "sweep.json"
     if sweep.is_file():
         data = json.loads(sweep.read_text())

@@ -26,7 +26,8 @@ PAGE = ROOT / "docs" / "results.md"
 
 #: (script, its arguments in a quick run) in the order --run makes them
 SCRIPTS = (("bench/fastsim_peer.py", ["--quick"]), ("bench/bench_sweep.py", ["--cases", "2000", "--dask-cases", "0"]),
-           ("bench/benchmark.py", ["--quick"]),   # the benchmark reads fastsim.json and sweep.json
+           ("bench/fmu_memory.py", ["--cycles", "50"]),
+           ("bench/benchmark.py", ["--quick"]),   # the benchmark reads fastsim.json, sweep.json and memory.json
            ("bench/consistency.py", ["--quick"]), ("bench/figures.py", []))
 
 #: figure keys of figures.json in page order, with the section each belongs to
@@ -106,7 +107,10 @@ def page() -> str:
         "## Simulation time (the paper's Table II)",
         "",
         "Each combination is a vehicle model, a driver tuning and a cycle; inverse and forward run in the same "
-        "process, one after the other, at the same relative tolerance. Driver tunings: D1 is the paper's "
+        "process, one after the other. The forward PID runs on the compiled forward step (the forward FMUs' "
+        "RK4 kernel, sub-steps of at most 10 ms, the driver sampled every 10 ms), so against the compiled SP "
+        "inverse it is like for like; the former forward path, a continuous PID integrated by LSODA in "
+        "Python, is a secondary row (SP sedan, D1, NEDC). Driver tunings: D1 is the paper's "
         "(a = 5 s; Kp = 8e-5, Ki = 1e-6, Kd = 0), D2 tighter (a = 3 s; gains x2), D3 looser (a = 8 s; gains /2). "
         "`light` is the paper's parameter change: a 1.6 L engine in an 1100 kg car (closed throttle 5e-6 m2). "
         "Steps: solver steps of every ODE solve plus, for the inverse, the exponential steps of the throttle "
@@ -121,8 +125,11 @@ def page() -> str:
         "the generated inversion functions; its time goes to the brake phases' zero dynamics (solved on the "
         "grid, vectorised in time), to the driver's derivative evaluations and to the throttle phases' "
         "exponential steps, each a few hundred small numpy calls per phase. Only SP has a compiled path "
-        "(`invdyn.batch`, numba); FP would need the generated code in a numba-compilable form (no dicts, no "
-        "`numpy.select` on scalars) and its clutch rules in the kernel. The compiled SP run on a 1 Hz cycle "
+        "(`invdyn.batch`, numba); codegen now also writes every mode of every model as scalar numba code "
+        "(`generated/<model>_inverse_compiled.py`), the building blocks of a compiled engine for FP, which "
+        "does not exist yet. A forward FMU's step through fmpy is bounded by the Python bridge: the inverse "
+        "FMU's read-off step, which computes nothing, costs about 40 us; the forward step's own work (RK4 "
+        "and the outputs) is about 40 us more. The compiled SP run on a 1 Hz cycle "
         "(FTP-75, UDDS) spends most of its time building the smoothed cycle (one kernel term per breakpoint "
         "and grid point); a sweep builds it once per cycle. An FMU's first instantiation in a process "
         "imports numpy, numba and the package and loads numba's cache.",
