@@ -9,6 +9,7 @@ and what its outputs are: :class:`SPForwardStepper` here, ``FPForwardStepper`` i
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import ClassVar
 
 import numpy as np
@@ -33,7 +34,7 @@ def check_inputs(A_eff, brake_force, gear, P: sp.SPParams, road_grade=0.0):
         raise ValueError(f"gear = {gear} must be an integer in 0..{P.n_gears}")
 
 
-class ForwardStepper:
+class ForwardStepper(ABC):
     """A power train's forward model advanced step by step (the forward FMU's slave, the replay,
     the forward PID loop).
 
@@ -52,11 +53,13 @@ class ForwardStepper:
         self.kernel = DrivelineStepper(self.model, self.P, max_substep)
         self.reset()
 
+    @abstractmethod
     def reset(self, v0: float = 0.0, p0: float | None = None):
-        raise NotImplementedError
+        """At rest (or rolling at v0 [m/s]) in neutral, the engine idling; p_i = p0 [Pa] or idle."""
 
+    @abstractmethod
     def outputs(self) -> dict:
-        raise NotImplementedError
+        """The outputs after the last step, by name (the forward FMU's outputs)."""
 
     def engage(self, gear: int) -> None:
         """Engage ``gear`` (0 = neutral) at the start of a step."""
