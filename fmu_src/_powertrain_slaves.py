@@ -18,7 +18,7 @@ bind_package("invdyn")  # before the package imports (the slave file binds it to
 
 from invdyn.cycles import load_cycle  # noqa: E402
 from invdyn.fmu_spec import params_from_values  # noqa: E402
-from invdyn.results import sample, with_co2  # noqa: E402
+from invdyn.results import OutputTable, with_co2  # noqa: E402
 
 
 class PowertrainInverseSlave(SpecSlave):
@@ -35,6 +35,7 @@ class PowertrainInverseSlave(SpecSlave):
         params = params_from_values(self.spec, parameters, self.params_type)
         cycle = load_cycle(parameters["cycle"], builtin_dir=self.resource_path("cycles"))
         self.result = self.solve(cycle, params, parameters)
+        self.table = OutputTable(self.result, self.outputs)     # read off at every step
         self.duration = float(self.result.t[-1])
         self.warned_past_end = False
         self.report(f"{cycle.name}: simulated from 0 to {self.duration:g} s (output cycle_duration)")
@@ -53,7 +54,7 @@ class PowertrainInverseSlave(SpecSlave):
         self.set_outputs(self._at(t + h))
 
     def _at(self, t):
-        return {**sample(self.result, t, self.outputs), "cycle_duration": self.duration}
+        return {**self.table.at(t), "cycle_duration": self.duration}
 
 
 class PowertrainForwardSlave(SpecSlave):

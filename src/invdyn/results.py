@@ -146,28 +146,50 @@ def grid_index(t_grid, t: float) -> int:
     return min(max(k, 0), len(t_grid) - 1)
 
 
-def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
-    """All outputs of ``result`` at time ``t`` [s].
+class OutputTable:
+    """The outputs ``outputs`` (rows name, unit, description) of ``result``, read off at any time:
+    what an inverse FMU does at every communication point, so the columns are stacked once.
 
-    Real outputs are interpolated linearly between grid points; the gear is the value at the
-    last grid point at or before ``t`` (it changes only on the grid). Outside the grid the end
-    values are held.
+    Real outputs are linear between grid points; the step means (``*_hold``) and the gear hold
+    over the step that starts at the last grid point at or before t (the gear changes only on the
+    grid); CO2 outputs are the fuel outputs times :data:`CO2_PER_KG_FUEL`. Outside the grid the
+    end values hold.
     """
-    grid = result.t
-    k = grid_index(grid, t)
-    # one search for all outputs (an FMU calls this at every step): the weight of grid point
-    # k + 1, clamped so that the end values are held outside the grid
-    w = min(max((t - grid[k]) / (grid[k + 1] - grid[k]), 0.0), 1.0) if k + 1 < len(grid) else 0.0
-    out, co2 = {}, False
-    for name, _, _ in outputs:
-        if name in CO2_FROM_FUEL:          # from the fuel, below: no whole-array product per call
-            co2 = True
-            continue
-        arr = getattr(result, name)
-        if name == "gear":
-            out[name] = int(arr[k])
-        elif name in _STEP_OUTPUTS or w == 0.0:   # a step mean holds over the step that starts at k
-            out[name] = float(arr[k])
-        else:
-            out[name] = float(arr[k] + w * (arr[k + 1] - arr[k]))
-    return with_co2(out) if co2 else out
+
+    def __init__(self, result: SimulationResult, outputs=INVERSE_OUTPUTS):
+        names = [name for name, _, _ in outputs]
+        self.t = np.asarray(result.t, dtype=float)
+        self._co2 = [(name, CO2_FROM_FUEL[name]) for name in names if name in CO2_FROM_FUEL]
+        # the fuel outputs a CO2 output is computed from are read off even when not asked for
+        wanted = names + [fuel for _, fuel in self._co2 if fuel not in names]
+        self._linear = [n for n in wanted if n not in _STEP_OUTPUTS and n != "gear" and n not in CO2_FROM_FUEL]
+        self._held = [n for n in names if n in _STEP_OUTPUTS]
+        self._gear = "gear" in names
+
+        def stack(columns):
+            return (np.column_stack([np.asarray(getattr(result, n), dtype=float) for n in columns]) if columns
+                    else np.zeros((len(self.t), 0)))
+        self._lin, self._hold = stack(self._linear), stack(self._held)
+        self._gears = np.asarray(result.gear, dtype=int) if self._gear else None
+        self._order = names
+
+    def at(self, t: float) -> dict:
+        """Every output at time ``t`` [s], by name, in the order of ``outputs``."""
+        grid = self.t
+        k = grid_index(grid, t)
+        # the weight of grid point k + 1, clamped so that the end values are held outside the grid
+        w = min(max((t - grid[k]) / (grid[k + 1] - grid[k]), 0.0), 1.0) if k + 1 < len(grid) else 0.0
+        row = self._lin[k] if w == 0.0 else self._lin[k] + w * (self._lin[k + 1] - self._lin[k])
+        values = dict(zip(self._linear, row.tolist()))
+        values.update(zip(self._held, self._hold[k].tolist()))
+        if self._gear:
+            values["gear"] = int(self._gears[k])
+        for co2, fuel in self._co2:
+            values[co2] = values[fuel] * CO2_PER_KG_FUEL
+        return {name: values[name] for name in self._order}
+
+
+def sample(result: SimulationResult, t: float, outputs=INVERSE_OUTPUTS) -> dict:
+    """All outputs of ``result`` at time ``t`` [s] (:class:`OutputTable`; build one to read
+    off many times)."""
+    return OutputTable(result, outputs).at(t)
