@@ -46,6 +46,17 @@ class _Printer(NumPyPrinter):
     def _print_Symbol(self, expr):
         return str(expr)
 
+    def _print_Piecewise(self, expr):
+        """Nested ``numpy.where`` (first true condition wins, as ``numpy.select``): select
+        broadcasts every branch and costs tens of microseconds on the walker's scalars."""
+        out = "numpy.nan"
+        for value, condition in reversed(expr.args):
+            if condition == sp.true:
+                out = self._print(value)
+            else:
+                out = f"numpy.where({self._print(condition)}, {self._print(value)}, {out})"
+        return out
+
 
 def _cse(exprs: list) -> tuple[list, list, list[str]]:
     """Common subexpressions of ``exprs``: (replacements ``_c<i>``, the reduced expressions,

@@ -68,11 +68,11 @@ def gas_flow_inputs(_x, _Y, _held, _P):
         _c29 = numpy.less(_c5, _c28)
         _c30 = _c5**_c9
         _c31 = _c5**_c12
-        _c32 = -numpy.select([_c29,_c27,True], [_c28**_c12,_c13,_c31], default=numpy.nan) + numpy.select([_c29,_c27,True], [_c28**_c9,_c10,_c30], default=numpy.nan)
+        _c32 = -numpy.where(_c29, _c28**_c12, numpy.where(_c27, _c13, _c31)) + numpy.where(_c29, _c28**_c9, numpy.where(_c27, _c10, _c30))
         _c33 = _c16*_c32
         _c34 = numpy.sqrt(_c33)
         _c35 = 1.4142135623731*_c34
-        _c36 = numpy.select([_c27,True], [-_c26*_c6,_c35], default=numpy.nan)
+        _c36 = numpy.where(_c27, -_c26*_c6, _c35)
         _c37 = _c36*_c4
         _c38 = A_egr*p_e
         _c39 = _c37*_c38
@@ -88,7 +88,7 @@ def gas_flow_inputs(_x, _Y, _held, _P):
         _c49 = _c47*air_heat_capacity_ratio*ambient_temperature*compressor_flow_coefficient**2*gas_constant*((p_i/ambient_pressure)**(_c48/air_heat_capacity_ratio) - 1.0)/(_c48*compressor_efficiency)
         _c50 = _c23/_c18**2
         _c51 = -_c25 - _c50
-        _c52 = numpy.select([_c27,True], [_c51*_c6,_c35], default=numpy.nan)
+        _c52 = numpy.where(_c27, _c51*_c6, _c35)
         _c53 = _c4*_c52
         _c54 = (_c1 + _c38*_c53)**(-1.0)
         _c55 = _c38*_c54
@@ -102,15 +102,15 @@ def gas_flow_inputs(_x, _Y, _held, _P):
         _c63 = _c12*_c31
         _c64 = 0.707106781186548*_c34/_c32
         _c65 = p_i/p_e**2
-        _c66 = _c64*(numpy.select([_c60,True], [0,-_c0*_c62], default=numpy.nan) - numpy.select([_c60,True], [0,-_c0*_c63], default=numpy.nan))
-        _c67 = p_e*numpy.select([_c27,True], [-_c59*_c65,_c66], default=numpy.nan)
+        _c66 = _c64*(numpy.where(_c60, 0, -_c0*_c62) - numpy.where(_c60, 0, -_c0*_c63))
+        _c67 = p_e*numpy.where(_c27, -_c59*_c65, _c66)
         _c68 = _c52 + _c67
         _c69 = _c2/exhaust_manifold_volume
         _c70 = _c0*ambient_pressure
         _c71 = _c14*_c8
         _c72 = _c70**_c71 - 1.0
         _c73 = _c3*_c45*_c71*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia*(_c49/(fuel_flow*stoichiometric_afr) + y0_1)/(_c72*compressor_flow_coefficient*turbine_efficiency)
-        return (_c0*_c40*egr_time_constant*(A_egr*_c43*_c69*(-_c39 + _c58 + fuel_flow)*(-_c36*_c46*_c68 + _c37 + _c4*p_e*numpy.select([_c27,True], [-_c65*(2*_c24 + _c25),_c66], default=numpy.nan)) + A_egr*_c54*_c73*(-_c16*_c47*_c52*_c54*_c72*compressor_flow_coefficient*p_e*turbine_efficiency/omega_t + _c4*_c69*(_c4*_c67 + _c53 - _c57*_c68)) + _c39*_c49/_c40**2 - _c55*gas_constant*intake_temperature*(-_c4 + _c57)*(_c40 - _c58)*numpy.select([_c27,True], [_c0*_c59,_c64*(numpy.select([_c60,True], [0,_c61*_c62], default=numpy.nan) - numpy.select([_c60,True], [0,_c61*_c63], default=numpy.nan))], default=numpy.nan)/intake_manifold_volume + _c55*(-_c53 + _c56*numpy.select([_c27,True], [_c41*_c51**2,_c42], default=numpy.nan))/egr_time_constant - y1_1)/(-_c37 + _c46*numpy.select([_c27,True], [_c26**2*_c41,_c42], default=numpy.nan)), -_c0*_c73/numpy.sqrt(1.0 - _c70**turbine_flow_exponent))
+        return (_c0*_c40*egr_time_constant*(A_egr*_c43*_c69*(-_c39 + _c58 + fuel_flow)*(-_c36*_c46*_c68 + _c37 + _c4*p_e*numpy.where(_c27, -_c65*(2*_c24 + _c25), _c66)) + A_egr*_c54*_c73*(-_c16*_c47*_c52*_c54*_c72*compressor_flow_coefficient*p_e*turbine_efficiency/omega_t + _c4*_c69*(_c4*_c67 + _c53 - _c57*_c68)) + _c39*_c49/_c40**2 - _c55*gas_constant*intake_temperature*(-_c4 + _c57)*(_c40 - _c58)*numpy.where(_c27, _c0*_c59, _c64*(numpy.where(_c60, 0, _c61*_c62) - numpy.where(_c60, 0, _c61*_c63)))/intake_manifold_volume + _c55*(-_c53 + _c56*numpy.where(_c27, _c41*_c51**2, _c42))/egr_time_constant - y1_1)/(-_c37 + _c46*numpy.where(_c27, _c26**2*_c41, _c42)), -_c0*_c73/numpy.sqrt(1.0 - _c70**turbine_flow_exponent))
 
 def gas_flow_eta_rate(_x, _Y, _held, _P):
     """Rates of eta = ('p_i', 'p_e') in mode gas_flow (eq. 16)."""
@@ -165,7 +165,7 @@ def gas_flow_eta_rate(_x, _Y, _held, _P):
         _c23 = numpy.less(egr_psi_linear_ratio, _c5)
         _c24 = (2.0/_c9)**_c17
         _c25 = numpy.less(_c5, _c24)
-        _c26 = numpy.select([_c23,True], [-_c6*(_c19*(-0.707106781186547*_c10 + 1.41421356237309*_c8) - (2.82842712474619*_c18 + 1.41421356237309*_c22)/_c21 + _c6*(1.4142135623731*_c18 + 0.707106781186547*_c22)/_c20**2),1.4142135623731*numpy.sqrt(_c17*(numpy.select([_c25,_c23,True], [_c24**_c13,_c14,_c5**_c13], default=numpy.nan) - numpy.select([_c25,_c23,True], [_c24**_c15,_c16,_c5**_c15], default=numpy.nan)))], default=numpy.nan)
+        _c26 = numpy.where(_c23, -_c6*(_c19*(-0.707106781186547*_c10 + 1.41421356237309*_c8) - (2.82842712474619*_c18 + 1.41421356237309*_c22)/_c21 + _c6*(1.4142135623731*_c18 + 0.707106781186547*_c22)/_c20**2), 1.4142135623731*numpy.sqrt(_c17*(numpy.where(_c25, _c24**_c13, numpy.where(_c23, _c14, _c5**_c13)) - numpy.where(_c25, _c24**_c15, numpy.where(_c23, _c16, _c5**_c15)))))
         _c27 = _c11*_c7
         _c28 = air_heat_capacity_ratio - 1.0
         return (gas_constant*intake_temperature*(A_egr*_c26*_c3*p_e - _c1 + compressor_flow_coefficient*omega_t)/intake_manifold_volume, -_c2*(A_egr*_c26*_c3*p_e - _c0*_c27*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia*(y0_1 + air_heat_capacity_ratio*ambient_temperature*compressor_flow_coefficient**2*gas_constant*((p_i/ambient_pressure)**(_c28/air_heat_capacity_ratio) - 1.0)/(_c28*compressor_efficiency*fuel_flow*stoichiometric_afr*turbo_inertia))/(compressor_flow_coefficient*exhaust_temperature*turbine_efficiency*((_c4*ambient_pressure)**_c27 - 1.0)) - _c1 - fuel_flow)/exhaust_manifold_volume)
@@ -205,7 +205,7 @@ def gas_flow_xi(_x, _Y, _held, _P):
         _c18 = numpy.less(egr_psi_linear_ratio, _c1)
         _c19 = (2.0/_c5)**_c12
         _c20 = numpy.less(_c1, _c19)
-        _c21 = A_egr*p_e*numpy.select([_c18,True], [-_c2*(_c14*(1.41421356237309*_c4 - 0.707106781186547*_c6) - (2.82842712474619*_c13 + 1.41421356237309*_c17)/_c16 + _c2*(1.4142135623731*_c13 + 0.707106781186547*_c17)/_c15**2),1.4142135623731*numpy.sqrt(_c12*(-numpy.select([_c20,_c18,True], [_c19**_c10,_c11,_c1**_c10], default=numpy.nan) + numpy.select([_c20,_c18,True], [_c19**_c8,_c9,_c1**_c8], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(exhaust_temperature*gas_constant)
+        _c21 = A_egr*p_e*numpy.where(_c18, -_c2*(_c14*(1.41421356237309*_c4 - 0.707106781186547*_c6) - (2.82842712474619*_c13 + 1.41421356237309*_c17)/_c16 + _c2*(1.4142135623731*_c13 + 0.707106781186547*_c17)/_c15**2), 1.4142135623731*numpy.sqrt(_c12*(-numpy.where(_c20, _c19**_c10, numpy.where(_c18, _c11, _c1**_c10)) + numpy.where(_c20, _c19**_c8, numpy.where(_c18, _c9, _c1**_c8)))))/numpy.sqrt(exhaust_temperature*gas_constant)
         return (_c0/(fuel_flow*stoichiometric_afr), _c21/(_c0 + _c21))
 
 def gas_flow_beta_det(_x, _Y, _held, _P):
@@ -252,11 +252,11 @@ def gas_flow_beta_det(_x, _Y, _held, _P):
         _c22 = numpy.less(egr_psi_linear_ratio, _c3)
         _c23 = (2.0/_c7)**_c15
         _c24 = numpy.less(_c3, _c23)
-        _c25 = _c15*(numpy.select([_c24,_c22,True], [_c23**_c11,_c12,_c3**_c11], default=numpy.nan) - numpy.select([_c24,_c22,True], [_c23**_c13,_c14,_c3**_c13], default=numpy.nan))
-        _c26 = _c1*numpy.select([_c22,True], [-_c21*_c4,1.4142135623731*numpy.sqrt(_c25)], default=numpy.nan)
+        _c25 = _c15*(numpy.where(_c24, _c23**_c11, numpy.where(_c22, _c12, _c3**_c11)) - numpy.where(_c24, _c23**_c13, numpy.where(_c22, _c14, _c3**_c13)))
+        _c26 = _c1*numpy.where(_c22, -_c21*_c4, 1.4142135623731*numpy.sqrt(_c25))
         _c27 = A_egr*p_e
         _c28 = (_c26*_c27 + compressor_flow_coefficient*omega_t)**(-1.0)
         _c29 = _c2*ambient_pressure
-        return (-_c0*_c1*_c15*_c28*compressor_flow_coefficient*p_e**2*turbine_efficiency*numpy.sqrt(1.0 - _c29**turbine_flow_exponent)*(-_c26 + _c27*_c28*numpy.select([_c22,True], [_c21**2*_c4**2,2.0*_c25], default=numpy.nan)/(exhaust_temperature*gas_constant))*(_c29**(_c5*_c9) - 1.0)/(egr_time_constant*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia),)
+        return (-_c0*_c1*_c15*_c28*compressor_flow_coefficient*p_e**2*turbine_efficiency*numpy.sqrt(1.0 - _c29**turbine_flow_exponent)*(-_c26 + _c27*_c28*numpy.where(_c22, _c21**2*_c4**2, 2.0*_c25)/(exhaust_temperature*gas_constant))*(_c29**(_c5*_c9) - 1.0)/(egr_time_constant*fuel_flow*omega_t*stoichiometric_afr*turbo_inertia),)
 
 MODES['gas_flow'] = {'relative_degree': (1, 1), 'eta': ('p_i', 'p_e'), 'eta_affine': False, 'free': ('u_egr', 'A_vgt'), 'held_inputs': (), 'disturbance_rates': (), 'held_states': (), 'states': ('p_i', 'p_e', 'omega_t', 'A_egr'), 'solved': None}

@@ -126,7 +126,7 @@ def traction_inputs(_x, _Y, _held, _P):
         _c36 = numpy.less(psi_linear_ratio, _c28)
         _c37 = (2.0/_c32)**_c35
         _c38 = numpy.less(_c28, _c37)
-        return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c2*_c21*_c22*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) - _c14*_c20*road_grade_d1*(-_c15 + _c16*_c19) + y0_2 - _c27*(-_c11*_c14*_c27*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c26*driveline_efficiency*(_c21*friction_mep_2 + friction_mep_1) + _c17*_c25*rolling_coefficient*(1 - _c18**2) + _c23*v*numpy.sign(v) + _c24)/_c13**2)*numpy.select([_c36,True], [-0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c35*(_c31 - _c34))*(1.0 - _c28)),0.707106781186547/numpy.sqrt(_c35*(numpy.select([_c38,_c36,True], [_c37**_c30,_c31,_c28**_c30], default=numpy.nan) - numpy.select([_c38,_c36,True], [_c37**_c33,_c34,_c28**_c33], default=numpy.nan)))], default=numpy.nan)/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
+        return (4.0*numpy.pi*_c0*_c1*_c13*intake_manifold_volume*wheel_radius*numpy.sqrt(ambient_temperature*gas_constant)*(0.03125*_c14*_c2*_c21*_c22*engine_displacement**2*p_i*volumetric_efficiency/(numpy.pi**2*intake_manifold_volume) - _c14*_c20*road_grade_d1*(-_c15 + _c16*_c19) + y0_2 - _c27*(-_c11*_c14*_c27*_c4*drive_ratio**3*(-_c8/_c9 + 1)/wheel_radius**3 + 0.125*_c12*_c26*driveline_efficiency*(_c21*friction_mep_2 + friction_mep_1) + _c17*_c25*rolling_coefficient*(1 - _c18**2) + _c23*v*numpy.sign(v) + _c24)/_c13**2)*numpy.where(_c36, -0.707106781186547*(psi_linear_ratio - 1.0)/(numpy.sqrt(_c35*(_c31 - _c34))*(1.0 - _c28)), 0.707106781186547/numpy.sqrt(_c35*(numpy.where(_c38, _c37**_c30, numpy.where(_c36, _c31, _c28**_c30)) - numpy.where(_c38, _c37**_c33, numpy.where(_c36, _c34, _c28**_c33)))))/(_c2*drive_ratio*driveline_efficiency*engine_displacement),)
 
 def traction_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode traction."""
@@ -208,7 +208,7 @@ def traction_beta_det(_x, _Y, _held, _P):
         _c11 = numpy.less(psi_linear_ratio, _c3)
         _c12 = (2.0/_c7)**_c10
         _c13 = numpy.less(_c3, _c12)
-        return (0.25*_c1*ambient_pressure*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.select([_c11,True], [-1.4142135623731*numpy.sqrt(_c10*(_c6 - _c9))*(1.0 - _c3)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c10*(numpy.select([_c13,_c11,True], [_c12**_c5,_c6,_c3**_c5], default=numpy.nan) - numpy.select([_c13,_c11,True], [_c12**_c8,_c9,_c3**_c8], default=numpy.nan)))], default=numpy.nan)/(numpy.pi*intake_manifold_volume*numpy.sqrt(ambient_temperature*gas_constant)*(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c2/numpy.sqrt(_c2**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass)),)
+        return (0.25*_c1*ambient_pressure*driveline_efficiency*engine_displacement*gas_constant*intake_temperature*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature))*numpy.where(_c11, -1.4142135623731*numpy.sqrt(_c10*(_c6 - _c9))*(1.0 - _c3)/(psi_linear_ratio - 1.0), 1.4142135623731*numpy.sqrt(_c10*(numpy.where(_c13, _c12**_c5, numpy.where(_c11, _c6, _c3**_c5)) - numpy.where(_c13, _c12**_c8, numpy.where(_c11, _c9, _c3**_c8)))))/(numpy.pi*intake_manifold_volume*numpy.sqrt(ambient_temperature*gas_constant)*(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c2/numpy.sqrt(_c2**2 + launch_slip_width**2) + 1) + _c0*wheel_inertia + vehicle_mass)),)
 
 MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'eta_affine': False, 'free': ('A_eff',), 'held_inputs': ('brake_force', 'drive_ratio'), 'disturbance_rates': ('road_grade_d1',), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v', 'p_i')}
 
@@ -291,7 +291,7 @@ def braking_eta_rate(_x, _Y, _held, _P):
         _c9 = numpy.less(psi_linear_ratio, _c1)
         _c10 = (2.0/_c5)**_c8
         _c11 = numpy.less(_c1, _c10)
-        return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.select([_c9,True], [-1.4142135623731*numpy.sqrt(_c8*(_c4 - _c7))*(1.0 - _c1)/(psi_linear_ratio - 1.0),1.4142135623731*numpy.sqrt(_c8*(numpy.select([_c11,_c9,True], [_c10**_c3,_c4,_c1**_c3], default=numpy.nan) - numpy.select([_c11,_c9,True], [_c10**_c6,_c7,_c1**_c6], default=numpy.nan)))], default=numpy.nan)/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*p_i*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
+        return (gas_constant*intake_temperature*(A_eff*ambient_pressure*numpy.where(_c9, -1.4142135623731*numpy.sqrt(_c8*(_c4 - _c7))*(1.0 - _c1)/(psi_linear_ratio - 1.0), 1.4142135623731*numpy.sqrt(_c8*(numpy.where(_c11, _c10**_c3, numpy.where(_c9, _c4, _c1**_c3)) - numpy.where(_c11, _c10**_c6, numpy.where(_c9, _c7, _c1**_c6)))))/numpy.sqrt(ambient_temperature*gas_constant) - 0.125*engine_displacement*p_i*volumetric_efficiency*(_c0 + idle_speed + numpy.sqrt(launch_slip_width**2 + (_c0 - idle_speed)**2))/(numpy.pi*gas_constant*intake_temperature))/intake_manifold_volume,)
 
 def braking_xi(_x, _Y, _held, _P):
     """Output derivatives xi that a state implies in mode braking."""
@@ -354,6 +354,6 @@ def braking_zd_jacobian(_x, _Y, _held, _P):
         _c17 = _c15**_c2
         _c18 = _c15**_c4
         _c19 = _c17 - _c18
-        return (numpy.select([_c16,numpy.logical_or.reduce((_c16,numpy.less(_c15, (2.0/_c3)**_c5))),True], [_c14*(-_c0*_c12 + 1.4142135623731*_c7*numpy.sqrt(_c5*(psi_linear_ratio**_c2 - psi_linear_ratio**_c4)))/_c0,-_c11*_c13,_c1*_c14*(-_c12*_c19*heat_capacity_ratio*p_i + _c7*ambient_pressure*numpy.sqrt(_c19*_c5)*(1.4142135623731*_c17 - 0.707106781186548*_c18*(heat_capacity_ratio + 1)))/(_c19*p_i)], default=numpy.nan),)
+        return (numpy.where(_c16, _c14*(-_c0*_c12 + 1.4142135623731*_c7*numpy.sqrt(_c5*(psi_linear_ratio**_c2 - psi_linear_ratio**_c4)))/_c0, numpy.where(numpy.logical_or.reduce((_c16,numpy.less(_c15, (2.0/_c3)**_c5))), -_c11*_c13, _c1*_c14*(-_c12*_c19*heat_capacity_ratio*p_i + _c7*ambient_pressure*numpy.sqrt(_c19*_c5)*(1.4142135623731*_c17 - 0.707106781186548*_c18*(heat_capacity_ratio + 1)))/(_c19*p_i))),)
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'eta_affine': False, 'free': ('brake_force',), 'held_inputs': ('A_eff', 'drive_ratio'), 'disturbance_rates': (), 'held_states': (), 'states': ('v', 'p_i'), 'solved': ('v',)}
