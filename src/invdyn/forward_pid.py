@@ -102,7 +102,7 @@ def simulate_forward_pid(cycle: Cycle, params=None, driver: PIDDriver | None = N
     grades = road_grade_steps(cyc, t, lead_in)
     settings = {"kp": drv.kp, "ki": drv.ki, "kd": drv.kd, "brake_gain": drv.brake_gain,
                 "throttle_area_min": P.throttle_area_min, "throttle_area_max": P.throttle_area_max,
-                "idle_throttle_area": stepper.inputs[0], "brake_hold_force": P.brake_hold_force,
+                "idle_throttle_area": stepper.model.hybrid.idle_state(P)[2], "brake_hold_force": P.brake_hold_force,
                 "control_period": control_period}
     gains = np.array([settings[name] for name in PID_DRIVER], dtype=float)
     cyc_t, cyc_v = np.asarray(cyc.time, dtype=float), np.asarray(cyc.speed, dtype=float)
