@@ -264,17 +264,11 @@ def _hermite(s, dt, a0, a1, b0, b1):
     return h00 * a0 + h10 * dt * a1 + h01 * b0 + h11 * dt * b1
 
 
-#: sp.select_gear's rule, compiled into its callers here and cached with them. Not cached by
-#: itself: numba keeps a function's cache next to its source, and a host may have deleted the
-#: folder that an FMU's invdyn.sp was imported from by the time this module is (another FMU's
-#: package copy); numba then refuses to cache it at all
-_shift_rule = _njit(fastmath=True)(sp.shift_rule)
-
-
-@_njit(cache=True, fastmath=True)
-def _select_gear(gear, kmh, braking, wants, stopping, ng, up, down, declutch, blocked):
-    """sp.select_gear on arrays of shift speeds [km/h], with its gear hold (``blocked``)."""
-    return _shift_rule(gear, kmh, braking, wants, stopping, ng, up, down, declutch, blocked)
+#: sp.select_gear's rule (sp.shift_rule, on arrays of shift speeds [km/h]), compiled into the
+#: kernel and cached with it. Not cached by itself: numba keeps a function's cache next to its
+#: source, and a host may have deleted the folder that an FMU's invdyn.sp was imported from by
+#: the time this module is (another FMU's package copy); numba then refuses to cache it at all
+_select_gear = _njit(fastmath=True)(sp.shift_rule)
 
 
 @_njit(cache=True, fastmath=True)

@@ -305,6 +305,7 @@ class DrivelineStepper:
         #: the order of z's model states and of u's inputs
         self.states, self.inputs = self._gen.STATES, self._gen.INPUTS
         self._brake = self.inputs.index("brake_force")
+        self._area, self._ratio = self.inputs.index("A_eff"), self.inputs.index("drive_ratio")
         self.evaluations = 0
 
     def advance(self, z: np.ndarray, state: str, u: np.ndarray, h: float,
@@ -330,10 +331,10 @@ class DrivelineStepper:
         after t0 [s] or None)."""
         if len(u) != len(self.inputs):
             raise ValueError(f"u needs the {len(self.inputs)} inputs {self.inputs}, got {len(u)} values")
-        neutral = u[self.inputs.index("drive_ratio")] == 0.0
+        neutral = u[self._ratio] == 0.0
         end, stops, evals, substeps, t_switch = self._gen.pid_advance(
             self._states.index(state), z, control, u, self.P, float(t0), float(h), cycle_time, cycle_speed, driver,
-            self.inputs.index("A_eff"), self._brake, bool(neutral), self.max_substep)
+            self._area, self._brake, bool(neutral), self.max_substep)
         self.evaluations += evals
         return self._states[end], stops, substeps, (t_switch if t_switch >= 0.0 else None)
 
@@ -341,6 +342,6 @@ class DrivelineStepper:
                      cycle_time: np.ndarray, cycle_speed: np.ndarray, driver: np.ndarray) -> tuple[float, float, float, float]:
         """The PID driver's (demand [m2], A_eff [m2], brake_force [N], speed error [m/s]) at t [s]
         in the state z (:func:`pid_controls`), as :meth:`advance_driven` reads them."""
-        neutral = u[self.inputs.index("drive_ratio")] == 0.0
+        neutral = u[self._ratio] == 0.0
         return self._gen.pid_controls(self._states.index(state), z, u, self.P, float(t), float(control[0]),
                                       bool(neutral), cycle_time, cycle_speed, driver, self._brake)

@@ -28,10 +28,9 @@ from .registry import entry_for
 from .results import SimulationResult
 from .tracking import check_tracking
 
-#: the PID driver's sample period [s]: the loop's bandwidth is about 0.1 rad/s (Kp over the
-#: vehicle's mass), so a 10 ms hold changes the tracked speed by far less than the solver noise
-#: the continuous loop had (measured in tests/test_forward_pid.py: halving it moves NEDC's fuel
-#: by < 0.01 %)
+#: the PID driver's sample period [s]. Measured (tests/test_forward_pid.py): against the
+#: continuous PID the fuel differs by 2e-5 relative on two ECE-15 hills; halving the period and
+#: the sub-step moves NEDC's fuel by 3e-5 (SP) and 1e-6 (FP)
 CONTROL_PERIOD = 0.01
 
 
