@@ -14,15 +14,23 @@ from invdyn.inverse import simulate_inverse
 NEDC = load_cycle("NEDC")
 
 
-def _row(P):
-    return batch.case_table([P])[0][0]
+def test_the_kernel_runs_sps_own_modes():
+    """The kernel calls SP's throttle and brake modes, and its inverse and forward modules agree
+    on the parameters and states (the two rows of a case are built for each)."""
+    h = sp.MODEL.hybrid
+    assert h.throttle_modes["locked"] == batch._TRACTION and h.brake_modes["locked"] == h.brake_modes["open"] == batch._BRAKING
+    assert batch._inv.PARAMS == batch._fwd.PARAMS and batch._inv.STATES == batch._fwd.STATES
 
 
 @pytest.mark.parametrize("P", [sp.SPParams(), sp.SPParams(vehicle_mass=1100.0, wheel_radius=0.42, rolling_coefficient=0.013,
                                                           engine_displacement=1.6e-3)])
-def test_compiled_traction_and_braking_equal_the_generated_inverse(P):
-    """Same equations, other algebraic arrangement: agreement to round-off (1e-9 relative)."""
-    pp = _row(P)
+def test_the_kernels_calls_equal_the_generated_numpy_inverse(P):
+    """The kernel's calls of the generated compiled modes (its scratch rows, held values and
+    parameter row) against the numpy inverse of the same modes: round-off (1e-9 relative); the
+    exponential step of the zero dynamics against their rate, to O(h |ds/deta|) over 10 us
+    (|ds/deta| up to about 100 1/s at the closed throttle: 1e-3)."""
+    pp = batch.case_table([P])[0][0]
+    Y, S = np.zeros((1, 3)), np.zeros((5, batch._SCRATCH_WIDTH))
     rng = np.random.default_rng(3)
     for _ in range(200):
         y0, y1, y2 = rng.uniform(0.5, 35.0), rng.uniform(-1.0, 1.5), rng.uniform(-0.5, 0.5)
@@ -31,27 +39,18 @@ def test_compiled_traction_and_braking_equal_the_generated_inverse(P):
         held = {"brake_force": 0.0, "drive_ratio": ratio}
         x = dict(zip(("v", "p_i"), sp_inverse.traction_state({}, [[y0, y1]], held, P)))
         A_gen = sp_inverse.traction_inputs(x, [[y0, y1, y2]], held, P)[0]
-        p, A, omega = batch._traction(y0, y1, y2, ratio, pp)
+        p, A = batch._traction(y0, y1, y2, ratio, pp, Y, S)
         assert p == pytest.approx(x["p_i"], rel=1e-9, abs=1e-6)
         assert A == pytest.approx(A_gen, rel=1e-9, abs=1e-15)
-        assert omega == pytest.approx(sp.engine_speed_at(y0, ratio, P)[0], rel=1e-12)
+        accel = sp_inverse.traction_xi(x, [[0.0, 0.0]], held, P)[1]
+        assert batch._accel_implied(y0, x["p_i"], ratio, pp, Y, S) == pytest.approx(accel, rel=1e-9, abs=1e-12)
         pb = rng.uniform(2e4, 9e4)
-        Fb = sp_inverse.braking_inputs({"v": y0, "p_i": pb}, [[y0, y1]], {"A_eff": P.throttle_area_min, "drive_ratio": ratio}, P)[0]
-        assert batch._brake_force(y0, y1, pb, ratio, pp) == pytest.approx(Fb, rel=1e-9, abs=1e-8)
-
-
-def test_psi_and_its_slope():
-    """Psi equals sp.psi; its slope matches a central difference (5e-6 relative: O(h^2) of the difference)."""
-    P = sp.SPParams()
-    pp = _row(P)
-    args = (P.heat_capacity_ratio, pp[batch._CRIT], pp[batch._PSIC], P.psi_linear_ratio, pp[batch._PSIL])
-    for pr in np.linspace(0.1, 0.99, 40):
-        value, slope = batch._psi(pr, *args)
-        assert value == pytest.approx(float(sp.psi(pr, P)), rel=1e-12)
-        h = 1e-6
-        fd = (float(sp.psi(pr + h, P)) - float(sp.psi(pr - h, P))) / (2 * h)
-        if abs(pr - P.psi_linear_ratio) > 2 * h and abs(pr - pp[batch._CRIT]) > 2 * h:
-            assert slope == pytest.approx(fd, rel=5e-6, abs=1e-9)
+        b_held = {"A_eff": P.throttle_area_min, "drive_ratio": ratio}
+        Fb = sp_inverse.braking_inputs({"v": y0, "p_i": pb}, [[y0, y1]], b_held, P)[0]
+        assert batch._brake_force(y0, y1, pb, ratio, pp, Y, S) == pytest.approx(Fb, rel=1e-9, abs=1e-8)
+        rate = sp_inverse.braking_eta_rate({"v": y0, "p_i": pb}, [[y0, y1]], b_held, P)[0]
+        step = batch._manifold_step(pb, 1e-5, y0, P.throttle_area_min, ratio, pp, Y, S) - pb
+        assert step / 1e-5 == pytest.approx(rate, rel=1e-3, abs=1.0)
 
 
 CASES = [sp.SPParams(), sp.SPParams(vehicle_mass=1100.0), sp.SPParams(wheel_radius=0.45),

@@ -23,8 +23,9 @@ that are the whole difference to the solo run:
   state stays below wide open for the rejoin time) decides the return.
 
 Everything else is the solo walker's: v = the reference (the smoothed cycle plus the blends)
-outside saturation, the generated traction inverse written out in closed form (tests check it
-against ``invdyn.generated.sp_inverse``), the sampled gear selector with its braking/neutral
+outside saturation, SP's modes ``traction`` and ``braking`` as codegen printed them for the
+compiler (``generated/sp_inverse_compiled.py``; the fuel flow and the wheel force from
+``generated/sp_compiled.py``: no equation is written here), the sampled gear selector with its braking/neutral
 rules, the blend back onto v_d after each gear change and rejoin (the walker's Taylor
 polynomial times the driver's smooth step), the brake phases at closed throttle (idle area in
 neutral, the holding force at rest), the fuel integrand max(model flow, idle flow) and the
@@ -62,30 +63,18 @@ import math
 import time as _time
 from collections import OrderedDict
 from dataclasses import dataclass
-from types import SimpleNamespace
 
+import numba
 import numpy as np
 
 from . import sp
+from .forward_kernel import param_vector
+from .generated import sp_compiled as _fwd, sp_inverse_compiled as _inv
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import ImplicitDriver, smooth_step_down
 from .results import Interval, SimulationResult, fuel_per_100km, step_means
 from .tracking import band_report, tolerance_band
 
-try:                                    # numba is a declared dependency; the pure-Python
-    import numba                        # fallback keeps the module importable without it
-    _njit = numba.njit
-    _prange = numba.prange
-    HAVE_NUMBA = True
-except ImportError:                     # pragma: no cover - only without numba
-    HAVE_NUMBA = False
-
-    def _njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
-
-    _prange = range
 
 #: Flags of a batch case.
 OK, FALLBACK, INVALID = 0, 1, 2
@@ -98,163 +87,104 @@ _STOP_SPEED = sp.STOP_SPEED  # [m/s] sp.brakes_to_a_stop: the smoothed speed tha
 _SHORTEST_NEUTRAL = sp.SHORTEST_NEUTRAL   # [s] sp.brakes_to_a_stop and the walker's stops_at
 _SHORTEST_GEAR_HOLD = sp.SHORTEST_GEAR_HOLD   # [s] sp.select_gear's hold before a return
 
-# scalar parameters in the order the kernel reads them from a case row
-_SCALARS = ("vehicle_mass", "wheel_radius", "drag_coefficient", "frontal_area", "air_density",
-            "rolling_coefficient", "rolling_speed_scale", "road_grade", "gravity", "wheel_inertia",
-            "final_drive_ratio", "driveline_efficiency", "declutch_speed", "launch_slip_width",
-            "engine_displacement", "engine_inertia", "idle_speed", "intake_manifold_volume",
-            "intake_temperature", "ambient_pressure", "ambient_temperature", "exhaust_pressure",
-            "gas_constant", "heat_capacity_ratio", "volumetric_efficiency", "air_fuel_ratio",
-            "fuel_heating_value", "indicated_efficiency", "friction_mep_0", "friction_mep_1",
-            "friction_mep_2", "throttle_area_min", "throttle_area_max", "psi_linear_ratio",
-            "idle_fuel_rate", "brake_hold_force")
-_IDX = {name: i for i, name in enumerate(_SCALARS)}
-# derived per-case constants appended after the scalars
-_DERIVED = ("p_idle", "A_idle", "crit", "psi_crit", "psi_lin", "c1", "pc", "gain", "kflow", "cq",
-            "drag", "roll", "grade", "inv_vs", "inv_r", "base_mass", "jeta_r", "eta_r", "inv_c1", "inv_gain",
-            "inv_kflow", "inv_pa")
-for _j, _name in enumerate(_DERIVED):
-    _IDX[_name] = len(_SCALARS) + _j
-_NCOL = len(_SCALARS) + len(_DERIVED)
+# ----------------------------------------------------------------------------- the model's code
+# Every equation of SP comes from codegen: the modes ``traction`` and ``braking`` of
+# generated/sp_inverse_compiled.py and the fuel flow of generated/sp_compiled.py, on one
+# parameter row per case (their PARAMS order, read through their named indices).
+# (tests/test_sweep_batch.py checks that these are SP's modes and that both modules agree)
+_TRACTION, _BRAKING = "traction", "braking"
+#: p_i and A_eff in the output of traction_solve (its solved states, then its inputs)
+_TRACTION_P_I = _inv.MODES[_TRACTION]["solved"].index("p_i")
+_TRACTION_A_EFF = len(_inv.MODES[_TRACTION]["solved"]) + _inv.MODES[_TRACTION]["free"].index("A_eff")
+_V, _P_I = _inv.X_v, _inv.X_p_i
+_A_MIN, _A_MAX = _inv.P_throttle_area_min, _inv.P_throttle_area_max
+_P_AMB, _HOLD, _FINAL_DRIVE = _inv.P_ambient_pressure, _inv.P_brake_hold_force, _inv.P_final_drive_ratio
+_DECLUTCH = _inv.P_declutch_speed
+#: rows of a case's scratch array ``S`` (the generated functions work on arrays)
+_X, _HT, _HB, _OUT, _U = range(5)
+_SCRATCH_WIDTH = max(len(_inv.STATES), len(_inv.TRACTION_HELD), len(_inv.BRAKING_HELD), len(_fwd.INPUTS), 2)
 
 
-# ----------------------------------------------------------------------------- compiled physics
-@_njit(cache=True, fastmath=True)
-def _psi(pr, g, crit, psi_crit, lin, psi_lin):
-    """Psi(Pi) and dPsi/dPi of sp.psi (choked / subsonic / linear near Pi = 1)."""
-    if pr > lin:
-        return psi_lin * (1.0 - pr) / (1.0 - lin), -psi_lin / (1.0 - lin)
-    if pr < crit:
-        return psi_crit, 0.0
-    q = pr ** (1.0 / g)                     # Pi^(1/g); Pi^(2/g) = q^2, Pi^((g+1)/g) = Pi q
-    c = 2.0 * g / (g - 1.0)
-    inner = q * q - pr * q
-    root = math.sqrt(c * inner)
-    dinner = (2.0 / g) * q * q / pr - ((g + 1.0) / g) * q
-    return root, 0.5 * c * dinner / root
+@numba.njit(cache=True, fastmath=True)
+def _at(v, p, S):
+    """The state vector (v, p_i) in the scratch row for it."""
+    x = S[_X]
+    x[_V] = v
+    x[_P_I] = p
+    return x
 
 
-@_njit(cache=True, fastmath=True)
-def _engine(v, ratio, pp):
-    """Engine speed and its first two v-derivatives (sp.engine_speed_at)."""
-    rr = ratio * pp[_INVR]
-    d = rr * v - pp[16]
-    w = pp[13]
-    root = math.sqrt(d * d + w * w)
-    ir = 1.0 / root
-    return 0.5 * (rr * v + pp[16] + root), 0.5 * (1.0 + d * ir) * rr, 0.5 * w * w * ir * ir * ir * rr * rr
+@numba.njit(cache=True, fastmath=True)
+def _traction_held(ratio, S):
+    h = S[_HT]
+    h[_inv.H_traction_brake_force] = 0.0
+    h[_inv.H_traction_drive_ratio] = ratio
+    h[_inv.H_traction_road_grade] = 0.0         # level road: a grade runs on the walker
+    h[_inv.H_traction_road_grade_d1] = 0.0
+    return h
 
 
-@_njit(cache=True, fastmath=True)
-def _road(v, pp):
-    """Road load and its v-derivative (sp.road_load; constants precomputed in the case row)."""
-    x = v * pp[_INVVS]
-    if x > 19.5:                        # tanh is 1 to double precision: skip the call
-        th, dth = 1.0, 0.0
-    else:
-        th = math.tanh(x)
-        dth = 1.0 - th * th
-    drag = pp[_DRAG]
-    rc = pp[_ROLL]
-    return (drag * v * abs(v) + rc * th + pp[_GRADE],
-            2.0 * drag * abs(v) + rc * dth * pp[_INVVS])
+@numba.njit(cache=True, fastmath=True)
+def _braking_held(area, ratio, S):
+    h = S[_HB]
+    h[_inv.H_braking_A_eff] = area
+    h[_inv.H_braking_drive_ratio] = ratio
+    h[_inv.H_braking_road_grade] = 0.0
+    return h
 
 
-@_njit(cache=True, fastmath=True)
-def _meff(v, ratio, pp, d1, d2):
-    """Effective mass and its v-derivative (sp.effective_mass_at) from the engine-speed slopes."""
-    coupling = pp[_JETAR] * ratio
-    return pp[_BASE] + coupling * d1, coupling * d2
+@numba.njit(cache=True, fastmath=True)
+def _traction(y0, y1, y2, ratio, P, Y, S):
+    """Mode ``traction`` on the reference (y0, y1, y2): manifold pressure and throttle area."""
+    Y[0, 0], Y[0, 1], Y[0, 2] = y0, y1, y2
+    o = S[_OUT]
+    _inv.traction_solve(S[_X], Y, _traction_held(ratio, S), P, o)
+    return o[_TRACTION_P_I], o[_TRACTION_A_EFF]
 
 
-@_njit(cache=True, fastmath=True)
-def _torque_c0(omega, pp):
-    """c0(omega) and dc0/domega of the affine engine torque T = c1 p + c0."""
-    pc = pp[_PC]
-    return (-pc * (pp[21] + pp[28] + pp[29] * omega + pp[30] * omega * omega),
-            -pc * (pp[29] + 2.0 * pp[30] * omega))
+@numba.njit(cache=True, fastmath=True)
+def _accel_implied(v, p, ratio, P, Y, S):
+    """dv/dt that state (v, p) implies with the brake released (traction's xi[1])."""
+    o = S[_OUT]
+    _inv.traction_xi(_at(v, p, S), Y, _traction_held(ratio, S), P, o)
+    return o[1]
 
 
-_PC = _IDX["pc"]
-_C1 = _IDX["c1"]
-_GAIN = _IDX["gain"]
-_KFLOW = _IDX["kflow"]
-_CQ = _IDX["cq"]
-_CRIT = _IDX["crit"]
-_PSIC = _IDX["psi_crit"]
-_PSIL = _IDX["psi_lin"]
-_PIDLE = _IDX["p_idle"]
-_AIDLE = _IDX["A_idle"]
-_DRAG = _IDX["drag"]
-_ROLL = _IDX["roll"]
-_GRADE = _IDX["grade"]
-_INVVS = _IDX["inv_vs"]
-_INVR = _IDX["inv_r"]
-_BASE = _IDX["base_mass"]
-_JETAR = _IDX["jeta_r"]
-_ETAR = _IDX["eta_r"]
-_INVC1 = _IDX["inv_c1"]
-_INVGAIN = _IDX["inv_gain"]
-_INVKF = _IDX["inv_kflow"]
-_INVPA = _IDX["inv_pa"]
-_HOLD = _IDX["brake_hold_force"]
-
-
-@_njit(cache=True, fastmath=True)
-def _traction(y0, y1, y2, ratio, pp):
-    """SP traction inverse (mode ``traction``): manifold pressure, throttle area, engine speed.
-
-    p from the force balance m_eff(v) y' = F_trac(v, p) - F_road(v) (brake released), its time
-    derivative along y, and A_eff from the manifold equation dp/dt = gain (A K Psi - cylinder flow).
-    """
-    omega, d1, d2 = _engine(y0, ratio, pp)
-    m, dm = _meff(y0, ratio, pp, d1, d2)
-    road, droad = _road(y0, pp)
-    c0, dc0 = _torque_c0(omega, pp)
-    ik = 1.0 / (ratio * pp[_ETAR])             # engine torque per wheel force
-    ic1 = pp[_INVC1]
-    p = ((m * y1 + road) * ik - c0) * ic1
-    dp = ((dm * y1 * y1 + m * y2 + droad * y1) * ik - dc0 * d1 * y1) * ic1
-    psi, _ = _psi(p * pp[_INVPA], pp[23], pp[_CRIT], pp[_PSIC], pp[33], pp[_PSIL])
-    area = (dp * pp[_INVGAIN] + pp[_CQ] * omega * p) * pp[_INVKF] / psi
-    return p, area, omega
-
-
-@_njit(cache=True, fastmath=True)
-def _accel_implied(v, p, ratio, pp):
-    """dv/dt that state (v, p) implies with the brake released (traction xi[1])."""
-    omega, d1, d2 = _engine(v, ratio, pp)
-    m, _ = _meff(v, ratio, pp, d1, d2)
-    road, _ = _road(v, pp)
-    c0, _ = _torque_c0(omega, pp)
-    return ((pp[_C1] * p + c0) * ratio * pp[_ETAR] - road) / m
-
-
-@_njit(cache=True, fastmath=True)
-def _brake_force(v, a, p, ratio, pp):
+@numba.njit(cache=True, fastmath=True)
+def _brake_force(v, a, p, ratio, P, Y, S):
     """Brake force that makes (v, p) follow acceleration a (mode ``braking``). [N]"""
-    omega, d1, d2 = _engine(v, ratio, pp)
-    m, _ = _meff(v, ratio, pp, d1, d2)
-    road, _ = _road(v, pp)
-    c0, _ = _torque_c0(omega, pp)
-    return (pp[_C1] * p + c0) * ratio * pp[_ETAR] - road - m * a
+    Y[0, 0], Y[0, 1] = v, a
+    o = S[_OUT]
+    _inv.braking_inputs(_at(v, p, S), Y, _braking_held(0.0, ratio, S), P, o)
+    return o[0]
 
 
-@_njit(cache=True, fastmath=True)
-def _manifold_step(p, h, v_mid, area, ratio, pp):
-    """One exponential Rosenbrock-Euler step of dp/dt = gain (A K Psi(p/pa) - cq omega p)."""
-    omega, _, _ = _engine(v_mid, ratio, pp)
-    pa = pp[19]
-    psi, dpsi = _psi(p / pa, pp[23], pp[_CRIT], pp[_PSIC], pp[33], pp[_PSIL])
-    gain, kf, cq = pp[_GAIN], pp[_KFLOW], pp[_CQ]
-    f = gain * (area * kf * psi - cq * omega * p)
-    jac = gain * (area * kf * dpsi / pa - cq * omega)
-    z = jac * h
+@numba.njit(cache=True, fastmath=True)
+def _manifold_step(p, h, v_mid, area, ratio, P, Y, S):
+    """One exponential Rosenbrock-Euler step of the zero dynamics of mode ``braking``
+    (dp_i/dt at the throttle ``area``), the speed frozen at the sub-step's midpoint."""
+    Y[0, 0] = v_mid
+    x, hb, o = _at(v_mid, p, S), _braking_held(area, ratio, S), S[_OUT]
+    _inv.braking_eta_rate(x, Y, hb, P, o)
+    f = o[0]
+    _inv.braking_zd_jacobian(x, Y, hb, P, o)
+    z = o[0] * h
     phi1 = 1.0 + z / 2.0 + z * z / 6.0 + z * z * z / 24.0 if abs(z) < 1e-3 else math.expm1(z) / z
     return p + h * phi1 * f
 
 
-@_njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True)
+def _fuel_rate(v, p, ratio, Pf, S):
+    """The fuel flow with the idle floor (the forward model's; ``Pf`` its parameter row). [kg/s]"""
+    u = S[_U]
+    u[_fwd.U_A_eff] = 0.0               # the flow does not depend on the inputs but the ratio
+    u[_fwd.U_brake_force] = 0.0
+    u[_fwd.U_drive_ratio] = ratio
+    u[_fwd.U_road_grade] = 0.0
+    return _fwd.fuel_rate(0, _at(v, p, S), u, Pf)
+
+
+@numba.njit(cache=True, fastmath=True)
 def _hermite(s, dt, a0, a1, b0, b1):
     """Cubic Hermite value at fraction s of an interval from values a0, b0 and slopes a1, b1."""
     h00 = 2 * s**3 - 3 * s**2 + 1
@@ -268,25 +198,25 @@ def _hermite(s, dt, a0, a1, b0, b1):
 #: kernel and cached with it. Not cached by itself: numba keeps a function's cache next to its
 #: source, and a host may have deleted the folder that an FMU's invdyn.sp was imported from by
 #: the time this module is (another FMU's package copy); numba then refuses to cache it at all
-_select_gear = _njit(fastmath=True)(sp.shift_rule)
+_select_gear = numba.njit(fastmath=True)(sp.shift_rule)
 
 
-@_njit(cache=True, fastmath=True)
-def _wide_open(v, p, h_total, nsub, ratio, pp):
+@numba.njit(cache=True, fastmath=True)
+def _wide_open(v, p, h_total, nsub, ratio, P, Y, S):
     """Integrate (v, p) forward at wide-open throttle over h_total: explicit midpoint in v,
     exponential Rosenbrock-Euler in p (the stiff state), nsub sub-steps."""
     h = h_total / nsub
-    a_max = pp[32]
+    a_max = P[_A_MAX]
     for _ in range(nsub):
-        a1 = _accel_implied(v, p, ratio, pp)
+        a1 = _accel_implied(v, p, ratio, P, Y, S)
         vm = v + 0.5 * h * a1
-        pn = _manifold_step(p, h, vm, a_max, ratio, pp)
-        v = v + h * _accel_implied(vm, 0.5 * (p + pn), ratio, pp)
+        pn = _manifold_step(p, h, vm, a_max, ratio, P, Y, S)
+        v = v + h * _accel_implied(vm, 0.5 * (p + pn), ratio, P, Y, S)
         p = pn
     return v, p
 
 
-@_njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True)
 def _blend_ref(k, j, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt):
     """v_d plus the blend (e0 + e1 s) S(s / T) at grid k, j grid steps after the blend's start."""
     if j < 0 or j >= S0.shape[0]:
@@ -297,22 +227,22 @@ def _blend_ref(k, j, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt):
             vd2[k] + 2.0 * e1 * S1[j] + pe * S2[j])
 
 
-@_njit(cache=True, fastmath=True)
-def _can_rejoin(k, n, e0, e1, ratio, pp, vd0, vd1, vd2, S0, S1, S2, dt):
+@numba.njit(cache=True, fastmath=True)
+def _can_rejoin(k, n, e0, e1, ratio, P, Y, S, vd0, vd1, vd2, S0, S1, S2, dt):
     """The solo walker's test at a saturated grid point: does the throttle path along a blend
     from the present state stay below wide open for the whole rejoin time? Returns the
     verdict and the number of inversions it took."""
     hi = min(n, k + S0.shape[0])
     for kk in range(k, hi):
         y0, y1, y2 = _blend_ref(kk, kk - k, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
-        p_tr, A, _ = _traction(y0, y1, y2, ratio, pp)
-        if A > pp[32] or p_tr >= pp[19]:
+        p_tr, A = _traction(y0, y1, y2, ratio, P, Y, S)
+        if A > P[_A_MAX] or p_tr >= P[_P_AMB]:
             return False, kk - k + 1
     return True, hi - k
 
 
-@_njit(cache=True, fastmath=True)
-def _brake_steps(p, f0, nsub, dt, py0, py1, y0, y1, area, ratio, pp, want_mid):
+@numba.njit(cache=True, fastmath=True)
+def _brake_steps(p, f0, nsub, dt, py0, py1, y0, y1, area, ratio, P, Y, S, want_mid):
     """The manifold pressure over the fraction [f0, 1] of a grid step at the closed throttle
     (or ``area``): ``nsub`` exponential Rosenbrock-Euler sub-steps, v on the reference's cubic
     Hermite between the grid points. With ``want_mid`` also p at the step's midpoint (fraction
@@ -331,33 +261,33 @@ def _brake_steps(p, f0, nsub, dt, py0, py1, y0, y1, area, ratio, pp, want_mid):
             p_mid = p
         elif s_lo < 0.5 < s_hi:
             vm = _hermite(0.5 * (s_lo + 0.5), dt, py0, py1, y0, y1)
-            p_mid = _manifold_step(p, (0.5 - s_lo) * dt, vm, area, ratio, pp)
+            p_mid = _manifold_step(p, (0.5 - s_lo) * dt, vm, area, ratio, P, Y, S)
             extra += 1
         sm = f0 + (1.0 - f0) * (q + 0.5) / nsub
         vm = _hermite(sm, dt, py0, py1, y0, y1)
-        p = _manifold_step(p, h, vm, area, ratio, pp)
+        p = _manifold_step(p, h, vm, area, ratio, P, Y, S)
     return p, p_mid, extra
 
 
-@_njit(cache=True, fastmath=True)
-def _held_brake_force(y0, y1, p, ratio, gear, pp):
+@numba.njit(cache=True, fastmath=True)
+def _held_brake_force(y0, y1, p, ratio, gear, P, Y, S):
     """Brake force on the reference (y0, y1) at manifold pressure p, as the walker reports it:
     at rest in neutral at least the holding force, never negative. [N]"""
-    F = _brake_force(y0, y1, p, ratio, pp)
-    if gear == 0 and y0 <= 0.0 and F < pp[_HOLD]:
-        F = pp[_HOLD]
+    F = _brake_force(y0, y1, p, ratio, P, Y, S)
+    if gear == 0 and y0 <= 0.0 and F < P[_HOLD]:
+        F = P[_HOLD]
     return max(F, 0.0)
 
 
-@_njit(cache=True, fastmath=True)
-def _brake_force_mid(exact, m0, m1, py0, py1, py2, y0, y1, y2, dt, p, ratio, gear, pp):
+@numba.njit(cache=True, fastmath=True)
+def _brake_force_mid(exact, m0, m1, py0, py1, py2, y0, y1, y2, dt, p, ratio, gear, P, Y, S):
     """The brake force at a step's midpoint as the walker takes it: on the reference's cubic
     Hermite between the grid points, on the exact reference (m0, m1) while a blend is active
     (the hold at rest switches on the sign of v there, so the two must not be mixed). [N]"""
     if exact:
-        return _held_brake_force(m0, m1, p, ratio, gear, pp)
+        return _held_brake_force(m0, m1, p, ratio, gear, P, Y, S)
     return _held_brake_force(_hermite(0.5, dt, py0, py1, y0, y1), _hermite(0.5, dt, py1, py2, y1, y2), p,
-                             ratio, gear, pp)
+                             ratio, gear, P, Y, S)
 
 
 #: Rows of the kernel's per-case trace over the grid (``run_kernel(..., trace=True)``).
@@ -366,8 +296,8 @@ TRACE_ROWS = ("v", "p_i", "gear", "phase", "A_eff", "brake_force", "accel", "A_e
 COUNT_NAMES = ("exponential_steps", "wide_open_substeps", "rhs_evaluations", "inversions", "blends")
 
 
-@_njit(cache=True, parallel=True, fastmath=True)
-def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc, lower, upper,
+@numba.njit(cache=True, parallel=True, fastmath=True)
+def _march(pp, pf, idle, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc, lower, upper,
            S0, S1, S2, Sm0, Sm1, Sm2, substeps,
            fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out, sat_out, count_out, trace):
     """The solo walker's phase logic on the grid, one case per (parallel) loop iteration.
@@ -383,14 +313,17 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
     nS = S0.shape[0]
     nSm = Sm0.shape[0]
     want_mid = trace.shape[0] > 0       # the inputs at the step midpoints only for a trace
-    for i in _prange(ncase):
+    for i in numba.prange(ncase):
         P = pp[i]
         ng = ngears[i]
         up = ups[i]
         down = downs[i]
-        declutch = P[12]
-        a_min, a_max, pa = P[31], P[32], P[19]
-        m0 = P[0] + P[9] / (P[1] * P[1])
+        Pf = pf[i]
+        p_idle, A_idle = idle[i, 0], idle[i, 1]
+        declutch = P[_DECLUTCH]
+        a_min, a_max, pa = P[_A_MIN], P[_A_MAX], P[_P_AMB]
+        Y = np.zeros((1, 3))                # the reference and scratch rows the generated code works on
+        S = np.zeros((5, _SCRATCH_WIDTH))
         sat_sub = 8 * substeps
         # the driver's wish from v_d, not a blend, and whether he brakes to a stop (as
         # sp.brakes_to_a_stop: v_d comes to rest before he wants drive again, and he does not
@@ -400,8 +333,11 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
         ahead = False
         k_want = n + n                  # the next grid point where he wants drive
         for k in range(n - 1, -1, -1):
-            road0, _ = _road(vd0[k], P)
-            wants[k] = m0 * vd1[k] + road0 > 0.0
+            # at rest and at cruise v_d repeats itself exactly, and so does the wish
+            if k == n - 1 or vd0[k] != vd0[k + 1] or vd1[k] != vd1[k + 1]:
+                wants[k] = _fwd.wheel_force(vd0[k], vd1[k], 0.0, Pf) > 0.0
+            else:
+                wants[k] = wants[k + 1]
             if wants[k]:
                 ahead = False
                 k_want = k
@@ -414,7 +350,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
         gear = 0
         braking = True                  # BRAKE phase (closed throttle or idle area in neutral)
         sat = False                     # SATURATED phase (wide-open throttle, v its own state)
-        p = P[_PIDLE]
+        p = p_idle
         v = 0.0
         b_on = False
         b_k0 = 0
@@ -433,12 +369,14 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
         n_blend = 0
         prev_f = 0.0
         prev_v = 0.0
+        prev_p = 0.0
+        prev_ratio = 0.0
         py0 = 0.0
         py1 = 0.0
         py2 = 0.0
         pA = 0.0
         pp_tr = 0.0
-        c_y0 = c_y1 = c_y2 = c_ratio = c_p = c_A = c_omega = np.nan      # traction cache
+        c_y0 = c_y1 = c_y2 = c_ratio = c_p = c_A = np.nan      # traction cache
         s_pin = s_y0 = s_y1 = s_py0 = s_py1 = s_area = s_ratio = s_pout = s_pmid = np.nan   # brake-step cache
         for k in range(n):
             # reference at the midpoint of (t_{k-1}, t_k) with the blend active over that step
@@ -460,13 +398,13 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                     y0, y1, y2 = _blend_ref(k, j, vd0, vd1, vd2, b_e0, b_e1, S0, S1, S2, dt)
                 else:
                     b_on = False
-            ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]
+            ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[_FINAL_DRIVE]
             check_rejoin = False
             A_mid = F_mid = np.nan      # the inputs at the midpoint of (t_{k-1}, t_k)
             # (a) arrive at t_k in the current phase and gear
             if k > 0:
                 if sat:
-                    v, p = _wide_open(v, p, dt, sat_sub, ratio, P)
+                    v, p = _wide_open(v, p, dt, sat_sub, ratio, P, Y, S)
                     n_wo += sat_sub
                     A_mid, F_mid = a_max, 0.0
                     check_rejoin = True
@@ -474,17 +412,17 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                     # a constant reference (cruise: v_d = v_c exactly) gives the same inverse:
                     # reuse it (exact, the same inputs give the same numbers)
                     if y0 == c_y0 and y1 == c_y1 and y2 == c_y2 and ratio == c_ratio:
-                        p_tr, A, omega = c_p, c_A, c_omega
+                        p_tr, A = c_p, c_A
                     else:
-                        p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                        p_tr, A = _traction(y0, y1, y2, ratio, P, Y, S)
                         n_inv += 1
-                        c_y0, c_y1, c_y2, c_ratio, c_p, c_A, c_omega = y0, y1, y2, ratio, p_tr, A, omega
+                        c_y0, c_y1, c_y2, c_ratio, c_p, c_A = y0, y1, y2, ratio, p_tr, A
                     if not want_mid:
                         pass
                     elif m_0 == y0 and m_1 == y1 and m_2 == y2:
                         A_mid, F_mid = A, 0.0
                     else:
-                        A_mid, F_mid = _traction(m_0, m_1, m_2, ratio, P)[1], 0.0
+                        A_mid, F_mid = _traction(m_0, m_1, m_2, ratio, P, Y, S)[1], 0.0
                         n_inv += 1
                     if A > a_max or p_tr >= pa:     # wide open inside (t_{k-1}, t_k]
                         # A grows steeply towards wide open: bisect for the switch time on the
@@ -495,7 +433,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                             mid = 0.5 * (lo + hi)
                             m0_, m1_, m2_ = (_hermite(mid, dt, py0, py1, y0, y1), _hermite(mid, dt, py1, py2, y1, y2),
                                              py2 + mid * (y2 - py2))
-                            pm, Am, _ = _traction(m0_, m1_, m2_, ratio, P)
+                            pm, Am = _traction(m0_, m1_, m2_, ratio, P, Y, S)
                             if Am > a_max or pm >= pa:
                                 hi = mid
                             else:
@@ -503,7 +441,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                         n_inv += 30
                         if lo < 0.5:         # the midpoint is at wide open
                             A_mid, F_mid = a_max, 0.0
-                        v, p = _wide_open(v, p, (1.0 - lo) * dt, sat_sub, ratio, P)
+                        v, p = _wide_open(v, p, (1.0 - lo) * dt, sat_sub, ratio, P, Y, S)
                         n_wo += sat_sub
                         sat = True
                         check_rejoin = True
@@ -511,31 +449,31 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                         frac = (pA - a_min) / (pA - A) if pA - A > 0.0 else 0.0
                         frac = min(max(frac, 0.0), 1.0)
                         p = pp_tr + frac * (p_tr - pp_tr)
-                        p, p_half, extra = _brake_steps(p, frac, substeps, dt, py0, py1, y0, y1, a_min, ratio, P, want_mid)
+                        p, p_half, extra = _brake_steps(p, frac, substeps, dt, py0, py1, y0, y1, a_min, ratio, P, Y, S, want_mid)
                         n_exp += substeps + extra
                         if not math.isnan(p_half):  # the midpoint is in the brake phase
                             A_mid = a_min
                             F_mid = _brake_force_mid(m_blend, m_0, m_1, py0, py1, py2, y0, y1, y2, dt, p_half,
-                                                     ratio, gear, P)
+                                                     ratio, gear, P, Y, S)
                         braking = True
                     else:
                         p, pA, pp_tr = p_tr, A, p_tr
                 else:
-                    area = P[_AIDLE] if gear == 0 else a_min
+                    area = A_idle if gear == 0 else a_min
                     # at rest or at a steady state the step repeats itself: reuse it (exact)
                     if p == s_pin and y0 == s_y0 and y1 == s_y1 and py0 == s_py0 and py1 == s_py1 \
                             and area == s_area and ratio == s_ratio:
                         p, p_half = s_pout, s_pmid
                     else:
                         s_pin, s_y0, s_y1, s_py0, s_py1, s_area, s_ratio = p, y0, y1, py0, py1, area, ratio
-                        p, p_half, extra = _brake_steps(p, 0.0, substeps, dt, py0, py1, y0, y1, area, ratio, P, want_mid)
+                        p, p_half, extra = _brake_steps(p, 0.0, substeps, dt, py0, py1, y0, y1, area, ratio, P, Y, S, want_mid)
                         n_exp += substeps + extra
                         s_pout, s_pmid = p, p_half
                     if want_mid:
                         A_mid = area
                         F_mid = _brake_force_mid(m_blend, m_0, m_1, py0, py1, py2, y0, y1, y2, dt, p_half,
-                                                 ratio, gear, P)
-                    if gear != 0 and _brake_force(y0, y1, p, ratio, P) < -_RELEASE:
+                                                 ratio, gear, P, Y, S)
+                    if gear != 0 and _brake_force(y0, y1, p, ratio, P, Y, S) < -_RELEASE:
                         # released inside (t_{k-1}, t_k]: the state is continuous, throttle from here
                         if b_on:        # a blend still active continues from its value now
                             j = k - b_k0
@@ -545,7 +483,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                             b_k0, b_e0, b_e1 = k, e0, e1
                             y2 = vd2[k]
                         braking = False
-                        p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                        p_tr, A = _traction(y0, y1, y2, ratio, P, Y, S)
                         n_inv += 1
                         if A > a_max or p_tr >= pa:
                             sat = True
@@ -565,7 +503,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                 left_gear, shifted_at = gear, k * dt
                 old = gear
                 gear = new
-                ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[10]
+                ratio = 0.0 if gear == 0 else ratios[i, gear - 1] * P[_FINAL_DRIVE]
                 to_throttle = False
                 if gear == 0:
                     braking = True
@@ -573,7 +511,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                     to_throttle = False     # stays at wide open; the rejoin test follows
                 elif not braking:
                     to_throttle = True
-                elif old != 0 and _brake_force(y0, y1, p, ratio, P) >= 0.0:
+                elif old != 0 and _brake_force(y0, y1, p, ratio, P, Y, S) >= 0.0:
                     to_throttle = False
                 else:
                     to_throttle = True
@@ -581,7 +519,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                     braking = False
                     # blend: the reference passes through the state's output derivatives
                     e0 = y0 - vd0[k]
-                    e1 = _accel_implied(y0, p, ratio, P) - vd1[k]
+                    e1 = _accel_implied(y0, p, ratio, P, Y, S) - vd1[k]
                     if abs(e0) < _TINY * (1.0 + abs(vd0[k])) and abs(e1) < _TINY * (1.0 + abs(vd1[k])):
                         b_on = False
                         y0, y1, y2 = vd0[k], vd1[k], vd2[k]
@@ -589,7 +527,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                         b_on, b_k0, b_e0, b_e1 = True, k, e0, e1
                         n_blend += 1
                         y0, y1, y2 = _blend_ref(k, 0, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
-                    p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    p_tr, A = _traction(y0, y1, y2, ratio, P, Y, S)
                     n_inv += 1
                     if A > a_max or p_tr >= pa:     # decided at the grid point: wide open from here
                         sat = True
@@ -602,11 +540,11 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
             # (c) at wide open: rejoin along a blend if the throttle path allows it, else stay
             if sat and check_rejoin:
                 e0 = v - vd0[k]
-                e1 = _accel_implied(v, p, ratio, P) - vd1[k]
+                e1 = _accel_implied(v, p, ratio, P, Y, S) - vd1[k]
                 tiny = abs(e0) < _TINY * (1.0 + abs(vd0[k])) and abs(e1) < _TINY * (1.0 + abs(vd1[k]))
                 if tiny:
                     e0 = e1 = 0.0
-                ok, tried = _can_rejoin(k, n, e0, e1, ratio, P, vd0, vd1, vd2, S0, S1, S2, dt)
+                ok, tried = _can_rejoin(k, n, e0, e1, ratio, P, Y, S, vd0, vd1, vd2, S0, S1, S2, dt)
                 n_inv += tried
                 if ok:
                     sat = False
@@ -614,7 +552,7 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                     if not tiny:
                         n_blend += 1
                     y0, y1, y2 = _blend_ref(k, 0, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt)
-                    p_tr, A, omega = _traction(y0, y1, y2, ratio, P)
+                    p_tr, A = _traction(y0, y1, y2, ratio, P, Y, S)
                     n_inv += 1
                     if A < a_min:
                         braking = True
@@ -629,16 +567,16 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
             if sat:
                 nsat += 1
             # (d) outputs at t_k
-            omega, _, _ = _engine(v, ratio, P)
-            f = P[_CQ] * omega * p / P[25]
-            if f < P[34]:
-                f = P[34]
+            if k == 0 or v != prev_v or p != prev_p or ratio != prev_ratio:      # else as at k - 1 (exact)
+                f = _fuel_rate(v, p, ratio, Pf, S)
+            else:
+                f = prev_f
             if k > 0:
                 fuel += 0.5 * (f + prev_f) * dt
                 dist += 0.5 * (v + prev_v) * dt
-            prev_f, prev_v = f, v
+            prev_f, prev_v, prev_p, prev_ratio = f, v, p, ratio
             if sat:
-                py0, py1, py2 = v, _accel_implied(v, p, ratio, P), 0.0
+                py0, py1, py2 = v, _accel_implied(v, p, ratio, P, Y, S), 0.0
             else:
                 py0, py1, py2 = y0, y1, y2
             if trace.shape[0]:
@@ -649,8 +587,8 @@ def _march(pp, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc,
                 if sat:
                     trace[i, 4, k], trace[i, 5, k] = a_max, 0.0
                 elif braking:
-                    trace[i, 4, k] = P[_AIDLE] if gear == 0 else a_min
-                    trace[i, 5, k] = _held_brake_force(y0, y1, p, ratio, gear, P)
+                    trace[i, 4, k] = A_idle if gear == 0 else a_min
+                    trace[i, 5, k] = _held_brake_force(y0, y1, p, ratio, gear, P, Y, S)
                 else:
                     trace[i, 4, k], trace[i, 5, k] = pA, 0.0
                 trace[i, 6, k] = py1
@@ -722,40 +660,22 @@ def _blend_tables(dt: float, T: float, offset: float = 0.0):
 
 
 def case_table(params: list) -> tuple:
-    """Kernel arrays from a list of SPParams: (pp, ratios, ups, downs, ngears)."""
+    """Kernel arrays from a list of SPParams: (pp, pf, idle, ratios, ups, downs, ngears, invalid).
+
+    ``pp``, ``pf``: one row per case, the parameter arrays of the generated inverse and forward
+    code (:func:`invdyn.forward_kernel.param_vector`); ``idle``: the idle
+    manifold pressure [Pa] and throttle area [m2] (sp.idle_state; NaN where that is invalid,
+    a closed throttle that lets more air through than idle needs, flagged in ``invalid``)."""
     n = len(params)
-    pp = np.empty((n, _NCOL))
+    pp = np.array([param_vector(P, _inv) for P in params]).reshape(n, _inv.N_PARAMS + _inv.N_DERIVED)
+    pf = np.array([param_vector(P, _fwd) for P in params]).reshape(n, _fwd.N_PARAMS + _fwd.N_DERIVED)
+    idle = np.full((n, 2), np.nan)
+    invalid = np.zeros(n, dtype=bool)
     for i, P in enumerate(params):
-        # the kernel runs on level road (a cycle with a road grade runs on the walker): its
-        # road_grade slot stays 0
-        pp[i, : len(_SCALARS)] = [0.0 if name == "road_grade" else getattr(P, name) for name in _SCALARS]
-    ns = SimpleNamespace(**{name: pp[:, _IDX[name]] for name in _SCALARS})
-    omega_idle = sp.engine_speed_at(0.0, 0.0, ns)[0]
-    c1, c0, _ = sp._torque_coefficients(omega_idle, ns)
-    p_idle = -c0 / c1
-    A_idle = sp.cylinder_air_flow(omega_idle, p_idle, ns) / sp.throttle_flow(1.0, p_idle, ns)
-    g = ns.heat_capacity_ratio
-    crit = (2.0 / (g + 1.0)) ** (g / (g - 1.0))
-    psi_crit = np.sqrt(2.0 * g / (g - 1.0) * (crit ** (2.0 / g) - crit ** ((g + 1.0) / g)))
-    lin = ns.psi_linear_ratio
-    psi_lin = np.sqrt(2.0 * g / (g - 1.0) * (lin ** (2.0 / g) - lin ** ((g + 1.0) / g)))
-    derived = {"p_idle": p_idle, "A_idle": A_idle, "crit": crit, "psi_crit": psi_crit, "psi_lin": psi_lin,
-               "c1": c1, "pc": ns.engine_displacement / (4.0 * np.pi),
-               "gain": ns.gas_constant * ns.intake_temperature / ns.intake_manifold_volume,
-               "kflow": ns.ambient_pressure / np.sqrt(ns.gas_constant * ns.ambient_temperature),
-               "cq": ns.volumetric_efficiency * ns.engine_displacement / (4.0 * np.pi * ns.gas_constant * ns.intake_temperature),
-               "drag": 0.5 * ns.air_density * ns.drag_coefficient * ns.frontal_area,
-               "roll": ns.rolling_coefficient * ns.vehicle_mass * ns.gravity * np.cos(ns.road_grade),
-               "grade": ns.vehicle_mass * ns.gravity * np.sin(ns.road_grade),
-               "inv_vs": 1.0 / ns.rolling_speed_scale, "inv_r": 1.0 / ns.wheel_radius,
-               "base_mass": ns.vehicle_mass + ns.wheel_inertia / ns.wheel_radius**2,
-               "jeta_r": ns.engine_inertia * ns.driveline_efficiency / ns.wheel_radius,
-               "eta_r": ns.driveline_efficiency / ns.wheel_radius, "inv_c1": 1.0 / c1,
-               "inv_gain": ns.intake_manifold_volume / (ns.gas_constant * ns.intake_temperature),
-               "inv_kflow": np.sqrt(ns.gas_constant * ns.ambient_temperature) / ns.ambient_pressure,
-               "inv_pa": 1.0 / ns.ambient_pressure}
-    for name, value in derived.items():
-        pp[:, _IDX[name]] = value
+        try:
+            idle[i] = sp.MODEL.hybrid.idle_state(P)[1:]
+        except ValueError:
+            invalid[i] = True
     ng = np.array([P.n_gears for P in params], dtype=np.int64)
     width = int(ng.max()) if n else 1
     ratios = np.zeros((n, width))
@@ -765,7 +685,7 @@ def case_table(params: list) -> tuple:
         ratios[i, : P.n_gears] = P.gear_ratios
         ups[i, : P.n_gears - 1] = P.upshift_speeds
         downs[i, : P.n_gears - 1] = P.downshift_speeds
-    return pp, ratios, ups, downs, ng
+    return pp, pf, idle, ratios, ups, downs, ng, invalid
 
 
 def _midpoints(f, f1, f2, h):
@@ -833,9 +753,8 @@ def shared_grid(cycle: Cycle, a: float = 5.0, dt: float = 0.1) -> BatchGrid:
 
 def set_threads(n: int | None):
     """Threads of the batch kernel (numba's thread pool; None: all it has)."""
-    if HAVE_NUMBA:
-        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None
-                              else max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None
+                          else max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
 
 
 def run_kernel(grid: BatchGrid, params: list, substeps: int = 2, trace: bool = False):
@@ -851,25 +770,24 @@ def run_kernel(grid: BatchGrid, params: list, substeps: int = 2, trace: bool = F
     model's at wide open) [m/s2] at the grid points, and A_eff and the brake force at the
     midpoint of the step that starts there (NaN at the last point); else an empty array.
     """
-    pp, ratios, ups, downs, ng = case_table(params)
+    pp, pf, idle, ratios, ups, downs, ng, invalid = case_table(params)
     n = len(params)
     out = [np.zeros(n) for _ in range(4)] + [np.zeros(n, dtype=np.int64) for _ in range(3)]
     counts = np.zeros((n, len(COUNT_NAMES)), dtype=np.int64)
-    invalid = ~(pp[:, _IDX["A_idle"]] > pp[:, _IDX["throttle_area_min"]])
     rows = len(TRACE_ROWS)
     tr = np.zeros((n, rows, len(grid.t)) if trace else (0, rows, 0))
-    if n == 1 and HAVE_NUMBA and numba.get_num_threads() > 1:
+    if n == 1 and numba.get_num_threads() > 1:
         # one case runs on one thread: waking the pool only adds latency (ms on a busy machine)
         threads = numba.get_num_threads()
         numba.set_num_threads(1)
         try:
-            _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vm0, grid.vm1, grid.vm2,
+            _march(pp, pf, idle, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vm0, grid.vm1, grid.vm2,
                    grid.vc, grid.lower, grid.upper, grid.S0, grid.S1, grid.S2, grid.Sm0, grid.Sm1, grid.Sm2,
                    int(substeps), *out, counts, tr)
         finally:
             numba.set_num_threads(threads)
     elif n:
-        _march(pp, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vm0, grid.vm1, grid.vm2,
+        _march(pp, pf, idle, ratios, ups, downs, ng, grid.dt, grid.vd0, grid.vd1, grid.vd2, grid.vm0, grid.vm1, grid.vm2,
                grid.vc, grid.lower, grid.upper, grid.S0, grid.S1, grid.S2, grid.Sm0, grid.Sm1, grid.Sm2,
                int(substeps), *out, counts, tr)
     out[4][invalid] = INVALID

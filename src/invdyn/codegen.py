@@ -182,18 +182,75 @@ def _forward_symbol(model: ModelDefinition, args: tuple[str, ...]):
     return resolve
 
 
+class _Derived:
+    """The parameter-only subexpressions of a compiled module, hoisted out of its functions.
+
+    The functions run millions of times per cycle with the same parameters: a subexpression of
+    parameters alone (``psi_linear_ratio**(2/heat_capacity_ratio)``, ``gravity*vehicle_mass``)
+    is computed once, by the module's ``derive(_P)``, into the parameter array after the
+    parameters (named indices ``D_<k>``), and the functions read it from there."""
+
+    def __init__(self, params):
+        self.params = set(params)
+        self.exprs: dict = {}           # expression -> its symbol _d<k>
+
+    def _symbol(self, e):
+        if e not in self.exprs:
+            self.exprs[e] = sp.Symbol(f"_d{len(self.exprs)}", real=True)
+        return self.exprs[e]
+
+    def _of_params(self, e) -> bool:
+        return bool(e.free_symbols) and all(s.name in self.params for s in e.free_symbols)
+
+    def hoist(self, e):
+        """``e`` with every largest parameter-only subexpression (sum or product of parameter-only
+        terms included) replaced by its symbol."""
+        if e.is_Atom:
+            return e
+        if isinstance(e, sp.Expr) and self._of_params(e):
+            return self._symbol(e)
+        if isinstance(e, (sp.Add, sp.Mul)):
+            fixed = [a for a in e.args if isinstance(a, sp.Expr) and self._of_params(a)]
+            rest = [self.hoist(a) for a in e.args if not (isinstance(a, sp.Expr) and self._of_params(a))]
+            if len(fixed) > 1 or (fixed and not fixed[0].is_Atom):
+                fixed = [self._symbol(e.func(*fixed))]
+            return e.func(*fixed, *rest)
+        return e.func(*[self.hoist(a) for a in e.args])
+
+    def is_derived(self, name: str) -> bool:
+        return name.startswith("_d") and name[2:].isdigit()
+
+    def source(self, names) -> str:
+        """Their indices and ``derive(_P)``, which fills them (numpy's error model: a quantity
+        of a branch a parameter set never takes may be infinite there without stopping it)."""
+        n = len(names)
+        lines = [f"N_PARAMS = {n}\n", f"N_DERIVED = {len(self.exprs)}\n"]
+        lines += [f"D_{k} = {n + k}\n" for k in range(len(self.exprs))]
+        body = _scalar_function("derive", "Fill the derived parameters ``_P[D_<k>]`` from the parameters.",
+                                list(self.exprs), None, ("_P",), False,
+                                lambda s: f"_P[P_{s}]" if s in self.params else None,
+                                out=lambda i: f"_P[D_{i}]", error_model="numpy")
+        return "".join(lines) + "\n\n" + body
+
+
 def _scalar_function(name: str, doc: str, exprs: list, model: ModelDefinition, args: tuple[str, ...],
-                     returns: bool, resolve=None) -> str:
+                     returns: bool, resolve=None, derived: _Derived | None = None, out=None,
+                     error_model: str | None = None) -> str:
     """A numba function of arrays ``args`` that indexes them with the module's named indices
     (``resolve(symbol)``: the array element a symbol is; default the forward functions' state,
-    input and parameter arrays); it returns the single expression, or writes all into ``_out``."""
+    input and parameter arrays); it returns the single expression, or writes all into ``_out``
+    (``out(i)``: where the i-th goes instead). With ``derived`` its parameter-only
+    subexpressions are read from the derived parameters."""
+    if derived is not None:
+        exprs = [derived.hoist(sp.sympify(e)) for e in exprs]
     replacements, reduced, used = _cse(exprs)
     resolve = resolve or _forward_symbol(model, args)
-    lines = ["@numba.njit(cache=True)", f"def {name}({', '.join(args)}):", f'    """{doc}"""']
+    flags = "cache=True" + (f", error_model={error_model!r}" if error_model else "")
+    lines = [f"@numba.njit({flags})", f"def {name}({', '.join(args)}):", f'    """{doc}"""']
     for s in used:
-        where = resolve(s)
+        where = f"_P[D_{s[2:]}]" if derived is not None and derived.is_derived(s) else resolve(s)
         if where is None:
-            raise ValueError(f"{model.name}: unknown symbol {s} in {name}")
+            raise ValueError(f"{model.name if model else ''}: unknown symbol {s} in {name}")
         lines.append(f"    {s} = {where}")
     printer = _ScalarPrinter({"fully_qualified_modules": True, "allow_unknown_functions": False})
     for sym, e in replacements:
@@ -202,7 +259,7 @@ def _scalar_function(name: str, doc: str, exprs: list, model: ModelDefinition, a
         lines.append(f"    return float({printer.doprint(reduced[0])})")
     else:
         for i, e in enumerate(reduced):
-            lines.append(f"    _out[{i}] = {printer.doprint(e)}")
+            lines.append(f"    {out(i) if out else f'_out[{i}]'} = {printer.doprint(e)}")
     return "\n".join(lines) + "\n"
 
 
@@ -221,7 +278,7 @@ def _by_state(kind: str, args: str, states: list[str], returns: bool) -> str:
 
 def generate_compiled_source(model: ModelDefinition) -> str:
     """The text of the compiled forward module of a model with a driveline (deterministic): per
-    driveline state its rates with the fuel flow, its drive force from rest, its lock-up margin
+    driveline state its rates with the fuel flow, the fuel flow alone, its drive force from rest, its lock-up margin
     and reset; the same chosen by state index; and :mod:`invdyn.forward_kernel`'s kernel."""
     P = SymbolicParams(model.params)
     x = {n: sp.Symbol(n, real=True) for n in model.state_names}
@@ -231,7 +288,8 @@ def generate_compiled_source(model: ModelDefinition) -> str:
     parts = [f'"""Generated by ``python -m invdyn.codegen`` from the {model.name} model definition: do not edit.\n\n'
              f'Scalar forward equations of every driveline state and the forward kernel of\n'
              f':mod:`invdyn.forward_kernel`, compiled by numba (arrays indexed by the named indices below;\n'
-             f':func:`invdyn.forward_kernel.param_vector` builds the parameter array).\n"""\n',
+             f':func:`invdyn.forward_kernel.param_vector` builds the parameter array, the parameters\n'
+             f'followed by the derived ones that ``derive`` fills).\n"""\n',
              "import math  # noqa: F401\n\nimport numba\nimport numpy as np\n\n",
              f"STATES = {model.state_names!r}\n", f"INPUTS = {model.input_names!r}\n",
              f"PARAMS = {tuple(names)!r}\n", f"DRIVELINE = {tuple(states)!r}\n",
@@ -245,6 +303,7 @@ def generate_compiled_source(model: ModelDefinition) -> str:
         parts.append(f"U_{n} = {i}\n")
     for i, n in enumerate(names):
         parts.append(f"P_{n} = {i}\n")
+    derived, derived_at = _Derived(names), len(parts)
     arrays = ("_x", "_u", "_P")
     for d in model.driveline:
         rates = d.rhs(x, u, P, SYMBOLIC)
@@ -252,19 +311,32 @@ def generate_compiled_source(model: ModelDefinition) -> str:
         margin = d.switch_margin(x, u, P, SYMBOLIC) if d.switch_margin else sp.Float(-1.0)
         after = d.on_switch(x, P, SYMBOLIC) if d.on_switch else x
         parts += ["\n\n" + _scalar_function(f"rates_{d.name}", f"dx/dt while moving, then the fuel flow, in {d.name}.",
-                                             exprs, model, arrays + ("_out",), False),
+                                             exprs, model, arrays + ("_out",), False, derived=derived),
+                  "\n\n" + _scalar_function(f"fuel_rate_{d.name}", f"The fuel flow alone in {d.name}. [kg/s]",
+                                             [d.fuel_rate(x, u, P, SYMBOLIC)], model, arrays, True, derived=derived),
                   "\n\n" + _scalar_function(f"drive_force_{d.name}", f"Drive force from rest net of the road load in {d.name}. [N]",
-                                             [d.drive_force(x, u, P, SYMBOLIC)], model, arrays, True),
+                                             [d.drive_force(x, u, P, SYMBOLIC)], model, arrays, True, derived=derived),
                   "\n\n" + _scalar_function(f"switch_margin_{d.name}", f"{d.name} switches to {d.switches_to} where this rises through 0."
                                              if d.switches_to else f"{d.name} never switches by itself (-1).",
-                                             [margin], model, arrays, True),
+                                             [margin], model, arrays, True, derived=derived),
                   "\n\n" + _scalar_function(f"on_switch_{d.name}", f"The state as {d.name} switches"
                                              + (f" to {d.switches_to}." if d.on_switch else " (unchanged)."),
-                                             [after[n] for n in model.state_names], model, ("_x", "_P", "_out"), False)]
+                                             [after[n] for n in model.state_names], model, ("_x", "_P", "_out"), False,
+                                             derived=derived)]
+    if model.hybrid is not None:
+        wheel = {n: sp.Symbol(n, real=True) for n in ("v", "accel", "road_grade")}
+        where = {"v": "_v", "accel": "_a", "road_grade": "_grade"}
+        parts.append("\n\n" + _scalar_function(
+            "wheel_force", "The force at the wheels for acceleration _a at speed _v on grade _grade (HybridRules.wheel_force). [N]",
+            [model.hybrid.wheel_force(wheel["v"], wheel["accel"], wheel["road_grade"], P, SYMBOLIC)], model,
+            ("_v", "_a", "_grade", "_P"), True, lambda s: where.get(s, f"_P[P_{s}]" if s in set(names) else None),
+            derived=derived))
     parts += ["\n\n" + _by_state("rates", "_x, _u, _P, _out", states, False),
+              "\n\n" + _by_state("fuel_rate", "_x, _u, _P", states, True),
               "\n\n" + _by_state("drive_force", "_x, _u, _P", states, True),
               "\n\n" + _by_state("switch_margin", "_x, _u, _P", states, True),
               "\n\n" + _by_state("on_switch", "_x, _P, _out", states, False)]
+    parts.insert(derived_at, derived.source(names))
     parts.append("\n\n# the kernel of invdyn.forward_kernel, verbatim\n")
     for fn in forward_kernel.KERNEL:
         parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
@@ -283,7 +355,8 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
     Jacobian, xi, det beta) as scalar numba code on arrays, from the same analysis, for the
     compiled engine. Arguments: ``_x`` the state (``X_<name>``), ``_Y`` the reference, output i's
     k-th derivative at ``[i, k]``, ``_h`` the mode's held values (``<MODE>_HELD``, ``H_<mode>_<name>``),
-    ``_P`` the parameters (``P_<name>``, :func:`invdyn.forward_kernel.param_vector`); vector
+    ``_P`` the parameters (``P_<name>``) and the derived parameters after them (``D_<k>``,
+    filled by ``derive``: :func:`invdyn.forward_kernel.param_vector` builds the array); vector
     results go into ``_out``."""
     names = analysis_param_names(model)
     parts = [f'"""Generated by ``python -m invdyn.codegen`` from the {model.name} model definition: do not edit.\n\n'
@@ -294,6 +367,7 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
              f"STATES = {model.state_names!r}\n", f"PARAMS = {tuple(names)!r}\n", "MODES = {}\n"]
     parts += [f"X_{n} = {i}\n" for i, n in enumerate(model.state_names)]
     parts += [f"P_{n} = {i}\n" for i, n in enumerate(names)]
+    derived, derived_at = _Derived(names), len(parts)
     params = set(names)
     args = ("_x", "_Y", "_h", "_P")
     for mode in model.modes:
@@ -314,10 +388,17 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
 
         def emit(name, doc, exprs, returns=False):
             parts.append("\n\n" + _scalar_function(f"{m}_{name}", doc, exprs, model, args if returns else args + ("_out",),
-                                                  returns, resolve))
+                                                  returns, resolve, derived=derived))
         if a.solved is not None:
             emit("state", f"psi^-1 of mode {m}: states {tuple(a.solved)} from eta and Y.", list(a.solved.values()))
         emit("inputs", f"Required inputs {mode.free} of mode {m} (eq. 14).", [a.inputs[n] for n in mode.free])
+        if a.solved is not None:
+            # both at once from (eta, Y), sharing their subexpressions: what a walk along the
+            # reference needs at every point
+            solved = {sp.Symbol(n, real=True): e for n, e in a.solved.items()}
+            emit("solve", f"psi^-1 and the required inputs of mode {m} at once: states {tuple(a.solved)}, "
+                          f"then inputs {mode.free}, from eta and Y.",
+                 list(a.solved.values()) + [a.inputs[n].xreplace(solved) for n in mode.free])
         if a.eta:
             emit("eta_rate", f"Rates of eta = {a.eta} in mode {m} (eq. 16).", a.eta_rate)
         emit("xi", f"Output derivatives xi that a state implies in mode {m}.", a.xi)
@@ -327,6 +408,7 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
         meta = {"relative_degree": a.relative_degree, "eta": a.eta, "free": tuple(mode.free), "held": held,
                 "solved": tuple(a.solved) if a.solved is not None else None}
         parts.append(f"\n\nMODES[{m!r}] = {meta!r}\n")
+    parts.insert(derived_at, derived.source(names))
     return "".join(parts)
 
 

@@ -283,10 +283,14 @@ PID_DRIVER = ("kp", "ki", "kd", "brake_gain", "throttle_area_min", "throttle_are
               "brake_hold_force", "control_period")
 
 
-def param_vector(P, names) -> np.ndarray:
-    """The parameter dataclass ``P`` as the float array the generated code indexes (``names``:
-    the generated module's ``PARAMS``)."""
-    return np.array([float(getattr(P, name)) for name in names], dtype=np.float64)
+def param_vector(P, gen) -> np.ndarray:
+    """The parameter dataclass ``P`` as the float array that the generated compiled module
+    ``gen`` indexes: its ``PARAMS``, then the parameter-only subexpressions of its equations
+    (``gen.derive`` fills them)."""
+    out = np.empty(gen.N_PARAMS + gen.N_DERIVED)
+    out[: gen.N_PARAMS] = [float(getattr(P, name)) for name in gen.PARAMS]
+    gen.derive(out)
+    return out
 
 
 class DrivelineStepper:
@@ -299,7 +303,7 @@ class DrivelineStepper:
         if not (np.isfinite(max_substep) and max_substep > 0.0):
             raise ValueError(f"max_substep must be positive, got {max_substep} s")
         self._gen = importlib.import_module(model.compiled)
-        self.P = param_vector(P, self._gen.PARAMS)
+        self.P = param_vector(P, self._gen)
         self.max_substep = float(max_substep)
         self._states = self._gen.DRIVELINE
         #: the order of z's model states and of u's inputs

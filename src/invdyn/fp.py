@@ -470,6 +470,7 @@ MODEL = ModelDefinition(
         rejoin_time=1.0,
         outputs=("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel", "theta_d"),
         idle_state=idle_state, initial_state=_initial_state, engine_speed=_engine_speed, change_gear=change_gear,
+        wheel_force=sp.wheel_force,
         held_at_idle={"slipping": ("omega_e",), "open": ("omega_e",)},
         driveline_of={c: c for c in CLUTCH_STATES}, clutch_of={c: c for c in CLUTCH_STATES}),
 )

@@ -159,7 +159,6 @@ class _Walker:
                       "exponential_steps": 0, "grid_solver_windows": 0, "grid_solver_sweeps": 0,
                       "grid_solver_steps": 0, "grid_solver_rhs_evaluations": 0, "grid_solver_fallbacks": 0,
                       "lockup_times": [], "slip_times": [], "rejoins": [], "closed_throttle_entries": 0}
-        self.m0 = self.P.vehicle_mass + self.P.wheel_inertia / self.P.wheel_radius**2
         self.wants = self.wants_drive(slice(None))
         self.stopping = sp.brakes_to_a_stop(self.wants, self.vd, self.dt)
         self.engaged_at = -np.inf       # when the driver last engaged from neutral [s]
@@ -256,8 +255,7 @@ class _Walker:
         o["omega_e"][idx] = self.rules.engine_speed(x, self.ratio(gear))
         if "theta_d" in o:
             o["theta_d"][idx] = x["theta_d"]
-        road, _ = sp.road_load(x["v"], self.grade_grid[idx], P)
-        o["F_wheel"][idx] = np.where(gear > 0, self.m0 * accel + road + Fb, 0.0)
+        o["F_wheel"][idx] = np.where(gear > 0, self.rules.hybrid.wheel_force(x["v"], accel, self.grade_grid[idx], P) + Fb, 0.0)
         self.phase_of[idx] = phase
 
     def pieces(self, t_lo, t_hi):
@@ -295,8 +293,8 @@ class _Walker:
         # grade does not make him want drive there (at the end of a stop on an uphill it would:
         # he engaged, and the blend from the engaging state rolled back)
         vd = self.vd_all[0][idx]
-        road, _ = sp.road_load(vd, np.where(vd > sp.STOP_SPEED, self.grade_grid[idx], 0.0), self.P)
-        return self.m0 * self.vd_all[1][idx] + road > 0.0
+        grade = np.where(vd > sp.STOP_SPEED, self.grade_grid[idx], 0.0)
+        return self.rules.hybrid.wheel_force(vd, self.vd_all[1][idx], grade, self.P) > 0.0
 
     def stops_at(self, k):
         """The driver brakes to a stop at grid point k (the ``stopping`` of sp.select_gear), and

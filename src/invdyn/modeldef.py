@@ -133,6 +133,11 @@ class HybridRules:
         ``change_gear(x, clutch, ratio_old, ratio_new, P) -> (x, clutch)``: a gear change's effect
         on the state and the clutch (total ratios, 0 = neutral), the rule the forward stepper
         applies too.
+    wheel_force
+        ``wheel_force(v, accel, road_grade, P, ops) -> F`` [N]: the force at the wheels that gives
+        the vehicle that acceleration, the reported ``F_wheel`` less the brake; the driver wants
+        drive where the smoothed cycle's is positive. Written against ``ops``: codegen prints it
+        into the compiled forward module too.
     """
 
     throttle_modes: Mapping[str, str]
@@ -143,6 +148,7 @@ class HybridRules:
     initial_state: Callable
     engine_speed: Callable
     change_gear: Callable
+    wheel_force: Callable
     held_at_idle: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     driveline_of: Mapping[str, str] = field(default_factory=dict)
     clutch_of: Mapping[str, str] = field(default_factory=dict)

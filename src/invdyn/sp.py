@@ -259,6 +259,13 @@ def road_load(v, road_grade, P: SPParams, ops=NUMERIC):
     return force, dforce
 
 
+def wheel_force(v, accel, road_grade, P: SPParams, ops=NUMERIC):
+    """The force at the wheels that gives the vehicle the acceleration ``accel`` [m/s2] at speed
+    v on the grade [rad]: its mass with the wheels' inertia, plus the road load, the engine's
+    inertia aside (so also the driver's demand: he wants drive where this is positive). [N]"""
+    return (P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2) * accel + road_load(v, road_grade, P, ops)[0]
+
+
 def traction_force(v, p_i, gear, P: SPParams):
     """Engine torque brought to the wheels (before the engine-inertia term) in ``gear``. [N]"""
     return traction_force_at(v, p_i, total_ratio(gear, P), P)
@@ -508,5 +515,6 @@ MODEL = ModelDefinition(
         rejoin_time=2.0,
         outputs=("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel"),
         idle_state=idle_state, initial_state=_initial_state, engine_speed=_engine_speed, change_gear=_change_gear,
+        wheel_force=wheel_force,
         driveline_of={"locked": "engaged", "open": "engaged"}, clutch_of={"engaged": "locked"}),
 )

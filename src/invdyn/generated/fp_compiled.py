@@ -2,7 +2,8 @@
 
 Scalar forward equations of every driveline state and the forward kernel of
 :mod:`invdyn.forward_kernel`, compiled by numba (arrays indexed by the named indices below;
-:func:`invdyn.forward_kernel.param_vector` builds the parameter array).
+:func:`invdyn.forward_kernel.param_vector` builds the parameter array, the parameters
+followed by the derived ones that ``derive`` fills).
 """
 import math  # noqa: F401
 
@@ -66,23 +67,56 @@ P_fuel_density = 36
 P_driveshaft_stiffness = 37
 P_driveshaft_damping = 38
 P_clutch_slip_speed_ratio = 39
+N_PARAMS = 40
+N_DERIVED = 33
+D_0 = 40
+D_1 = 41
+D_2 = 42
+D_3 = 43
+D_4 = 44
+D_5 = 45
+D_6 = 46
+D_7 = 47
+D_8 = 48
+D_9 = 49
+D_10 = 50
+D_11 = 51
+D_12 = 52
+D_13 = 53
+D_14 = 54
+D_15 = 55
+D_16 = 56
+D_17 = 57
+D_18 = 58
+D_19 = 59
+D_20 = 60
+D_21 = 61
+D_22 = 62
+D_23 = 63
+D_24 = 64
+D_25 = 65
+D_26 = 66
+D_27 = 67
+D_28 = 68
+D_29 = 69
+D_30 = 70
+D_31 = 71
+D_32 = 72
 
 
-@numba.njit(cache=True)
-def rates_open(_x, _u, _P, _out):
-    """dx/dt while moving, then the fuel flow, in open."""
-    A_eff = _u[U_A_eff]
+@numba.njit(cache=True, error_model='numpy')
+def derive(_P):
+    """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_density = _P[P_air_density]
     air_fuel_ratio = _P[P_air_fuel_ratio]
     ambient_pressure = _P[P_ambient_pressure]
     ambient_temperature = _P[P_ambient_temperature]
-    brake_force = _u[U_brake_force]
+    clutch_slip_speed_ratio = _P[P_clutch_slip_speed_ratio]
     drag_coefficient = _P[P_drag_coefficient]
-    drive_ratio = _u[U_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
     driveshaft_damping = _P[P_driveshaft_damping]
-    driveshaft_stiffness = _P[P_driveshaft_stiffness]
     engine_displacement = _P[P_engine_displacement]
+    engine_inertia = _P[P_engine_inertia]
     exhaust_pressure = _P[P_exhaust_pressure]
     friction_mep_0 = _P[P_friction_mep_0]
     friction_mep_1 = _P[P_friction_mep_1]
@@ -92,70 +126,140 @@ def rates_open(_x, _u, _P, _out):
     gas_constant = _P[P_gas_constant]
     gravity = _P[P_gravity]
     heat_capacity_ratio = _P[P_heat_capacity_ratio]
-    idle_fuel_rate = _P[P_idle_fuel_rate]
     idle_speed = _P[P_idle_speed]
     indicated_efficiency = _P[P_indicated_efficiency]
     intake_manifold_volume = _P[P_intake_manifold_volume]
     intake_temperature = _P[P_intake_temperature]
-    p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _u[U_road_grade]
     rolling_coefficient = _P[P_rolling_coefficient]
     rolling_speed_scale = _P[P_rolling_speed_scale]
-    theta_d = _x[X_theta_d]
-    v = _x[X_v]
     vehicle_mass = _P[P_vehicle_mass]
     volumetric_efficiency = _P[P_volumetric_efficiency]
     wheel_inertia = _P[P_wheel_inertia]
     wheel_radius = _P[P_wheel_radius]
     _c0 = gravity*vehicle_mass
-    _c1 = volumetric_efficiency/(gas_constant*intake_temperature)
-    _c2 = _c1/air_fuel_ratio
-    _c3 = 0.25*engine_displacement/math.pi
-    _c4 = _c3*drive_ratio*driveline_efficiency*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(_c2*fuel_heating_value*indicated_efficiency + 1.0))
-    _c5 = _c3*idle_speed*p_i
-    _c6 = p_i/ambient_pressure
-    _c7 = 1/heat_capacity_ratio
-    _c8 = 2.0*_c7
-    _c9 = psi_linear_ratio**_c8
-    _c10 = heat_capacity_ratio + 1.0
-    _c11 = _c10*_c7
-    _c12 = psi_linear_ratio**_c11
-    _c13 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c14 = (psi_linear_ratio < _c6)
-    _c15 = (2.0/_c10)**_c13
-    _c16 = (_c6 < _c15)
-    _c17 = _c2*_c5
-    _out[0] = -(_c0*rolling_coefficient*math.cos(road_grade)*math.tanh(v/rolling_speed_scale) + _c0*math.sin(road_grade) - _c4/wheel_radius + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(vehicle_mass + wheel_inertia/wheel_radius**2)
+    _c1 = 1/air_fuel_ratio
+    _c2 = volumetric_efficiency/(gas_constant*intake_temperature)
+    _c3 = exhaust_pressure + friction_mep_0
+    _c4 = 1/wheel_radius
+    _c5 = vehicle_mass + wheel_inertia/wheel_radius**2
+    _c6 = 1/heat_capacity_ratio
+    _c7 = 2.0*_c6
+    _c8 = psi_linear_ratio**_c7
+    _c9 = heat_capacity_ratio + 1.0
+    _c10 = _c6*_c9
+    _c11 = psi_linear_ratio**_c10
+    _c12 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+    _c13 = (2.0/_c9)**_c12
+    _c14 = _c2*engine_displacement
+    _c15 = _c14*idle_speed
+    _c16 = clutch_slip_speed_ratio*idle_speed
+    _P[D_0] = _c0
+    _P[D_1] = engine_displacement*(_c1*_c2*fuel_heating_value*indicated_efficiency + 1.0)
+    _P[D_2] = -0.25*engine_displacement*(_c3 + friction_mep_1*idle_speed + friction_mep_2*idle_speed**2)/math.pi
+    _P[D_3] = _c4*driveline_efficiency
+    _P[D_4] = 1/rolling_speed_scale
+    _P[D_5] = _c0*rolling_coefficient
+    _P[D_6] = air_density*drag_coefficient*frontal_area
+    _P[D_7] = 1/_c5
+    _P[D_8] = 1/driveshaft_damping
+    _P[D_9] = 1/ambient_pressure
+    _P[D_10] = -math.sqrt(_c12*(-_c11 + _c8))/(psi_linear_ratio - 1.0)
+    _P[D_11] = _c13**_c10
+    _P[D_12] = _c13
+    _P[D_13] = _c11
+    _P[D_14] = _c10
+    _P[D_15] = _c13**_c7
+    _P[D_16] = _c8
+    _P[D_17] = _c7
+    _P[D_18] = _c12
+    _P[D_19] = ambient_pressure/math.sqrt(ambient_temperature*gas_constant)
+    _P[D_20] = _c15
+    _P[D_21] = gas_constant*intake_temperature/intake_manifold_volume
+    _P[D_22] = _c1*_c15
+    _P[D_23] = _c4
+    _P[D_24] = -idle_speed
+    _P[D_25] = _c16
+    _P[D_26] = -_c16
+    _P[D_27] = 1/driveline_efficiency
+    _P[D_28] = _c3
+    _P[D_29] = 1/engine_inertia
+    _P[D_30] = _c14
+    _P[D_31] = _c1*_c14
+    _P[D_32] = _c5
+
+
+@numba.njit(cache=True)
+def rates_open(_x, _u, _P, _out):
+    """dx/dt while moving, then the fuel flow, in open."""
+    A_eff = _u[U_A_eff]
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d10 = _P[D_10]
+    _d11 = _P[D_11]
+    _d12 = _P[D_12]
+    _d13 = _P[D_13]
+    _d14 = _P[D_14]
+    _d15 = _P[D_15]
+    _d16 = _P[D_16]
+    _d17 = _P[D_17]
+    _d18 = _P[D_18]
+    _d19 = _P[D_19]
+    _d2 = _P[D_2]
+    _d20 = _P[D_20]
+    _d21 = _P[D_21]
+    _d22 = _P[D_22]
+    _d3 = _P[D_3]
+    _d4 = _P[D_4]
+    _d5 = _P[D_5]
+    _d6 = _P[D_6]
+    _d7 = _P[D_7]
+    _d8 = _P[D_8]
+    _d9 = _P[D_9]
+    brake_force = _u[U_brake_force]
+    drive_ratio = _u[U_drive_ratio]
+    driveline_efficiency = _P[P_driveline_efficiency]
+    driveshaft_stiffness = _P[P_driveshaft_stiffness]
+    idle_fuel_rate = _P[P_idle_fuel_rate]
+    p_i = _x[X_p_i]
+    psi_linear_ratio = _P[P_psi_linear_ratio]
+    road_grade = _u[U_road_grade]
+    theta_d = _x[X_theta_d]
+    v = _x[X_v]
+    _c0 = 0.25*p_i/math.pi
+    _c1 = drive_ratio*(_c0*_d1 + _d2)
+    _c2 = _d9*p_i
+    _c3 = (psi_linear_ratio < _c2)
+    _c4 = (_d12 > _c2)
+    _c5 = _c0*_d22
+    _out[0] = -_d7*(-_c1*_d3 + _d0*math.sin(road_grade) + _d5*math.cos(road_grade)*math.tanh(_d4*v) + 0.5*_d6*v*abs(v) + brake_force)
     _out[1] = 0
-    _out[2] = (_c4 - driveshaft_stiffness*theta_d)/driveshaft_damping
-    _out[3] = gas_constant*intake_temperature*(A_eff*ambient_pressure*((-1.4142135623731*math.sqrt(_c13*(-_c12 + _c9))*(1.0 - _c6)/(psi_linear_ratio - 1.0)) if _c14 else (1.4142135623731*math.sqrt(_c13*(-((_c15**_c11) if _c16 else (_c12) if _c14 else (_c6**_c11)) + ((_c15**_c8) if _c16 else (_c9) if _c14 else (_c6**_c8))))))/math.sqrt(ambient_temperature*gas_constant) - _c1*_c5)/intake_manifold_volume
-    _out[4] = ((_c17) if (_c17 > idle_fuel_rate) else (idle_fuel_rate))
+    _out[2] = _d8*(_c1*driveline_efficiency - driveshaft_stiffness*theta_d)
+    _out[3] = _d21*(A_eff*_d19*((-1.4142135623731*_d10*(_c2 - 1.0)) if _c3 else (1.4142135623731*math.sqrt(-_d18*(((_d11) if _c4 else (_d13) if _c3 else (_c2**_d14)) - ((_d15) if _c4 else (_d16) if _c3 else (_c2**_d17)))))) - _c0*_d20)
+    _out[4] = ((_c5) if (_c5 > idle_fuel_rate) else (idle_fuel_rate))
+
+
+@numba.njit(cache=True)
+def fuel_rate_open(_x, _u, _P):
+    """The fuel flow alone in open. [kg/s]"""
+    _d22 = _P[D_22]
+    idle_fuel_rate = _P[P_idle_fuel_rate]
+    p_i = _x[X_p_i]
+    _c0 = 0.25*_d22*p_i/math.pi
+    return float(((_c0) if (_c0 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
 @numba.njit(cache=True)
 def drive_force_open(_x, _u, _P):
     """Drive force from rest net of the road load in open. [N]"""
-    air_fuel_ratio = _P[P_air_fuel_ratio]
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d2 = _P[D_2]
+    _d3 = _P[D_3]
     drive_ratio = _u[U_drive_ratio]
-    driveline_efficiency = _P[P_driveline_efficiency]
-    engine_displacement = _P[P_engine_displacement]
-    exhaust_pressure = _P[P_exhaust_pressure]
-    friction_mep_0 = _P[P_friction_mep_0]
-    friction_mep_1 = _P[P_friction_mep_1]
-    friction_mep_2 = _P[P_friction_mep_2]
-    fuel_heating_value = _P[P_fuel_heating_value]
-    gas_constant = _P[P_gas_constant]
-    gravity = _P[P_gravity]
-    idle_speed = _P[P_idle_speed]
-    indicated_efficiency = _P[P_indicated_efficiency]
-    intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
     road_grade = _u[U_road_grade]
-    vehicle_mass = _P[P_vehicle_mass]
-    volumetric_efficiency = _P[P_volumetric_efficiency]
-    wheel_radius = _P[P_wheel_radius]
-    return float(0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/(math.pi*wheel_radius) - gravity*vehicle_mass*math.sin(road_grade))
+    return float(-_d0*math.sin(road_grade) + _d3*drive_ratio*(0.25*_d1*p_i/math.pi + _d2))
 
 
 @numba.njit(cache=True)
@@ -181,121 +285,98 @@ def on_switch_open(_x, _P, _out):
 def rates_slipping(_x, _u, _P, _out):
     """dx/dt while moving, then the fuel flow, in slipping."""
     A_eff = _u[U_A_eff]
-    air_density = _P[P_air_density]
-    air_fuel_ratio = _P[P_air_fuel_ratio]
-    ambient_pressure = _P[P_ambient_pressure]
-    ambient_temperature = _P[P_ambient_temperature]
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d10 = _P[D_10]
+    _d11 = _P[D_11]
+    _d12 = _P[D_12]
+    _d13 = _P[D_13]
+    _d14 = _P[D_14]
+    _d15 = _P[D_15]
+    _d16 = _P[D_16]
+    _d17 = _P[D_17]
+    _d18 = _P[D_18]
+    _d19 = _P[D_19]
+    _d2 = _P[D_2]
+    _d20 = _P[D_20]
+    _d21 = _P[D_21]
+    _d22 = _P[D_22]
+    _d3 = _P[D_3]
+    _d4 = _P[D_4]
+    _d5 = _P[D_5]
+    _d6 = _P[D_6]
+    _d7 = _P[D_7]
+    _d8 = _P[D_8]
+    _d9 = _P[D_9]
     brake_force = _u[U_brake_force]
-    drag_coefficient = _P[P_drag_coefficient]
     drive_ratio = _u[U_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
-    driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
-    engine_displacement = _P[P_engine_displacement]
-    exhaust_pressure = _P[P_exhaust_pressure]
-    friction_mep_0 = _P[P_friction_mep_0]
-    friction_mep_1 = _P[P_friction_mep_1]
-    friction_mep_2 = _P[P_friction_mep_2]
-    frontal_area = _P[P_frontal_area]
-    fuel_heating_value = _P[P_fuel_heating_value]
-    gas_constant = _P[P_gas_constant]
-    gravity = _P[P_gravity]
-    heat_capacity_ratio = _P[P_heat_capacity_ratio]
     idle_fuel_rate = _P[P_idle_fuel_rate]
-    idle_speed = _P[P_idle_speed]
-    indicated_efficiency = _P[P_indicated_efficiency]
-    intake_manifold_volume = _P[P_intake_manifold_volume]
-    intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     road_grade = _u[U_road_grade]
-    rolling_coefficient = _P[P_rolling_coefficient]
-    rolling_speed_scale = _P[P_rolling_speed_scale]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
-    vehicle_mass = _P[P_vehicle_mass]
-    volumetric_efficiency = _P[P_volumetric_efficiency]
-    wheel_inertia = _P[P_wheel_inertia]
-    wheel_radius = _P[P_wheel_radius]
-    _c0 = gravity*vehicle_mass
-    _c1 = volumetric_efficiency/(gas_constant*intake_temperature)
-    _c2 = _c1/air_fuel_ratio
-    _c3 = 0.25*engine_displacement/math.pi
-    _c4 = _c3*drive_ratio*driveline_efficiency*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(_c2*fuel_heating_value*indicated_efficiency + 1.0))
-    _c5 = _c3*idle_speed*p_i
-    _c6 = p_i/ambient_pressure
-    _c7 = 1/heat_capacity_ratio
-    _c8 = 2.0*_c7
-    _c9 = psi_linear_ratio**_c8
-    _c10 = heat_capacity_ratio + 1.0
-    _c11 = _c10*_c7
-    _c12 = psi_linear_ratio**_c11
-    _c13 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c14 = (psi_linear_ratio < _c6)
-    _c15 = (2.0/_c10)**_c13
-    _c16 = (_c6 < _c15)
-    _c17 = _c2*_c5
-    _out[0] = -(_c0*rolling_coefficient*math.cos(road_grade)*math.tanh(v/rolling_speed_scale) + _c0*math.sin(road_grade) - _c4/wheel_radius + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(vehicle_mass + wheel_inertia/wheel_radius**2)
+    _c0 = 0.25*p_i/math.pi
+    _c1 = drive_ratio*(_c0*_d1 + _d2)
+    _c2 = _d9*p_i
+    _c3 = (psi_linear_ratio < _c2)
+    _c4 = (_d12 > _c2)
+    _c5 = _c0*_d22
+    _out[0] = -_d7*(-_c1*_d3 + _d0*math.sin(road_grade) + _d5*math.cos(road_grade)*math.tanh(_d4*v) + 0.5*_d6*v*abs(v) + brake_force)
     _out[1] = 0
-    _out[2] = (_c4 - driveshaft_stiffness*theta_d)/driveshaft_damping
-    _out[3] = gas_constant*intake_temperature*(A_eff*ambient_pressure*((-1.4142135623731*math.sqrt(_c13*(-_c12 + _c9))*(1.0 - _c6)/(psi_linear_ratio - 1.0)) if _c14 else (1.4142135623731*math.sqrt(_c13*(-((_c15**_c11) if _c16 else (_c12) if _c14 else (_c6**_c11)) + ((_c15**_c8) if _c16 else (_c9) if _c14 else (_c6**_c8))))))/math.sqrt(ambient_temperature*gas_constant) - _c1*_c5)/intake_manifold_volume
-    _out[4] = ((_c17) if (_c17 > idle_fuel_rate) else (idle_fuel_rate))
+    _out[2] = _d8*(_c1*driveline_efficiency - driveshaft_stiffness*theta_d)
+    _out[3] = _d21*(A_eff*_d19*((-1.4142135623731*_d10*(_c2 - 1.0)) if _c3 else (1.4142135623731*math.sqrt(-_d18*(((_d11) if _c4 else (_d13) if _c3 else (_c2**_d14)) - ((_d15) if _c4 else (_d16) if _c3 else (_c2**_d17)))))) - _c0*_d20)
+    _out[4] = ((_c5) if (_c5 > idle_fuel_rate) else (idle_fuel_rate))
+
+
+@numba.njit(cache=True)
+def fuel_rate_slipping(_x, _u, _P):
+    """The fuel flow alone in slipping. [kg/s]"""
+    _d22 = _P[D_22]
+    idle_fuel_rate = _P[P_idle_fuel_rate]
+    p_i = _x[X_p_i]
+    _c0 = 0.25*_d22*p_i/math.pi
+    return float(((_c0) if (_c0 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
 @numba.njit(cache=True)
 def drive_force_slipping(_x, _u, _P):
     """Drive force from rest net of the road load in slipping. [N]"""
-    air_fuel_ratio = _P[P_air_fuel_ratio]
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d2 = _P[D_2]
+    _d3 = _P[D_3]
     drive_ratio = _u[U_drive_ratio]
-    driveline_efficiency = _P[P_driveline_efficiency]
-    engine_displacement = _P[P_engine_displacement]
-    exhaust_pressure = _P[P_exhaust_pressure]
-    friction_mep_0 = _P[P_friction_mep_0]
-    friction_mep_1 = _P[P_friction_mep_1]
-    friction_mep_2 = _P[P_friction_mep_2]
-    fuel_heating_value = _P[P_fuel_heating_value]
-    gas_constant = _P[P_gas_constant]
-    gravity = _P[P_gravity]
-    idle_speed = _P[P_idle_speed]
-    indicated_efficiency = _P[P_indicated_efficiency]
-    intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
     road_grade = _u[U_road_grade]
-    vehicle_mass = _P[P_vehicle_mass]
-    volumetric_efficiency = _P[P_volumetric_efficiency]
-    wheel_radius = _P[P_wheel_radius]
-    return float(0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/(math.pi*wheel_radius) - gravity*vehicle_mass*math.sin(road_grade))
+    return float(-_d0*math.sin(road_grade) + _d3*drive_ratio*(0.25*_d1*p_i/math.pi + _d2))
 
 
 @numba.njit(cache=True)
 def switch_margin_slipping(_x, _u, _P):
     """slipping switches to locked where this rises through 0."""
-    air_fuel_ratio = _P[P_air_fuel_ratio]
+    _d1 = _P[D_1]
+    _d2 = _P[D_2]
+    _d23 = _P[D_23]
+    _d24 = _P[D_24]
+    _d25 = _P[D_25]
+    _d26 = _P[D_26]
+    _d8 = _P[D_8]
     brake_force = _u[U_brake_force]
-    clutch_slip_speed_ratio = _P[P_clutch_slip_speed_ratio]
     drive_ratio = _u[U_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
-    driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
-    engine_displacement = _P[P_engine_displacement]
-    exhaust_pressure = _P[P_exhaust_pressure]
-    friction_mep_0 = _P[P_friction_mep_0]
-    friction_mep_1 = _P[P_friction_mep_1]
-    friction_mep_2 = _P[P_friction_mep_2]
-    fuel_heating_value = _P[P_fuel_heating_value]
-    gas_constant = _P[P_gas_constant]
     idle_speed = _P[P_idle_speed]
-    indicated_efficiency = _P[P_indicated_efficiency]
-    intake_temperature = _P[P_intake_temperature]
     p_i = _x[X_p_i]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
-    volumetric_efficiency = _P[P_volumetric_efficiency]
-    wheel_radius = _P[P_wheel_radius]
-    _c0 = v/wheel_radius
-    _c1 = 1000.0*brake_force - drive_ratio*(_c0 + (0.25*drive_ratio*driveline_efficiency*engine_displacement*(-exhaust_pressure - friction_mep_0 - friction_mep_1*idle_speed - friction_mep_2*idle_speed**2 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/math.pi - driveshaft_stiffness*theta_d)/driveshaft_damping) + idle_speed
-    _c2 = -_c0*drive_ratio + clutch_slip_speed_ratio*idle_speed
-    return float(((-_c1) if (_c1 > _c2) else (-_c2)))
+    _c0 = 1000.0*brake_force
+    _c1 = _d23*v
+    _c2 = _c1 + _d8*(drive_ratio*driveline_efficiency*(0.25*_d1*p_i/math.pi + _d2) - driveshaft_stiffness*theta_d)
+    _c3 = _c1*drive_ratio
+    return float(((-_c0 + _c2*drive_ratio + _d24) if (_c3 - _d25 > -_c0 + _c2*drive_ratio - idle_speed) else (_c3 + _d26)))
 
 
 @numba.njit(cache=True)
@@ -315,96 +396,94 @@ def on_switch_slipping(_x, _P, _out):
 def rates_locked(_x, _u, _P, _out):
     """dx/dt while moving, then the fuel flow, in locked."""
     A_eff = _u[U_A_eff]
-    air_density = _P[P_air_density]
-    air_fuel_ratio = _P[P_air_fuel_ratio]
-    ambient_pressure = _P[P_ambient_pressure]
-    ambient_temperature = _P[P_ambient_temperature]
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d10 = _P[D_10]
+    _d11 = _P[D_11]
+    _d12 = _P[D_12]
+    _d13 = _P[D_13]
+    _d14 = _P[D_14]
+    _d15 = _P[D_15]
+    _d16 = _P[D_16]
+    _d17 = _P[D_17]
+    _d18 = _P[D_18]
+    _d19 = _P[D_19]
+    _d21 = _P[D_21]
+    _d23 = _P[D_23]
+    _d27 = _P[D_27]
+    _d28 = _P[D_28]
+    _d29 = _P[D_29]
+    _d30 = _P[D_30]
+    _d31 = _P[D_31]
+    _d4 = _P[D_4]
+    _d5 = _P[D_5]
+    _d6 = _P[D_6]
+    _d7 = _P[D_7]
+    _d9 = _P[D_9]
     brake_force = _u[U_brake_force]
-    drag_coefficient = _P[P_drag_coefficient]
     drive_ratio = _u[U_drive_ratio]
-    driveline_efficiency = _P[P_driveline_efficiency]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     engine_displacement = _P[P_engine_displacement]
-    engine_inertia = _P[P_engine_inertia]
-    exhaust_pressure = _P[P_exhaust_pressure]
-    friction_mep_0 = _P[P_friction_mep_0]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
-    frontal_area = _P[P_frontal_area]
-    fuel_heating_value = _P[P_fuel_heating_value]
-    gas_constant = _P[P_gas_constant]
-    gravity = _P[P_gravity]
-    heat_capacity_ratio = _P[P_heat_capacity_ratio]
     idle_fuel_rate = _P[P_idle_fuel_rate]
-    indicated_efficiency = _P[P_indicated_efficiency]
-    intake_manifold_volume = _P[P_intake_manifold_volume]
-    intake_temperature = _P[P_intake_temperature]
     omega_e = _x[X_omega_e]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     road_grade = _u[U_road_grade]
-    rolling_coefficient = _P[P_rolling_coefficient]
-    rolling_speed_scale = _P[P_rolling_speed_scale]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
-    vehicle_mass = _P[P_vehicle_mass]
-    volumetric_efficiency = _P[P_volumetric_efficiency]
-    wheel_inertia = _P[P_wheel_inertia]
-    wheel_radius = _P[P_wheel_radius]
-    _c0 = gravity*vehicle_mass
-    _c1 = 1/wheel_radius
-    _c2 = 1/drive_ratio
-    _c3 = _c1*v - _c2*omega_e
-    _c4 = -_c3*driveshaft_damping + driveshaft_stiffness*theta_d
-    _c5 = 0.25*engine_displacement/math.pi
-    _c6 = volumetric_efficiency/(gas_constant*intake_temperature)
-    _c7 = _c6/air_fuel_ratio
-    _c8 = _c5*p_i
-    _c9 = _c8*omega_e
-    _c10 = p_i/ambient_pressure
-    _c11 = 1/heat_capacity_ratio
-    _c12 = 2.0*_c11
-    _c13 = psi_linear_ratio**_c12
-    _c14 = heat_capacity_ratio + 1.0
-    _c15 = _c11*_c14
-    _c16 = psi_linear_ratio**_c15
-    _c17 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c18 = (psi_linear_ratio < _c10)
-    _c19 = (2.0/_c14)**_c17
-    _c20 = (_c10 < _c19)
-    _c21 = _c7*_c9
-    _out[0] = -(_c0*rolling_coefficient*math.cos(road_grade)*math.tanh(v/rolling_speed_scale) + _c0*math.sin(road_grade) - _c1*_c4 + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(vehicle_mass + wheel_inertia/wheel_radius**2)
-    _out[1] = -(_c2*_c4/driveline_efficiency + _c5*(exhaust_pressure + friction_mep_0 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) - _c8*(_c7*fuel_heating_value*indicated_efficiency + 1.0))/engine_inertia
-    _out[2] = -_c3
-    _out[3] = gas_constant*intake_temperature*(A_eff*ambient_pressure*((-1.4142135623731*math.sqrt(_c17*(_c13 - _c16))*(1.0 - _c10)/(psi_linear_ratio - 1.0)) if _c18 else (1.4142135623731*math.sqrt(_c17*(((_c19**_c12) if _c20 else (_c13) if _c18 else (_c10**_c12)) - ((_c19**_c15) if _c20 else (_c16) if _c18 else (_c10**_c15))))))/math.sqrt(ambient_temperature*gas_constant) - _c6*_c9)/intake_manifold_volume
-    _out[4] = ((_c21) if (_c21 > idle_fuel_rate) else (idle_fuel_rate))
+    _c0 = 1/drive_ratio
+    _c1 = -_c0*omega_e + _d23*v
+    _c2 = -_c1*driveshaft_damping + driveshaft_stiffness*theta_d
+    _c3 = 0.25/math.pi
+    _c4 = _c3*p_i
+    _c5 = _c4*omega_e
+    _c6 = _d9*p_i
+    _c7 = (psi_linear_ratio < _c6)
+    _c8 = (_d12 > _c6)
+    _c9 = _c5*_d31
+    _out[0] = -_d7*(-_c2*_d23 + _d0*math.sin(road_grade) + _d5*math.cos(road_grade)*math.tanh(_d4*v) + 0.5*_d6*v*abs(v) + brake_force)
+    _out[1] = -_d29*(_c0*_c2*_d27 + _c3*engine_displacement*(_d28 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) - _c4*_d1)
+    _out[2] = -_c1
+    _out[3] = _d21*(A_eff*_d19*((-1.4142135623731*_d10*(_c6 - 1.0)) if _c7 else (1.4142135623731*math.sqrt(-_d18*(((_d11) if _c8 else (_d13) if _c7 else (_c6**_d14)) - ((_d15) if _c8 else (_d16) if _c7 else (_c6**_d17)))))) - _c5*_d30)
+    _out[4] = ((_c9) if (_c9 > idle_fuel_rate) else (idle_fuel_rate))
+
+
+@numba.njit(cache=True)
+def fuel_rate_locked(_x, _u, _P):
+    """The fuel flow alone in locked. [kg/s]"""
+    _d31 = _P[D_31]
+    idle_fuel_rate = _P[P_idle_fuel_rate]
+    omega_e = _x[X_omega_e]
+    p_i = _x[X_p_i]
+    _c0 = 0.25*_d31*omega_e*p_i/math.pi
+    return float(((_c0) if (_c0 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
 @numba.njit(cache=True)
 def drive_force_locked(_x, _u, _P):
     """Drive force from rest net of the road load in locked. [N]"""
+    _d0 = _P[D_0]
+    _d23 = _P[D_23]
     drive_ratio = _u[U_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
-    gravity = _P[P_gravity]
     omega_e = _x[X_omega_e]
     road_grade = _u[U_road_grade]
     theta_d = _x[X_theta_d]
-    vehicle_mass = _P[P_vehicle_mass]
-    wheel_radius = _P[P_wheel_radius]
-    return float(-gravity*vehicle_mass*math.sin(road_grade) + (driveshaft_stiffness*theta_d + driveshaft_damping*omega_e/drive_ratio)/wheel_radius)
+    return float(-_d0*math.sin(road_grade) + _d23*(driveshaft_stiffness*theta_d + driveshaft_damping*omega_e/drive_ratio))
 
 
 @numba.njit(cache=True)
 def switch_margin_locked(_x, _u, _P):
     """locked switches to slipping where this rises through 0."""
-    clutch_slip_speed_ratio = _P[P_clutch_slip_speed_ratio]
+    _d23 = _P[D_23]
+    _d25 = _P[D_25]
     drive_ratio = _u[U_drive_ratio]
-    idle_speed = _P[P_idle_speed]
     v = _x[X_v]
-    wheel_radius = _P[P_wheel_radius]
-    return float(clutch_slip_speed_ratio*idle_speed - drive_ratio*v/wheel_radius)
+    return float(-_d23*drive_ratio*v + _d25)
 
 
 @numba.njit(cache=True)
@@ -421,6 +500,20 @@ def on_switch_locked(_x, _P, _out):
 
 
 @numba.njit(cache=True)
+def wheel_force(_v, _a, _grade, _P):
+    """The force at the wheels for acceleration _a at speed _v on grade _grade (HybridRules.wheel_force). [N]"""
+    _d0 = _P[D_0]
+    _d32 = _P[D_32]
+    _d4 = _P[D_4]
+    _d5 = _P[D_5]
+    _d6 = _P[D_6]
+    accel = _a
+    road_grade = _grade
+    v = _v
+    return float(_d0*math.sin(road_grade) + _d32*accel + _d5*math.cos(road_grade)*math.tanh(_d4*v) + 0.5*_d6*v*abs(v))
+
+
+@numba.njit(cache=True)
 def rates(state, _x, _u, _P, _out):
     """rates_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -429,6 +522,18 @@ def rates(state, _x, _u, _P, _out):
         rates_slipping(_x, _u, _P, _out)
     elif state == 2:
         rates_locked(_x, _u, _P, _out)
+
+
+@numba.njit(cache=True)
+def fuel_rate(state, _x, _u, _P):
+    """fuel_rate_<name> of the driveline state with index ``state``."""
+    if state == 0:
+        return fuel_rate_open(_x, _u, _P)
+    elif state == 1:
+        return fuel_rate_slipping(_x, _u, _P)
+    elif state == 2:
+        return fuel_rate_locked(_x, _u, _P)
+    return 0.0
 
 
 @numba.njit(cache=True)

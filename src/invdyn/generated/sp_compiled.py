@@ -2,7 +2,8 @@
 
 Scalar forward equations of every driveline state and the forward kernel of
 :mod:`invdyn.forward_kernel`, compiled by numba (arrays indexed by the named indices below;
-:func:`invdyn.forward_kernel.param_vector` builds the parameter array).
+:func:`invdyn.forward_kernel.param_vector` builds the parameter array, the parameters
+followed by the derived ones that ``derive`` fills).
 """
 import math  # noqa: F401
 
@@ -61,19 +62,46 @@ P_throttle_area_max = 33
 P_psi_linear_ratio = 34
 P_idle_fuel_rate = 35
 P_fuel_density = 36
+N_PARAMS = 37
+N_DERIVED = 28
+D_0 = 37
+D_1 = 38
+D_2 = 39
+D_3 = 40
+D_4 = 41
+D_5 = 42
+D_6 = 43
+D_7 = 44
+D_8 = 45
+D_9 = 46
+D_10 = 47
+D_11 = 48
+D_12 = 49
+D_13 = 50
+D_14 = 51
+D_15 = 52
+D_16 = 53
+D_17 = 54
+D_18 = 55
+D_19 = 56
+D_20 = 57
+D_21 = 58
+D_22 = 59
+D_23 = 60
+D_24 = 61
+D_25 = 62
+D_26 = 63
+D_27 = 64
 
 
-@numba.njit(cache=True)
-def rates_engaged(_x, _u, _P, _out):
-    """dx/dt while moving, then the fuel flow, in engaged."""
-    A_eff = _u[U_A_eff]
+@numba.njit(cache=True, error_model='numpy')
+def derive(_P):
+    """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_density = _P[P_air_density]
     air_fuel_ratio = _P[P_air_fuel_ratio]
     ambient_pressure = _P[P_ambient_pressure]
     ambient_temperature = _P[P_ambient_temperature]
-    brake_force = _u[U_brake_force]
     drag_coefficient = _P[P_drag_coefficient]
-    drive_ratio = _u[U_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
     engine_displacement = _P[P_engine_displacement]
     engine_inertia = _P[P_engine_inertia]
@@ -86,75 +114,149 @@ def rates_engaged(_x, _u, _P, _out):
     gas_constant = _P[P_gas_constant]
     gravity = _P[P_gravity]
     heat_capacity_ratio = _P[P_heat_capacity_ratio]
-    idle_fuel_rate = _P[P_idle_fuel_rate]
     idle_speed = _P[P_idle_speed]
     indicated_efficiency = _P[P_indicated_efficiency]
     intake_manifold_volume = _P[P_intake_manifold_volume]
     intake_temperature = _P[P_intake_temperature]
     launch_slip_width = _P[P_launch_slip_width]
-    p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _u[U_road_grade]
     rolling_coefficient = _P[P_rolling_coefficient]
     rolling_speed_scale = _P[P_rolling_speed_scale]
-    v = _x[X_v]
     vehicle_mass = _P[P_vehicle_mass]
     volumetric_efficiency = _P[P_volumetric_efficiency]
     wheel_inertia = _P[P_wheel_inertia]
     wheel_radius = _P[P_wheel_radius]
-    _c0 = wheel_radius**(-2)
-    _c1 = drive_ratio/wheel_radius
-    _c2 = _c1*v
-    _c3 = _c2 - idle_speed
-    _c4 = math.sqrt(_c3**2 + launch_slip_width**2)
-    _c5 = gravity*vehicle_mass
+    _c0 = 1/wheel_radius
+    _c1 = launch_slip_width**2
+    _c2 = wheel_radius**(-2)
+    _c3 = gravity*vehicle_mass
+    _c4 = exhaust_pressure + friction_mep_0
+    _c5 = 1/air_fuel_ratio
     _c6 = volumetric_efficiency/(gas_constant*intake_temperature)
-    _c7 = _c6/air_fuel_ratio
-    _c8 = _c2 + _c4 + idle_speed
-    _c9 = engine_displacement/math.pi
-    _c10 = 0.125*_c8*_c9*p_i
-    _c11 = p_i/ambient_pressure
-    _c12 = 1/heat_capacity_ratio
-    _c13 = 2.0*_c12
-    _c14 = psi_linear_ratio**_c13
-    _c15 = heat_capacity_ratio + 1.0
-    _c16 = _c12*_c15
-    _c17 = psi_linear_ratio**_c16
-    _c18 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
-    _c19 = (psi_linear_ratio < _c11)
-    _c20 = (2.0/_c15)**_c18
-    _c21 = (_c11 < _c20)
-    _c22 = _c10*_c7
-    _out[0] = -(-0.25*_c1*_c9*driveline_efficiency*(-0.25*_c8**2*friction_mep_2 - 0.5*_c8*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(_c7*fuel_heating_value*indicated_efficiency + 1.0)) + _c5*rolling_coefficient*math.cos(road_grade)*math.tanh(v/rolling_speed_scale) + _c5*math.sin(road_grade) + 0.5*air_density*drag_coefficient*frontal_area*v*abs(v) + brake_force)/(0.5*_c0*drive_ratio**2*driveline_efficiency*engine_inertia*(_c3/_c4 + 1) + _c0*wheel_inertia + vehicle_mass)
-    _out[1] = gas_constant*intake_temperature*(A_eff*ambient_pressure*((-1.4142135623731*math.sqrt(_c18*(_c14 - _c17))*(1.0 - _c11)/(psi_linear_ratio - 1.0)) if _c19 else (1.4142135623731*math.sqrt(_c18*(((_c20**_c13) if _c21 else (_c14) if _c19 else (_c11**_c13)) - ((_c20**_c16) if _c21 else (_c17) if _c19 else (_c11**_c16))))))/math.sqrt(ambient_temperature*gas_constant) - _c10*_c6)/intake_manifold_volume
-    _out[2] = ((_c22) if (_c22 > idle_fuel_rate) else (idle_fuel_rate))
+    _c7 = 1/heat_capacity_ratio
+    _c8 = 2.0*_c7
+    _c9 = psi_linear_ratio**_c8
+    _c10 = heat_capacity_ratio + 1.0
+    _c11 = _c10*_c7
+    _c12 = psi_linear_ratio**_c11
+    _c13 = heat_capacity_ratio/(heat_capacity_ratio - 1.0)
+    _c14 = (2.0/_c10)**_c13
+    _c15 = _c6*engine_displacement
+    _c16 = idle_speed + math.sqrt(_c1 + idle_speed**2)
+    _P[D_0] = _c0
+    _P[D_1] = -idle_speed
+    _P[D_2] = _c1
+    _P[D_3] = _c2*driveline_efficiency*engine_inertia
+    _P[D_4] = _c2*wheel_inertia + vehicle_mass
+    _P[D_5] = _c3
+    _P[D_6] = 0.5*idle_speed
+    _P[D_7] = _c4
+    _P[D_8] = engine_displacement*(_c5*_c6*fuel_heating_value*indicated_efficiency + 1.0)
+    _P[D_9] = _c0*driveline_efficiency
+    _P[D_10] = 1/rolling_speed_scale
+    _P[D_11] = _c3*rolling_coefficient
+    _P[D_12] = air_density*drag_coefficient*frontal_area
+    _P[D_13] = 1/ambient_pressure
+    _P[D_14] = -math.sqrt(_c13*(-_c12 + _c9))/(psi_linear_ratio - 1.0)
+    _P[D_15] = _c14**_c11
+    _P[D_16] = _c14
+    _P[D_17] = _c12
+    _P[D_18] = _c11
+    _P[D_19] = _c14**_c8
+    _P[D_20] = _c9
+    _P[D_21] = _c8
+    _P[D_22] = _c13
+    _P[D_23] = ambient_pressure/math.sqrt(ambient_temperature*gas_constant)
+    _P[D_24] = _c15
+    _P[D_25] = gas_constant*intake_temperature/intake_manifold_volume
+    _P[D_26] = _c15*_c5
+    _P[D_27] = -0.25*engine_displacement*(0.25*_c16**2*friction_mep_2 + 0.5*_c16*friction_mep_1 + _c4)/math.pi
+
+
+@numba.njit(cache=True)
+def rates_engaged(_x, _u, _P, _out):
+    """dx/dt while moving, then the fuel flow, in engaged."""
+    A_eff = _u[U_A_eff]
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d10 = _P[D_10]
+    _d11 = _P[D_11]
+    _d12 = _P[D_12]
+    _d13 = _P[D_13]
+    _d14 = _P[D_14]
+    _d15 = _P[D_15]
+    _d16 = _P[D_16]
+    _d17 = _P[D_17]
+    _d18 = _P[D_18]
+    _d19 = _P[D_19]
+    _d2 = _P[D_2]
+    _d20 = _P[D_20]
+    _d21 = _P[D_21]
+    _d22 = _P[D_22]
+    _d23 = _P[D_23]
+    _d24 = _P[D_24]
+    _d25 = _P[D_25]
+    _d26 = _P[D_26]
+    _d3 = _P[D_3]
+    _d4 = _P[D_4]
+    _d5 = _P[D_5]
+    _d6 = _P[D_6]
+    _d7 = _P[D_7]
+    _d8 = _P[D_8]
+    _d9 = _P[D_9]
+    brake_force = _u[U_brake_force]
+    drive_ratio = _u[U_drive_ratio]
+    engine_displacement = _P[P_engine_displacement]
+    friction_mep_1 = _P[P_friction_mep_1]
+    friction_mep_2 = _P[P_friction_mep_2]
+    idle_fuel_rate = _P[P_idle_fuel_rate]
+    p_i = _x[X_p_i]
+    psi_linear_ratio = _P[P_psi_linear_ratio]
+    road_grade = _u[U_road_grade]
+    v = _x[X_v]
+    _c0 = _d0*drive_ratio*v
+    _c1 = _c0 + _d1
+    _c2 = math.sqrt(_c1**2 + _d2)
+    _c3 = 0.5*_c0 + 0.5*_c2 + _d6
+    _c4 = 0.25/math.pi
+    _c5 = _c3*_c4*p_i
+    _c6 = _d13*p_i
+    _c7 = (psi_linear_ratio < _c6)
+    _c8 = (_d16 > _c6)
+    _c9 = _c5*_d26
+    _out[0] = -(-_c4*_d9*drive_ratio*(_d8*p_i - engine_displacement*(_c3**2*friction_mep_2 + _c3*friction_mep_1 + _d7)) + _d11*math.cos(road_grade)*math.tanh(_d10*v) + 0.5*_d12*v*abs(v) + _d5*math.sin(road_grade) + brake_force)/(0.5*_d3*drive_ratio**2*(_c1/_c2 + 1) + _d4)
+    _out[1] = _d25*(A_eff*_d23*((-1.4142135623731*_d14*(_c6 - 1.0)) if _c7 else (1.4142135623731*math.sqrt(-_d22*(((_d15) if _c8 else (_d17) if _c7 else (_c6**_d18)) - ((_d19) if _c8 else (_d20) if _c7 else (_c6**_d21)))))) - _c5*_d24)
+    _out[2] = ((_c9) if (_c9 > idle_fuel_rate) else (idle_fuel_rate))
+
+
+@numba.njit(cache=True)
+def fuel_rate_engaged(_x, _u, _P):
+    """The fuel flow alone in engaged. [kg/s]"""
+    _d0 = _P[D_0]
+    _d1 = _P[D_1]
+    _d2 = _P[D_2]
+    _d26 = _P[D_26]
+    _d6 = _P[D_6]
+    drive_ratio = _u[U_drive_ratio]
+    idle_fuel_rate = _P[P_idle_fuel_rate]
+    p_i = _x[X_p_i]
+    v = _x[X_v]
+    _c0 = _d0*drive_ratio*v
+    _c1 = 0.25*_d26*p_i*(0.5*_c0 + _d6 + 0.5*math.sqrt(_d2 + (_c0 + _d1)**2))/math.pi
+    return float(((_c1) if (_c1 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
 @numba.njit(cache=True)
 def drive_force_engaged(_x, _u, _P):
     """Drive force from rest net of the road load in engaged. [N]"""
-    air_fuel_ratio = _P[P_air_fuel_ratio]
+    _d27 = _P[D_27]
+    _d5 = _P[D_5]
+    _d8 = _P[D_8]
+    _d9 = _P[D_9]
     drive_ratio = _u[U_drive_ratio]
-    driveline_efficiency = _P[P_driveline_efficiency]
-    engine_displacement = _P[P_engine_displacement]
-    exhaust_pressure = _P[P_exhaust_pressure]
-    friction_mep_0 = _P[P_friction_mep_0]
-    friction_mep_1 = _P[P_friction_mep_1]
-    friction_mep_2 = _P[P_friction_mep_2]
-    fuel_heating_value = _P[P_fuel_heating_value]
-    gas_constant = _P[P_gas_constant]
-    gravity = _P[P_gravity]
-    idle_speed = _P[P_idle_speed]
-    indicated_efficiency = _P[P_indicated_efficiency]
-    intake_temperature = _P[P_intake_temperature]
-    launch_slip_width = _P[P_launch_slip_width]
     p_i = _x[X_p_i]
     road_grade = _u[U_road_grade]
-    vehicle_mass = _P[P_vehicle_mass]
-    volumetric_efficiency = _P[P_volumetric_efficiency]
-    wheel_radius = _P[P_wheel_radius]
-    _c0 = idle_speed + math.sqrt(idle_speed**2 + launch_slip_width**2)
-    return float(0.25*drive_ratio*driveline_efficiency*engine_displacement*(-0.25*_c0**2*friction_mep_2 - 0.5*_c0*friction_mep_1 - exhaust_pressure - friction_mep_0 + p_i*(1.0 + fuel_heating_value*indicated_efficiency*volumetric_efficiency/(air_fuel_ratio*gas_constant*intake_temperature)))/(math.pi*wheel_radius) - gravity*vehicle_mass*math.sin(road_grade))
+    return float(-_d5*math.sin(road_grade) + _d9*drive_ratio*(_d27 + 0.25*_d8*p_i/math.pi))
 
 
 @numba.njit(cache=True)
@@ -173,10 +275,32 @@ def on_switch_engaged(_x, _P, _out):
 
 
 @numba.njit(cache=True)
+def wheel_force(_v, _a, _grade, _P):
+    """The force at the wheels for acceleration _a at speed _v on grade _grade (HybridRules.wheel_force). [N]"""
+    _d10 = _P[D_10]
+    _d11 = _P[D_11]
+    _d12 = _P[D_12]
+    _d4 = _P[D_4]
+    _d5 = _P[D_5]
+    accel = _a
+    road_grade = _grade
+    v = _v
+    return float(_d11*math.cos(road_grade)*math.tanh(_d10*v) + 0.5*_d12*v*abs(v) + _d4*accel + _d5*math.sin(road_grade))
+
+
+@numba.njit(cache=True)
 def rates(state, _x, _u, _P, _out):
     """rates_<name> of the driveline state with index ``state``."""
     if state == 0:
         rates_engaged(_x, _u, _P, _out)
+
+
+@numba.njit(cache=True)
+def fuel_rate(state, _x, _u, _P):
+    """fuel_rate_<name> of the driveline state with index ``state``."""
+    if state == 0:
+        return fuel_rate_engaged(_x, _u, _P)
+    return 0.0
 
 
 @numba.njit(cache=True)
