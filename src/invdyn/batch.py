@@ -89,8 +89,9 @@ _SHORTEST_GEAR_HOLD = sp.SHORTEST_GEAR_HOLD   # [s] sp.select_gear's hold before
 
 # ----------------------------------------------------------------------------- the model's code
 # Every equation of SP comes from codegen: the modes ``traction`` and ``braking`` of
-# generated/sp_inverse_compiled.py and the fuel flow of generated/sp_compiled.py, on one
-# parameter row per case (their PARAMS order, read through their named indices).
+# generated/sp_inverse_compiled.py, the fuel flow and the wheel force of generated/sp_compiled.py,
+# each module on its own parameter row per case (its PARAMS and derived parameters, read
+# through its named indices).
 # (tests/test_sweep_batch.py checks that these are SP's modes and that both modules agree)
 _TRACTION, _BRAKING = "traction", "braking"
 #: p_i and A_eff in the output of traction_solve (its solved states, then its inputs)
@@ -926,8 +927,7 @@ def _result_from_trace(grid: BatchGrid, P: sp.SPParams, trace, counts, substeps:
     gear = gear.astype(int)
     t, dt, a = grid.t, grid.dt, grid.a
     omega_e = sp.engine_speed_at(v, sp.total_ratio(gear, P), P)[0]
-    base_mass = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
-    F_wheel = np.where(gear > 0, base_mass * accel + sp.road_load(v, 0.0, P)[0] + brake_force, 0.0)
+    F_wheel = np.where(gear > 0, sp.MODEL.hybrid.wheel_force(v, accel, 0.0, P) + brake_force, 0.0)
     fuel = sp.fuel_rate(omega_e, p_i, P)
     fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel[1:] + fuel[:-1]) * dt)])
     distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
