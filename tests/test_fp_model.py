@@ -130,7 +130,7 @@ def test_relative_degrees_and_eta():
     x, u = fp.nominal(P)
     for rhs in (fp.rhs_locked, fp.rhs_slipping):
         d = rhs(x, {**u, "brake_force": 1.0}, P)["v"] - rhs(x, u, P)["v"]
-        assert d == pytest.approx(-1.0 / fp.wheel_mass(P), rel=1e-6)
+        assert d == pytest.approx(-1.0 / sp.wheel_mass(P), rel=1e-6)
 
 
 def test_traction_zero_dynamics_eigenvalue_is_minus_k_over_c():

@@ -102,7 +102,8 @@ _A_MIN, _A_MAX = _inv.P_throttle_area_min, _inv.P_throttle_area_max
 _P_AMB, _HOLD, _FINAL_DRIVE = _inv.P_ambient_pressure, _inv.P_brake_hold_force, _inv.P_final_drive_ratio
 _DECLUTCH = _inv.P_declutch_speed
 #: rows of a case's scratch array ``S`` (the generated functions work on arrays)
-_X, _HT, _HB, _OUT, _U = range(5)
+_N_SCRATCH_ROWS = 5
+_X, _HT, _HB, _OUT, _U = range(_N_SCRATCH_ROWS)
 _SCRATCH_WIDTH = max(len(_inv.STATES), len(_inv.TRACTION_HELD), len(_inv.BRAKING_HELD), len(_fwd.INPUTS), 2)
 
 
@@ -324,7 +325,7 @@ def _march(pp, pf, idle, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1
         declutch = P[_DECLUTCH]
         a_min, a_max, pa = P[_A_MIN], P[_A_MAX], P[_P_AMB]
         Y = np.zeros((1, 3))                # the reference and scratch rows the generated code works on
-        S = np.zeros((5, _SCRATCH_WIDTH))
+        S = np.zeros((_N_SCRATCH_ROWS, _SCRATCH_WIDTH))
         sat_sub = 8 * substeps
         # the driver's wish from v_d, not a blend, and whether he brakes to a stop (as
         # sp.brakes_to_a_stop: v_d comes to rest before he wants drive again, and he does not

@@ -119,10 +119,8 @@ class SPForwardStepper(ForwardStepper):
         v, p, fuel, dist = self.x
         A_eff, brake_force, gear, grade = self.inputs
         omega = float(sp.engine_speed(v, gear, P)[0])
-        road = float(sp.road_load(v, grade, P)[0])
         accel = float(sp.acceleration(v, p, gear, brake_force, P, grade))
-        base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
-        wheel = base * accel + road + (brake_force if v > 0.0 or accel != 0.0 else 0.0) if gear > 0 else 0.0
+        wheel = float(sp.wheel_force(v, accel, grade, P)) + (brake_force if v > 0.0 or accel != 0.0 else 0.0) if gear > 0 else 0.0
         return {"v": float(v), "omega_e": omega, "p_i": float(p), "fuel_rate": float(sp.fuel_rate(omega, p, P)),
                 "fuel_mass": float(fuel), "distance": float(dist), "F_wheel": float(wheel)}
 

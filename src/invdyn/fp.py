@@ -84,10 +84,6 @@ class FPParams(SPParams):
 
 
 # ----------------------------------------------------------------------------- building blocks
-def wheel_mass(P: SPParams):
-    """Vehicle mass plus the wheel inertia seen at the contact patch, m_w. [kg]"""
-    return P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
-
 
 def twist_rate_locked(x, drive_ratio, P: FPParams):
     """Driveshaft twist rate with the clutch locked, omega_e / i - v / r (i > 0). [rad/s]"""
@@ -171,7 +167,7 @@ def _road_ops(ops):
 
 def _vehicle_rate(v, T_s, brake_force, road_grade, P, ops):
     road, _ = sp.road_load(v, road_grade, P, _road_ops(ops))
-    return (T_s / P.wheel_radius - road - brake_force) / wheel_mass(P)
+    return (T_s / P.wheel_radius - road - brake_force) / sp.wheel_mass(P)
 
 
 # ----------------------------------------------------------------------------- model equations
@@ -229,7 +225,7 @@ def acceleration(x, u, clutch: str, P: FPParams):
     road, _ = sp.road_load(x["v"], u.get("road_grade", 0.0), P)
     net = T_s / P.wheel_radius - road
     moving = (np.asarray(x["v"]) > 0.0) | (net > u["brake_force"])
-    return np.where(moving, (net - u["brake_force"]) / wheel_mass(P), 0.0)
+    return np.where(moving, (net - u["brake_force"]) / sp.wheel_mass(P), 0.0)
 
 
 def idle_state(P: FPParams):
@@ -360,7 +356,7 @@ def _locked_shift(x, ratio_old, ratio_new, P: FPParams) -> dict:
     # the brake and the road load (grade included) are the same before and after, and so is v':
     # its terms cancel in the residual, so it is taken on level road with the brake off
     rates = rhs_locked(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio_old, "road_grade": 0.0}, P)
-    accel = T_s / r / wheel_mass(P) - float(sp.road_load(v, 0.0, P)[0]) / wheel_mass(P)
+    accel = T_s / r / sp.wheel_mass(P) - float(sp.road_load(v, 0.0, P)[0]) / sp.wheel_mass(P)
     dT_s = k * float(rates["theta_d"]) + c * (float(rates["omega_e"]) / ratio_old - accel / r)
 
     def residual(w):

@@ -604,7 +604,7 @@ def _fp_terms(ctx: _Context) -> list[Term]:
              uses=[(w, p), (idle, p)]),
         Term("F_road", "road load: drag, rolling resistance, grade (`sp.road_load`)", "N",
              sp_model.road_load(v, u["road_grade"], P, SYMBOLIC)[0], (v,)),
-        Term("m_w", "vehicle mass plus wheel inertia at the contact patch (`fp.wheel_mass`)", "kg", fp.wheel_mass(P)),
+        Term("m_w", "vehicle mass plus wheel inertia at the contact patch (`sp.wheel_mass`)", "kg", sp_model.wheel_mass(P)),
         Term("T_s", "shaft torque at the wheels, clutch locked (`fp.shaft_torque_locked`)", "N.m",
              fp.shaft_torque_locked(x, i, P)),
     ]

@@ -234,9 +234,8 @@ def effective_mass_at(v, drive_ratio, P: SPParams, ops=NUMERIC):
     """
     ratio = drive_ratio / P.wheel_radius
     _, d1, d2 = engine_speed_at(v, drive_ratio, P, ops)
-    base = P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
     coupling = P.engine_inertia * P.driveline_efficiency * ratio
-    return base + coupling * d1, coupling * d2
+    return wheel_mass(P) + coupling * d1, coupling * d2
 
 
 #: the road grade limit [rad] the models accept (atan 0.3, a 30 % grade: steeper than any road
@@ -259,11 +258,16 @@ def road_load(v, road_grade, P: SPParams, ops=NUMERIC):
     return force, dforce
 
 
+def wheel_mass(P: SPParams):
+    """Vehicle mass plus the wheel inertia seen at the contact patch, m_w. [kg]"""
+    return P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2
+
+
 def wheel_force(v, accel, road_grade, P: SPParams, ops=NUMERIC):
     """The force at the wheels that gives the vehicle the acceleration ``accel`` [m/s2] at speed
     v on the grade [rad]: its mass with the wheels' inertia, plus the road load, the engine's
     inertia aside (so also the driver's demand: he wants drive where this is positive). [N]"""
-    return (P.vehicle_mass + P.wheel_inertia / P.wheel_radius**2) * accel + road_load(v, road_grade, P, ops)[0]
+    return wheel_mass(P) * accel + road_load(v, road_grade, P, ops)[0]
 
 
 def traction_force(v, p_i, gear, P: SPParams):
