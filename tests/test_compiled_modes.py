@@ -76,7 +76,7 @@ def test_every_mode_compiled_equals_its_numpy_function(name, which):
         Y_arr = np.array(Y, dtype=float)
         for mode in model.modes:
             meta = compiled.MODES[mode.name]
-            h = np.array([values.get(n, 0.0) for n in meta["held"]], dtype=float)
+            h = np.array([values.get(n, 0.0) for n in compiled.HELD], dtype=float)
             held = {n: values.get(n, 0.0) for n in meta["held"]}
             for fn in FUNCTIONS:
                 reference = getattr(numpy_gen, f"{mode.name}_{fn}", None)

@@ -104,3 +104,5 @@ def test_committed_generated_code_is_current(model):
     assert codegen.inverse_compiled_path(model).read_text() == codegen.generate_inverse_compiled_source(model)
     if model.driveline:     # and the compiled forward equations with the forward kernel
         assert codegen.compiled_path(model).read_text() == codegen.generate_compiled_source(model)
+    if model.driveline and model.hybrid is not None:    # and the compiled hybrid inverse
+        assert codegen.engine_path(model).read_text() == codegen.generate_engine_source(model)

@@ -104,7 +104,7 @@ _DECLUTCH = _inv.P_declutch_speed
 #: rows of a case's scratch array ``S`` (the generated functions work on arrays)
 _N_SCRATCH_ROWS = 5
 _X, _HT, _HB, _OUT, _U = range(_N_SCRATCH_ROWS)
-_SCRATCH_WIDTH = max(len(_inv.STATES), len(_inv.TRACTION_HELD), len(_inv.BRAKING_HELD), len(_fwd.INPUTS), 2)
+_SCRATCH_WIDTH = max(len(_inv.STATES), len(_inv.HELD), len(_fwd.INPUTS), 2)
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -119,19 +119,19 @@ def _at(v, p, S):
 @numba.njit(cache=True, fastmath=True)
 def _traction_held(ratio, S):
     h = S[_HT]
-    h[_inv.H_traction_brake_force] = 0.0
-    h[_inv.H_traction_drive_ratio] = ratio
-    h[_inv.H_traction_road_grade] = 0.0         # level road: a grade runs on the walker
-    h[_inv.H_traction_road_grade_d1] = 0.0
+    h[_inv.H_brake_force] = 0.0
+    h[_inv.H_drive_ratio] = ratio
+    h[_inv.H_road_grade] = 0.0         # level road: a grade runs on the walker
+    h[_inv.H_road_grade_d1] = 0.0
     return h
 
 
 @numba.njit(cache=True, fastmath=True)
 def _braking_held(area, ratio, S):
     h = S[_HB]
-    h[_inv.H_braking_A_eff] = area
-    h[_inv.H_braking_drive_ratio] = ratio
-    h[_inv.H_braking_road_grade] = 0.0
+    h[_inv.H_A_eff] = area
+    h[_inv.H_drive_ratio] = ratio
+    h[_inv.H_road_grade] = 0.0
     return h
 
 

@@ -33,9 +33,9 @@ from sympy.matrices.utilities import dotprodsimp
 from sympy.printing.numpy import NumPyPrinter
 from sympy.printing.pycode import PythonCodePrinter
 
-from . import forward_kernel
+from . import engine, forward_kernel
 from .inversion import ModeAnalysis, analyse
-from .modeldef import ModelDefinition, SymbolicParams
+from .modeldef import CLUTCH_STATES, ModelDefinition, SymbolicParams
 from .ops import SYMBOLIC
 from .registry import REGISTRY
 
@@ -279,7 +279,8 @@ def _by_state(kind: str, args: str, states: list[str], returns: bool) -> str:
 def generate_compiled_source(model: ModelDefinition) -> str:
     """The text of the compiled forward module of a model with a driveline (deterministic): per
     driveline state its rates with the fuel flow, the fuel flow alone, its drive force from rest, its lock-up margin
-    and reset; the same chosen by state index; and :mod:`invdyn.forward_kernel`'s kernel."""
+    and reset; the same chosen by state index; :mod:`invdyn.forward_kernel`'s kernel; and a power
+    train's gear-change rule (``HybridRules.compiled_rules``, ``change_gear_rule``)."""
     P = SymbolicParams(model.params)
     x = {n: sp.Symbol(n, real=True) for n in model.state_names}
     u = {n: sp.Symbol(n, real=True) for n in model.input_names}
@@ -293,10 +294,13 @@ def generate_compiled_source(model: ModelDefinition) -> str:
              "import math  # noqa: F401\n\nimport numba\nimport numpy as np\n\n",
              f"STATES = {model.state_names!r}\n", f"INPUTS = {model.input_names!r}\n",
              f"PARAMS = {tuple(names)!r}\n", f"DRIVELINE = {tuple(states)!r}\n",
-             f"N_STATES = {len(model.states)}\n",
+             f"N_STATES = {len(model.states)}\n", f"N_INPUTS = {len(model.inputs)}\n",
              f"SWITCHES_TO = {tuple(states.index(d.switches_to) if d.switches_to else -1 for d in model.driveline)!r}\n",
              f"RELEASE_MARGIN = {forward_kernel.RELEASE_MARGIN!r}\n", f"BISECTIONS = {forward_kernel.BISECTIONS!r}\n",
              f"STABLE_LAMBDA_H = {forward_kernel.STABLE_LAMBDA_H!r}\n"]
+    if model.hybrid is not None:      # the clutch states' indices, for the compiled rules
+        parts.append(f"{', '.join(f'CLUTCH_{c.upper()}' for c in CLUTCH_STATES)} = "
+                     f"{', '.join(str(i) for i in range(len(CLUTCH_STATES)))}\n")
     for i, n in enumerate(model.state_names):
         parts.append(f"X_{n} = {i}\n")
     for i, n in enumerate(model.input_names):
@@ -340,48 +344,91 @@ def generate_compiled_source(model: ModelDefinition) -> str:
     parts.append("\n\n# the kernel of invdyn.forward_kernel, verbatim\n")
     for fn in forward_kernel.KERNEL:
         parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
+    if model.hybrid is not None and model.hybrid.compiled_rules:
+        parts.append(f"\n\n# the gear-change rule of {model.hybrid.compiled_rules[-1].__module__} "
+                     f"(HybridRules.compiled_rules), verbatim\n")
+        for fn in model.hybrid.compiled_rules:
+            parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
     return "".join(parts)
 
 
-def _mode_held(model: ModelDefinition, a: ModeAnalysis) -> tuple[str, ...]:
-    """The values a mode's compiled functions take in their ``_h`` array, in order: held inputs,
-    held states, the disturbances and their time derivatives (0 on level road)."""
-    return tuple(dict.fromkeys((*a.held_inputs, *a.mode.held_states, *model.disturbances, *a.disturbance_rates)))
+def _held_layout(model: ModelDefinition, analyses) -> tuple[str, ...]:
+    """The values every mode's compiled functions take in their ``_h`` array, in order (one
+    layout for the model, so an engine that switches modes fills it once): the model's inputs,
+    then the disturbances' time derivatives any mode uses (0 on level road). A mode reads what
+    it holds and ignores the rest; a state a mode holds (FP's engine speed at idle) is read from
+    ``_x``, where the engine keeps it at its held value."""
+    rates = dict.fromkeys(r for a in analyses for r in a.disturbance_rates)
+    return tuple(dict.fromkeys((*model.input_names, *model.disturbances, *rates)))
+
+
+def _index_table(rows, width) -> str:
+    """A tuple of int tuples as numpy source, padded with -1 (numba reads a global array as a constant)."""
+    return "np.array(" + repr([list(r) + [-1] * (width - len(r)) for r in rows] or [[-1]]) + ", dtype=np.int64)"
+
+
+def _by_mode(kind: str, modes: list, has, returns: bool = False) -> str:
+    """``kind(m, _x, _Y, _h, _P[, _out])``: mode ``m``'s own ``<mode>_kind`` by its index in
+    ``MODE_NAMES`` (a mode without one does nothing)."""
+    args = "_x, _Y, _h, _P" + ("" if returns else ", _out")
+    lines = ["@numba.njit(cache=True)", f"def {kind}(m, {args}):",
+             f'    """{kind} of the mode with index ``m`` (``MODE_NAMES``)."""']
+    first = True
+    for i, name in enumerate(modes):
+        if not has(name):
+            continue
+        lines.append(f"    {'if' if first else 'elif'} m == {i}:")
+        lines.append(f"        {'return ' if returns else ''}{name}_{kind}({args})")
+        first = False
+    if returns:
+        lines.append("    return 0.0")
+    elif first:
+        lines.append("    pass")
+    return "\n".join(lines) + "\n"
 
 
 def generate_inverse_compiled_source(model: ModelDefinition) -> str:
     """The text of the compiled inverse module of ``model`` (deterministic): every mode's
     functions of the numpy module (psi^-1, the required inputs, the zero dynamics and their
     Jacobian, xi, det beta) as scalar numba code on arrays, from the same analysis, for the
-    compiled engine. Arguments: ``_x`` the state (``X_<name>``), ``_Y`` the reference, output i's
-    k-th derivative at ``[i, k]``, ``_h`` the mode's held values (``<MODE>_HELD``, ``H_<mode>_<name>``),
-    ``_P`` the parameters (``P_<name>``) and the derived parameters after them (``D_<k>``,
-    filled by ``derive``: :func:`invdyn.forward_kernel.param_vector` builds the array); vector
-    results go into ``_out``."""
+    compiled engine, and the same chosen by the mode's index. Arguments: ``_x`` the state
+    (``X_<name>``; a state the mode holds is read from there too), ``_Y`` the reference, output
+    i's k-th derivative at ``[i, k]``, ``_h`` the held values (one layout for every mode:
+    ``HELD``, ``H_<name>``), ``_P`` the parameters (``P_<name>``) and the derived parameters
+    after them (``D_<k>``, filled by ``derive``: :func:`invdyn.forward_kernel.param_vector`
+    builds the array); vector results go into ``_out``. Per mode (``MODE_NAMES`` order):
+    ``MODE_R`` its relative degree, ``MODE_ETA`` the state indices of eta, ``MODE_SOLVED`` those
+    of the states ``solve`` writes first (then the free inputs), padded with -1."""
     names = analysis_param_names(model)
+    analyses = [_analysis(model, mode) for mode in model.modes]
+    held = _held_layout(model, analyses)
+    modes = [mode.name for mode in model.modes]
+    index = {n: i for i, n in enumerate(model.state_names)}
     parts = [f'"""Generated by ``python -m invdyn.codegen`` from the {model.name} model definition: do not edit.\n\n'
              f'The inverse of every mode as scalar numba code on arrays: the functions of\n'
              f'``{model.generated}``, from the same analysis (see\n'
              f':func:`invdyn.codegen.generate_inverse_compiled_source` for the arguments).\n"""\n',
-             "import math  # noqa: F401\n\nimport numba\n\n",
-             f"STATES = {model.state_names!r}\n", f"PARAMS = {tuple(names)!r}\n", "MODES = {}\n"]
+             "import math  # noqa: F401\n\nimport numba\nimport numpy as np\n\n",
+             f"STATES = {model.state_names!r}\n", f"PARAMS = {tuple(names)!r}\n", f"HELD = {held!r}\n",
+             f"MODE_NAMES = {tuple(modes)!r}\n", "MODES = {}\n"]
     parts += [f"X_{n} = {i}\n" for i, n in enumerate(model.state_names)]
     parts += [f"P_{n} = {i}\n" for i, n in enumerate(names)]
+    parts += [f"H_{n} = {i}\n" for i, n in enumerate(held)]
+    parts += [f"M_{m} = {i}\n" for i, m in enumerate(modes)]
+    parts += [f"MODE_R = np.array({[a.relative_degree[0] for a in analyses]!r}, dtype=np.int64)\n",
+              f"MODE_ETA = {_index_table([[index[n] for n in a.eta] for a in analyses], len(model.states))}\n",
+              f"MODE_SOLVED = {_index_table([[index[n] for n in (a.solved or ())] for a in analyses], len(model.states))}\n"]
     derived, derived_at = _Derived(names), len(parts)
     params = set(names)
     args = ("_x", "_Y", "_h", "_P")
-    for mode in model.modes:
-        a = _analysis(model, mode)
+    for mode, a in zip(model.modes, analyses):
         m = mode.name
-        held = _mode_held(model, a)
-        parts.append(f"\n{m.upper()}_HELD = {held!r}\n")
-        parts += [f"H_{m}_{n} = {i}\n" for i, n in enumerate(held)]
 
-        def resolve(s, held=held, m=m):
-            if s in held:
-                return f"_h[H_{m}_{s}]"
+        def resolve(s):
             if s in model.state_names:
                 return f"_x[X_{s}]"
+            if s in held:
+                return f"_h[H_{s}]"
             if _output_symbol(s):
                 return f"_Y[{_output_symbol(s)[0]}, {_output_symbol(s)[1]}]"
             return f"_P[P_{s}]" if s in params else None
@@ -405,11 +452,76 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
         emit("beta_det", f"det beta of mode {m}.", [_beta_det(a)], returns=True)
         if a.zero_dynamics_jacobian is not None and a.eta:
             emit("zd_jacobian", f"ds/deta of mode {m}, row by row.", list(a.zero_dynamics_jacobian))
-        meta = {"relative_degree": a.relative_degree, "eta": a.eta, "free": tuple(mode.free), "held": held,
+        meta = {"relative_degree": a.relative_degree, "eta": a.eta, "free": tuple(mode.free),
+                "held": tuple(dict.fromkeys((*a.held_inputs, *mode.held_states, *model.disturbances, *a.disturbance_rates))),
                 "solved": tuple(a.solved) if a.solved is not None else None}
         parts.append(f"\n\nMODES[{m!r}] = {meta!r}\n")
+    has = {kind: (lambda name, kind=kind: f"\ndef {name}_{kind}(" in "".join(parts)) for kind in
+           ("solve", "inputs", "eta_rate", "xi", "zd_jacobian")}
+    for kind in ("solve", "inputs", "eta_rate", "xi", "zd_jacobian"):
+        parts.append("\n\n" + _by_mode(kind, modes, has[kind]))
     parts.insert(derived_at, derived.source(names))
     return "".join(parts)
+
+
+def generate_engine_source(model: ModelDefinition) -> str:
+    """The text of the compiled hybrid inverse of a model with hybrid rules and a driveline
+    (deterministic): :mod:`invdyn.engine`'s functions verbatim, bound to the model's compiled
+    inverse and forward modules and to its hybrid rules as tables over the clutch states."""
+    from . import sp as _sp         # the gear selector's rule and its constants (shared by the power trains)
+    h = model.hybrid
+    modes = [m.name for m in model.modes]
+    driveline = [d.name for d in model.driveline]
+    by_name = {d.name: d for d in model.driveline}
+    analyses = [_analysis(model, mode) for mode in model.modes]
+    held = _held_layout(model, analyses)
+    missing = [n for n in ("v", "p_i") if n not in model.state_names] + \
+        [n for n in ("A_eff", "brake_force", "drive_ratio", "road_grade") if n not in model.input_names]
+    if missing:
+        raise ValueError(f"{model.name}: the compiled hybrid inverse needs the states v, p_i and the inputs A_eff, "
+                         f"brake_force, drive_ratio, road_grade; missing {missing}")
+
+    def index(table, names):
+        return [names.index(table[c]) if c in table else -1 for c in CLUTCH_STATES]
+    switch = [driveline.index(c) if c in by_name and by_name[c].switch_margin is not None and by_name[c].switches_to
+              else -1 for c in CLUTCH_STATES]
+    held_at_idle = [[int(s in h.held_at_idle.get(c, ())) for s in model.state_names] for c in CLUTCH_STATES]
+    grade_at = [n for n in held if n == "road_grade" or n.startswith("road_grade_d")]
+    gen, comp = model.inverse_compiled.rsplit(".", 1)[-1], model.compiled.rsplit(".", 1)[-1]
+    parts = [f'"""Generated by ``python -m invdyn.codegen`` from the {model.name} model definition: do not edit.\n\n'
+             f'The compiled hybrid inverse of :mod:`invdyn.engine`, verbatim, bound to {gen} (``inv``),\n'
+             f'{comp} (``fwd``) and the hybrid rules of the model below.\n"""\n',
+             "import math  # noqa: F401\n\nimport numba\nimport numpy as np\n\n",
+             f"from . import {gen} as inv, {comp} as fwd  # noqa: F401\n\n",
+             f"CLUTCH_STATES = {CLUTCH_STATES!r}\n"]
+    parts += [f"{c.upper()} = {i}\n" for i, c in enumerate(CLUTCH_STATES)]
+    parts += [f"N_STATES = {len(model.states)}\n",
+              f"R = {max(a.relative_degree[0] for a in analyses)}\n",
+              f"X_V = inv.X_v\nX_P_I = inv.X_p_i\n",
+              f"THROTTLE_MODE = np.array({index(h.throttle_modes, modes)!r}, dtype=np.int64)\n",
+              f"BRAKE_MODE = np.array({index(h.brake_modes, modes)!r}, dtype=np.int64)\n",
+              f"DRIVELINE_OF = np.array({index(h.driveline_of, driveline)!r}, dtype=np.int64)\n",
+              f"CLUTCH_OF = np.array({[CLUTCH_STATES.index(h.clutch_of[d]) if d in h.clutch_of else -1 for d in driveline]!r}, "
+              f"dtype=np.int64)\n",
+              f"SWITCH_STATE = np.array({switch!r}, dtype=np.int64)\n",
+              f"HELD_AT_IDLE = np.array({held_at_idle!r}, dtype=np.int64)\n",
+              f"GRADE_AT = np.array([{', '.join(f'inv.H_{n}' for n in grade_at)}], dtype=np.int64)\n",
+              f"STOP_SPEED = {_sp.STOP_SPEED!r}\n", f"SHORTEST_NEUTRAL = {_sp.SHORTEST_NEUTRAL!r}\n",
+              f"SHORTEST_GEAR_HOLD = {_sp.SHORTEST_GEAR_HOLD!r}\n"]
+    for name in ("THROTTLE", "BRAKE", "SATURATED", "CLOSED", "RELEASE", "TINY", "AT_CLOSED", "AT_REST",
+                 "CLAMPED_SUBSTEP", "BISECTIONS", "MAX_VISITS", "OK", "FAILED", "INV_FACTORIAL", "N_TRACE"):
+        parts.append(f"{name} = {getattr(engine, name)!r}\n")
+    parts.append("\n\n# the gear selector's rule, invdyn.sp.shift_rule, verbatim\n\n@numba.njit(cache=True)\n"
+                 + inspect.getsource(_sp.shift_rule))
+    parts.append("\n\n# the hybrid inverse of invdyn.engine, verbatim\n")
+    for fn in engine.ENGINE:
+        flags = "cache=True, parallel=True" if fn is engine.run_cases else "cache=True"
+        parts.append(f"\n\n@numba.njit({flags})\n" + inspect.getsource(fn))
+    return "".join(parts)
+
+
+def engine_path(model: ModelDefinition) -> Path:
+    return GENERATED_DIR / (model.engine.rsplit(".", 1)[-1] + ".py")
 
 
 def inverse_compiled_path(model: ModelDefinition) -> Path:
@@ -456,6 +568,9 @@ def main(argv=None) -> int:
             if model.driveline:
                 compiled_path(model).write_text(generate_compiled_source(model))
                 print(compiled_path(model))
+            if model.driveline and model.hybrid is not None:
+                engine_path(model).write_text(generate_engine_source(model))
+                print(engine_path(model))
     return 0
 
 

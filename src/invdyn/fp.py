@@ -42,13 +42,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import sp
-from .modeldef import DrivelineState, HybridRules, Mode, ModelDefinition, Signal, param_field
+from . import forward_kernel, sp
+from .modeldef import CLUTCH_STATES, DrivelineState, HybridRules, Mode, ModelDefinition, Signal, param_field
 from .ops import NUMERIC
 from .sp import SPParams
-
-#: Clutch states of the forward stepper and the inverse walker.
-CLUTCH_STATES = ("open", "slipping", "locked")
 
 
 @dataclass(frozen=True)
@@ -293,7 +290,8 @@ def slip(x, P: FPParams, ops=NUMERIC) -> dict:
 def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams):
     """Apply a gear change (total ratios, 0 = neutral) to the state and the clutch state.
 
-    The rules, shared by the forward stepper and the inverse:
+    The rules, shared by the forward stepper and the inverse, written once as compiled code
+    (:func:`change_gear_rule`; this is its wrapper for dicts):
 
     * to neutral (``ratio_new == 0``): clutch open, omega_e := idle (a documented reset: the
       idle controller is ideal);
@@ -314,33 +312,73 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
       fixed, so this happens only at a gear change; the lock-up event handles the rest).
 
     Returns (x, clutch) as a new dict and one of :data:`CLUTCH_STATES`.
-    """
-    _check_clutch(clutch)
-    if not (np.isfinite(ratio_new) and ratio_new >= 0.0 and np.isfinite(ratio_old) and ratio_old >= 0.0):
-        raise ValueError(f"drive ratios must be finite and >= 0, got {ratio_old} -> {ratio_new}")
-    x = {k: float(val) for k, val in x.items()}
-    idle = float(P.idle_speed)
-    if ratio_new == 0.0:
-        return {**x, "omega_e": idle}, "open"
-    if clutch == "locked":
-        if ratio_old == 0.0:
-            raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
-        shifted = _locked_shift(x, ratio_old, ratio_new, P)
-        return (shifted, "locked") if slip_margin(shifted, ratio_new, P) < 0.0 else (slip(shifted, P), "slipping")
-    if clutch == "open" or ratio_old == 0.0:
-        if ratio_new * x["v"] / P.wheel_radius >= idle:
-            rate_now = float(twist_rate_slipping(x, ratio_old, P))
-            locked = {**x, "omega_e": ratio_new * (rate_now + x["v"] / P.wheel_radius)}
-            if slip_margin(locked, ratio_new, P) < 0.0:
-                return locked, "locked"
-    x = {**x, "omega_e": idle}
-    omega_c = float(clutch_output_speed(x, ratio_new, P))
-    if omega_c >= idle and slip_margin(x, ratio_new, P) < 0.0:
-        return {**x, "omega_e": omega_c}, "locked"
-    return x, "slipping"
 
-def _locked_shift(x, ratio_old, ratio_new, P: FPParams) -> dict:
-    """State after a locked shift i -> i' that keeps T_s and dT_s/dt: v, v' and v'' go on.
+    Raises
+    ------
+    ValueError
+        For an unknown clutch state, a ratio that is not finite and >= 0, or the clutch locked
+        in neutral.
+    """
+    if clutch == "locked" and ratio_old == 0.0 and ratio_new > 0.0:
+        raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
+    x = {k: float(val) for k, val in x.items()}
+    return forward_kernel.change_gear(MODEL, x, clutch, ratio_old, ratio_new, P)
+
+
+# ----------------------------------------------------------------------------- the rule, compiled
+# Plain Python in the style of invdyn.forward_kernel.KERNEL (HybridRules.compiled_rules): codegen
+# copies these functions verbatim into generated/fp_compiled.py and compiles them with numba; their
+# free names (rates_locked, rates_slipping, switch_margin_locked, on_switch_locked, X_*, U_*, P_*,
+# N_STATES, N_INPUTS, CLUTCH_*) are that module's. The rates are taken with the throttle closed,
+# the brake off and on level road: the rule keeps nothing that they change (see _locked_shift).
+
+def _rule_inputs(ratio):
+    """The input vector of the rule's rates at the drive ratio [1]."""
+    u = np.zeros(N_INPUTS)
+    u[U_drive_ratio] = ratio
+    return u
+
+
+def _clutch_output_speed(x, ratio_twist, ratio, P):
+    """Speed of the clutch's gearbox side, i (theta_d' + v / r) [rad/s], at the ratio i = ``ratio``
+    with the slipping clutch's twist rate theta_d' (rates_slipping) at ``ratio_twist``: the shaft's
+    gearbox end turns at theta_d' + v / r, the gearbox multiplies that by i."""
+    w = np.empty(N_STATES + 1)
+    rates_slipping(x, _rule_inputs(ratio_twist), P, w)
+    return ratio * (w[X_theta_d] + x[X_v] / P[P_wheel_radius])
+
+
+def _shaft_torque_and_rate(x, ratio, P):
+    """Shaft torque T_s = k theta_d + c theta_d' [N m] with the clutch locked at the ratio, and its
+    rate dT_s/dt = k theta_d' + c theta_d'' [N m/s], theta_d'' = omega_e' / i - v' / r, from the
+    rates of rates_locked."""
+    w = np.empty(N_STATES + 1)
+    rates_locked(x, _rule_inputs(ratio), P, w)
+    k, c = P[P_driveshaft_stiffness], P[P_driveshaft_damping]
+    return (k * x[X_theta_d] + c * w[X_theta_d],
+            k * w[X_theta_d] + c * (w[X_omega_e] / ratio - w[X_v] / P[P_wheel_radius]))
+
+
+def _with_shaft_torque(x, omega_e, ratio, T_s, P, out):
+    """x with the engine at omega_e [rad/s] and theta_d such that the locked shaft torque at the
+    ratio is T_s [N m]: theta_d = (T_s - c theta_d') / k, theta_d' from rates_locked (it does not
+    depend on theta_d), into out."""
+    out[:] = x
+    out[X_omega_e] = omega_e
+    w = np.empty(N_STATES + 1)
+    rates_locked(out, _rule_inputs(ratio), P, w)
+    out[X_theta_d] = (T_s - P[P_driveshaft_damping] * w[X_theta_d]) / P[P_driveshaft_stiffness]
+
+
+def _shift_residual(x, omega_e, ratio_new, T_s, dT_s, P, trial):
+    """dT_s/dt after a locked shift to ``ratio_new`` with the engine at omega_e [rad/s] and the
+    shaft torque kept at T_s [N m], less dT_s [N m/s] before it (``trial``: scratch state)."""
+    _with_shaft_torque(x, omega_e, ratio_new, T_s, P, trial)
+    return _shaft_torque_and_rate(trial, ratio_new, P)[1] - dT_s
+
+
+def _locked_shift(x, ratio_old, ratio_new, P, out):
+    """State after a locked shift i -> i' that keeps T_s and dT_s/dt: v, v' and v'' go on (into out).
 
     dT_s/dt = k theta_d' + c theta_d'' with theta_d' = omega_e / i - v / r and
     theta_d'' = omega_e' / i - v' / r, omega_e' = (T_e(omega_e, p_i) - T_s / (i eta)) / J_e.
@@ -348,31 +386,54 @@ def _locked_shift(x, ratio_old, ratio_new, P: FPParams) -> dict:
     friction term and monotonic near the synchronous speed (k dominates); Newton from there.
     Then theta_d follows from T_s. An instant resynchronisation instead (omega_e i'/i)
     leaves a jump in v'' that the inverse could only absorb with a spike of throttle.
+    The brake and the road load (grade included) are the same before and after, and so is v'
+    (T_s is): their terms cancel in the residual, so the rates are taken without them.
     """
-    k, c, r, J, eta = (P.driveshaft_stiffness, P.driveshaft_damping, P.wheel_radius,
-                       P.engine_inertia, P.driveline_efficiency)
-    v, p = x["v"], x["p_i"]
-    T_s = float(shaft_torque_locked(x, ratio_old, P))
-    # the brake and the road load (grade included) are the same before and after, and so is v':
-    # its terms cancel in the residual, so it is taken on level road with the brake off
-    rates = rhs_locked(x, {"A_eff": 0.0, "brake_force": 0.0, "drive_ratio": ratio_old, "road_grade": 0.0}, P)
-    accel = T_s / r / sp.wheel_mass(P) - float(sp.road_load(v, 0.0, P)[0]) / sp.wheel_mass(P)
-    dT_s = k * float(rates["theta_d"]) + c * (float(rates["omega_e"]) / ratio_old - accel / r)
-
-    def residual(w):
-        dw = (float(sp.engine_torque(w, p, P)) - T_s / (ratio_new * eta)) / J
-        return k * (w / ratio_new - v / r) + c * (dw / ratio_new - accel / r) - dT_s
-
-    w = x["omega_e"] * ratio_new / ratio_old
+    T_s, dT_s = _shaft_torque_and_rate(x, ratio_old, P)
+    trial = np.empty(N_STATES)
+    w = x[X_omega_e] * ratio_new / ratio_old
     for _ in range(20):
         h = 1e-6 * max(abs(w), 1.0)
-        slope = (residual(w + h) - residual(w - h)) / (2 * h)
-        step = residual(w) / slope
+        slope = (_shift_residual(x, w + h, ratio_new, T_s, dT_s, P, trial)
+                 - _shift_residual(x, w - h, ratio_new, T_s, dT_s, P, trial)) / (2 * h)
+        step = _shift_residual(x, w, ratio_new, T_s, dT_s, P, trial) / slope
         w -= step
         if abs(step) < 1e-12 * max(abs(w), 1.0):
             break
-    theta = (T_s - c * (w / ratio_new - v / r)) / k
-    return {**x, "omega_e": float(w), "theta_d": float(theta)}
+    _with_shaft_torque(x, w, ratio_new, T_s, P, out)
+
+
+def change_gear_rule(clutch, x, ratio_old, ratio_new, P, out):
+    """The gear change of :func:`change_gear` on arrays: ``clutch`` the clutch state's index in
+    :data:`CLUTCH_STATES`, ``x`` the state (``X_<name>`` order), ratios [1] (0 = neutral, checked
+    by the caller: finite, >= 0, ``ratio_old`` > 0 while locked), ``P`` the compiled module's
+    parameter array; the new state goes into ``out`` (which may be x). Returns the new clutch
+    state's index."""
+    x = x.copy()                                # out may be x
+    out[:] = x
+    idle = P[P_idle_speed]
+    if ratio_new == 0.0:
+        out[X_omega_e] = idle
+        return CLUTCH_OPEN
+    u_new = _rule_inputs(ratio_new)
+    if clutch == CLUTCH_LOCKED:
+        _locked_shift(x, ratio_old, ratio_new, P, out)
+        if switch_margin_locked(out, u_new, P) < 0.0:
+            return CLUTCH_LOCKED
+        shifted = out.copy()
+        on_switch_locked(shifted, P, out)       # slips: the engine to idle
+        return CLUTCH_SLIPPING
+    if clutch == CLUTCH_OPEN or ratio_old == 0.0:
+        if ratio_new * x[X_v] / P[P_wheel_radius] >= idle:
+            out[X_omega_e] = _clutch_output_speed(x, ratio_old, ratio_new, P)
+            if switch_margin_locked(out, u_new, P) < 0.0:
+                return CLUTCH_LOCKED
+    out[X_omega_e] = idle
+    omega_c = _clutch_output_speed(out, ratio_new, ratio_new, P)
+    if omega_c >= idle and switch_margin_locked(out, u_new, P) < 0.0:
+        out[X_omega_e] = omega_c
+        return CLUTCH_LOCKED
+    return CLUTCH_SLIPPING
 
 
 def _fuel_rate_locked(x, u, P: FPParams, ops=NUMERIC):
@@ -468,5 +529,7 @@ MODEL = ModelDefinition(
         idle_state=idle_state, initial_state=_initial_state, engine_speed=_engine_speed, change_gear=change_gear,
         wheel_force=sp.wheel_force,
         held_at_idle={"slipping": ("omega_e",), "open": ("omega_e",)},
-        driveline_of={c: c for c in CLUTCH_STATES}, clutch_of={c: c for c in CLUTCH_STATES}),
+        driveline_of={c: c for c in CLUTCH_STATES}, clutch_of={c: c for c in CLUTCH_STATES},
+        compiled_rules=(_rule_inputs, _clutch_output_speed, _shaft_torque_and_rate, _with_shaft_torque,
+                        _shift_residual, _locked_shift, change_gear_rule)),
 )

@@ -101,6 +101,12 @@ class DrivelineState:
     on_switch: Callable | None = None
 
 
+#: The clutch states of every power train's hybrid rules, in the order of their indices (0, 1, 2):
+#: the compiled modules name them ``CLUTCH_OPEN``, ``CLUTCH_SLIPPING``, ``CLUTCH_LOCKED``, and the
+#: forward FMU's ``clutch_code`` is the index.
+CLUTCH_STATES = ("open", "slipping", "locked")
+
+
 @dataclass(frozen=True)
 class HybridRules:
     """How a power train's modes map onto the driver's actions and its clutch: what the hybrid
@@ -132,7 +138,14 @@ class HybridRules:
     change_gear
         ``change_gear(x, clutch, ratio_old, ratio_new, P) -> (x, clutch)``: a gear change's effect
         on the state and the clutch (total ratios, 0 = neutral), the rule the forward stepper
-        applies too.
+        applies too; a wrapper of ``compiled_rules`` for dicts.
+    compiled_rules
+        The same rule as plain Python functions in the style of
+        :data:`invdyn.forward_kernel.KERNEL`, helpers first, the last one
+        ``change_gear_rule(clutch, x, ratio_old, ratio_new, P, out) -> clutch``: ``clutch`` an index
+        of :data:`CLUTCH_STATES`, ``x`` and ``out`` (the new state) float arrays in the compiled
+        module's ``X_<name>`` order, ``P`` its parameter array. Codegen copies them verbatim into
+        the compiled forward module (whose names they use) and compiles them with numba.
     wheel_force
         ``wheel_force(v, accel, road_grade, P, ops) -> F`` [N]: the force at the wheels that gives
         the vehicle that acceleration, the reported ``F_wheel`` less the brake; the driver wants
@@ -152,6 +165,7 @@ class HybridRules:
     held_at_idle: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     driveline_of: Mapping[str, str] = field(default_factory=dict)
     clutch_of: Mapping[str, str] = field(default_factory=dict)
+    compiled_rules: tuple[Callable, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -244,6 +258,9 @@ class ModelDefinition:
             unknown = set(h.driveline_of.values()) - set(driveline)
             if unknown:
                 raise ValueError(f"{self.name}: hybrid rules name unknown driveline states {sorted(unknown)}")
+            if h.compiled_rules and h.compiled_rules[-1].__name__ != "change_gear_rule":
+                raise ValueError(f"{self.name}: the last of the compiled rules must be change_gear_rule, "
+                                 f"got {h.compiled_rules[-1].__name__}")
 
     @property
     def inverse_compiled(self) -> str:
@@ -255,6 +272,12 @@ class ModelDefinition:
     def compiled(self) -> str:
         """Importable name of the compiled forward module codegen writes for a driveline."""
         return self.generated.rsplit(".", 1)[0] + "." + self.generated.rsplit(".", 1)[1].replace("_inverse", "") + "_compiled"
+
+    @property
+    def engine(self) -> str:
+        """Importable name of the compiled hybrid inverse codegen instantiates for a model with
+        hybrid rules and a driveline (:mod:`invdyn.engine`)."""
+        return self.compiled.replace("_compiled", "_engine")
 
     def mode(self, name: str) -> Mode:
         for m in self.modes:

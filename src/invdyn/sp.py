@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from . import forward_kernel
 from .cycles import Cycle, CycleError
 from .modeldef import DrivelineState, HybridRules, Mode, ModelDefinition, Signal
 from .ops import NUMERIC
@@ -488,8 +489,21 @@ def _engine_speed(x, drive_ratio, P: SPParams) -> float:
 
 def _change_gear(x, clutch, ratio_old, ratio_new, P: SPParams):
     """No clutch state: the engine slips smoothly to idle below it, so a gear change leaves the
-    state as it is; "open" stands for neutral."""
-    return dict(x), "open" if ratio_new == 0.0 else "locked"
+    state as it is; "open" stands for neutral. The wrapper for dicts of :func:`change_gear_rule`
+    (compiled): (x as a new dict, "open" or "locked"); ValueError for an unknown clutch state or
+    a ratio that is not finite and >= 0."""
+    return forward_kernel.change_gear(MODEL, x, clutch, ratio_old, ratio_new, P)
+
+
+# Plain Python in the style of invdyn.forward_kernel.KERNEL (HybridRules.compiled_rules): codegen
+# copies it verbatim into generated/sp_compiled.py, whose names (CLUTCH_*) it uses.
+def change_gear_rule(clutch, x, ratio_old, ratio_new, P, out):
+    """The gear change of :func:`_change_gear` on arrays: ``clutch`` an index of
+    :data:`~invdyn.modeldef.CLUTCH_STATES`, ``x`` the state, ratios [1] (0 = neutral), ``P`` the
+    compiled module's parameter array; ``out`` receives the state, unchanged. Returns the new
+    clutch state's index: open in neutral, else locked."""
+    out[:] = x
+    return CLUTCH_OPEN if ratio_new == 0.0 else CLUTCH_LOCKED
 
 
 #: the road grade as a model input: a known signal of time (the cycle's grade), never solved for
@@ -520,5 +534,6 @@ MODEL = ModelDefinition(
         outputs=("v", "A_eff", "brake_force", "omega_e", "p_i", "F_wheel", "accel"),
         idle_state=idle_state, initial_state=_initial_state, engine_speed=_engine_speed, change_gear=_change_gear,
         wheel_force=wheel_force,
-        driveline_of={"locked": "engaged", "open": "engaged"}, clutch_of={"engaged": "locked"}),
+        driveline_of={"locked": "engaged", "open": "engaged"}, clutch_of={"engaged": "locked"},
+        compiled_rules=(change_gear_rule,)),
 )

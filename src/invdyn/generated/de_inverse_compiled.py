@@ -7,9 +7,12 @@ The inverse of every mode as scalar numba code on arrays: the functions of
 import math  # noqa: F401
 
 import numba
+import numpy as np
 
 STATES = ('p_i', 'p_e', 'omega_t', 'A_egr')
 PARAMS = ('engine_speed', 'fuel_flow', 'engine_displacement', 'volumetric_efficiency', 'intake_manifold_volume', 'exhaust_manifold_volume', 'intake_temperature', 'exhaust_temperature', 'ambient_pressure', 'ambient_temperature', 'gas_constant', 'air_heat_capacity_ratio', 'exhaust_heat_capacity_ratio', 'stoichiometric_afr', 'egr_time_constant', 'egr_psi_linear_ratio', 'egr_area_max', 'turbo_inertia', 'compressor_flow_coefficient', 'compressor_efficiency', 'turbine_efficiency', 'turbine_flow_exponent', 'vgt_area_max')
+HELD = ('u_egr', 'A_vgt')
+MODE_NAMES = ('gas_flow',)
 MODES = {}
 X_p_i = 0
 X_p_e = 1
@@ -38,6 +41,12 @@ P_compressor_efficiency = 19
 P_turbine_efficiency = 20
 P_turbine_flow_exponent = 21
 P_vgt_area_max = 22
+H_u_egr = 0
+H_A_vgt = 1
+M_gas_flow = 0
+MODE_R = np.array([1], dtype=np.int64)
+MODE_ETA = np.array([[0, 1, -1, -1]], dtype=np.int64)
+MODE_SOLVED = np.array([[-1, -1, -1, -1]], dtype=np.int64)
 N_PARAMS = 23
 N_DERIVED = 28
 D_0 = 23
@@ -153,8 +162,6 @@ def derive(_P):
     _P[D_25] = _c30
     _P[D_26] = _c31
     _P[D_27] = _c17*_c19*_c22*_c29*_c31
-
-GAS_FLOW_HELD = ()
 
 
 @numba.njit(cache=True)
@@ -358,3 +365,36 @@ def gas_flow_beta_det(_x, _Y, _h, _P):
 
 
 MODES['gas_flow'] = {'relative_degree': (1, 1), 'eta': ('p_i', 'p_e'), 'free': ('u_egr', 'A_vgt'), 'held': (), 'solved': None}
+
+
+@numba.njit(cache=True)
+def solve(m, _x, _Y, _h, _P, _out):
+    """solve of the mode with index ``m`` (``MODE_NAMES``)."""
+    pass
+
+
+@numba.njit(cache=True)
+def inputs(m, _x, _Y, _h, _P, _out):
+    """inputs of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        gas_flow_inputs(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def eta_rate(m, _x, _Y, _h, _P, _out):
+    """eta_rate of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        gas_flow_eta_rate(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def xi(m, _x, _Y, _h, _P, _out):
+    """xi of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        gas_flow_xi(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def zd_jacobian(m, _x, _Y, _h, _P, _out):
+    """zd_jacobian of the mode with index ``m`` (``MODE_NAMES``)."""
+    pass

@@ -15,10 +15,12 @@ INPUTS = ('A_eff', 'brake_force', 'drive_ratio', 'road_grade')
 PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'max_engine_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density', 'driveshaft_stiffness', 'driveshaft_damping', 'clutch_slip_speed_ratio')
 DRIVELINE = ('open', 'slipping', 'locked')
 N_STATES = 4
+N_INPUTS = 4
 SWITCHES_TO = (-1, 2, 1)
 RELEASE_MARGIN = 0.1
 BISECTIONS = 40
 STABLE_LAMBDA_H = 1.0
+CLUTCH_OPEN, CLUTCH_SLIPPING, CLUTCH_LOCKED = 0, 1, 2
 X_v = 0
 X_omega_e = 1
 X_theta_d = 2
@@ -798,3 +800,117 @@ def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_
         if not ((demand >= driver[5] and err > 0.0) or neutral):
             control[0] += err * hs
     return state, stops, evals, substeps, t_switch
+
+
+# the gear-change rule of invdyn.fp (HybridRules.compiled_rules), verbatim
+
+
+@numba.njit(cache=True)
+def _rule_inputs(ratio):
+    """The input vector of the rule's rates at the drive ratio [1]."""
+    u = np.zeros(N_INPUTS)
+    u[U_drive_ratio] = ratio
+    return u
+
+
+@numba.njit(cache=True)
+def _clutch_output_speed(x, ratio_twist, ratio, P):
+    """Speed of the clutch's gearbox side, i (theta_d' + v / r) [rad/s], at the ratio i = ``ratio``
+    with the slipping clutch's twist rate theta_d' (rates_slipping) at ``ratio_twist``: the shaft's
+    gearbox end turns at theta_d' + v / r, the gearbox multiplies that by i."""
+    w = np.empty(N_STATES + 1)
+    rates_slipping(x, _rule_inputs(ratio_twist), P, w)
+    return ratio * (w[X_theta_d] + x[X_v] / P[P_wheel_radius])
+
+
+@numba.njit(cache=True)
+def _shaft_torque_and_rate(x, ratio, P):
+    """Shaft torque T_s = k theta_d + c theta_d' [N m] with the clutch locked at the ratio, and its
+    rate dT_s/dt = k theta_d' + c theta_d'' [N m/s], theta_d'' = omega_e' / i - v' / r, from the
+    rates of rates_locked."""
+    w = np.empty(N_STATES + 1)
+    rates_locked(x, _rule_inputs(ratio), P, w)
+    k, c = P[P_driveshaft_stiffness], P[P_driveshaft_damping]
+    return (k * x[X_theta_d] + c * w[X_theta_d],
+            k * w[X_theta_d] + c * (w[X_omega_e] / ratio - w[X_v] / P[P_wheel_radius]))
+
+
+@numba.njit(cache=True)
+def _with_shaft_torque(x, omega_e, ratio, T_s, P, out):
+    """x with the engine at omega_e [rad/s] and theta_d such that the locked shaft torque at the
+    ratio is T_s [N m]: theta_d = (T_s - c theta_d') / k, theta_d' from rates_locked (it does not
+    depend on theta_d), into out."""
+    out[:] = x
+    out[X_omega_e] = omega_e
+    w = np.empty(N_STATES + 1)
+    rates_locked(out, _rule_inputs(ratio), P, w)
+    out[X_theta_d] = (T_s - P[P_driveshaft_damping] * w[X_theta_d]) / P[P_driveshaft_stiffness]
+
+
+@numba.njit(cache=True)
+def _shift_residual(x, omega_e, ratio_new, T_s, dT_s, P, trial):
+    """dT_s/dt after a locked shift to ``ratio_new`` with the engine at omega_e [rad/s] and the
+    shaft torque kept at T_s [N m], less dT_s [N m/s] before it (``trial``: scratch state)."""
+    _with_shaft_torque(x, omega_e, ratio_new, T_s, P, trial)
+    return _shaft_torque_and_rate(trial, ratio_new, P)[1] - dT_s
+
+
+@numba.njit(cache=True)
+def _locked_shift(x, ratio_old, ratio_new, P, out):
+    """State after a locked shift i -> i' that keeps T_s and dT_s/dt: v, v' and v'' go on (into out).
+
+    dT_s/dt = k theta_d' + c theta_d'' with theta_d' = omega_e / i - v / r and
+    theta_d'' = omega_e' / i - v' / r, omega_e' = (T_e(omega_e, p_i) - T_s / (i eta)) / J_e.
+    With T_s and v' unchanged this is one equation in the new omega_e, quadratic through the
+    friction term and monotonic near the synchronous speed (k dominates); Newton from there.
+    Then theta_d follows from T_s. An instant resynchronisation instead (omega_e i'/i)
+    leaves a jump in v'' that the inverse could only absorb with a spike of throttle.
+    The brake and the road load (grade included) are the same before and after, and so is v'
+    (T_s is): their terms cancel in the residual, so the rates are taken without them.
+    """
+    T_s, dT_s = _shaft_torque_and_rate(x, ratio_old, P)
+    trial = np.empty(N_STATES)
+    w = x[X_omega_e] * ratio_new / ratio_old
+    for _ in range(20):
+        h = 1e-6 * max(abs(w), 1.0)
+        slope = (_shift_residual(x, w + h, ratio_new, T_s, dT_s, P, trial)
+                 - _shift_residual(x, w - h, ratio_new, T_s, dT_s, P, trial)) / (2 * h)
+        step = _shift_residual(x, w, ratio_new, T_s, dT_s, P, trial) / slope
+        w -= step
+        if abs(step) < 1e-12 * max(abs(w), 1.0):
+            break
+    _with_shaft_torque(x, w, ratio_new, T_s, P, out)
+
+
+@numba.njit(cache=True)
+def change_gear_rule(clutch, x, ratio_old, ratio_new, P, out):
+    """The gear change of :func:`change_gear` on arrays: ``clutch`` the clutch state's index in
+    :data:`CLUTCH_STATES`, ``x`` the state (``X_<name>`` order), ratios [1] (0 = neutral, checked
+    by the caller: finite, >= 0, ``ratio_old`` > 0 while locked), ``P`` the compiled module's
+    parameter array; the new state goes into ``out`` (which may be x). Returns the new clutch
+    state's index."""
+    x = x.copy()                                # out may be x
+    out[:] = x
+    idle = P[P_idle_speed]
+    if ratio_new == 0.0:
+        out[X_omega_e] = idle
+        return CLUTCH_OPEN
+    u_new = _rule_inputs(ratio_new)
+    if clutch == CLUTCH_LOCKED:
+        _locked_shift(x, ratio_old, ratio_new, P, out)
+        if switch_margin_locked(out, u_new, P) < 0.0:
+            return CLUTCH_LOCKED
+        shifted = out.copy()
+        on_switch_locked(shifted, P, out)       # slips: the engine to idle
+        return CLUTCH_SLIPPING
+    if clutch == CLUTCH_OPEN or ratio_old == 0.0:
+        if ratio_new * x[X_v] / P[P_wheel_radius] >= idle:
+            out[X_omega_e] = _clutch_output_speed(x, ratio_old, ratio_new, P)
+            if switch_margin_locked(out, u_new, P) < 0.0:
+                return CLUTCH_LOCKED
+    out[X_omega_e] = idle
+    omega_c = _clutch_output_speed(out, ratio_new, ratio_new, P)
+    if omega_c >= idle and switch_margin_locked(out, u_new, P) < 0.0:
+        out[X_omega_e] = omega_c
+        return CLUTCH_LOCKED
+    return CLUTCH_SLIPPING

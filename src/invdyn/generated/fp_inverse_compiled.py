@@ -7,9 +7,12 @@ The inverse of every mode as scalar numba code on arrays: the functions of
 import math  # noqa: F401
 
 import numba
+import numpy as np
 
 STATES = ('v', 'omega_e', 'theta_d', 'p_i')
 PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'max_engine_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density', 'driveshaft_stiffness', 'driveshaft_damping', 'clutch_slip_speed_ratio')
+HELD = ('A_eff', 'brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1', 'road_grade_d2')
+MODE_NAMES = ('traction', 'braking', 'launch', 'coast')
 MODES = {}
 X_v = 0
 X_omega_e = 1
@@ -55,6 +58,19 @@ P_fuel_density = 36
 P_driveshaft_stiffness = 37
 P_driveshaft_damping = 38
 P_clutch_slip_speed_ratio = 39
+H_A_eff = 0
+H_brake_force = 1
+H_drive_ratio = 2
+H_road_grade = 3
+H_road_grade_d1 = 4
+H_road_grade_d2 = 5
+M_traction = 0
+M_braking = 1
+M_launch = 2
+M_coast = 3
+MODE_R = np.array([3, 1, 2, 1], dtype=np.int64)
+MODE_ETA = np.array([[1, -1, -1, -1], [1, 2, 3, -1], [2, -1, -1, -1], [2, 3, -1, -1]], dtype=np.int64)
+MODE_SOLVED = np.array([[0, 2, 3, -1], [0, -1, -1, -1], [0, 3, -1, -1], [0, -1, -1, -1]], dtype=np.int64)
 N_PARAMS = 40
 N_DERIVED = 80
 D_0 = 40
@@ -323,13 +339,6 @@ def derive(_P):
     _P[D_78] = -_c56*_c69
     _P[D_79] = _c62*idle_speed
 
-TRACTION_HELD = ('brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1', 'road_grade_d2')
-H_traction_brake_force = 0
-H_traction_drive_ratio = 1
-H_traction_road_grade = 2
-H_traction_road_grade_d1 = 3
-H_traction_road_grade_d2 = 4
-
 
 @numba.njit(cache=True)
 def traction_state(_x, _Y, _h, _P, _out):
@@ -351,15 +360,15 @@ def traction_state(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     omega_e = _x[X_omega_e]
-    road_grade = _h[H_traction_road_grade]
-    road_grade_d1 = _h[H_traction_road_grade_d1]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     y0_2 = _Y[0, 2]
@@ -419,8 +428,8 @@ def traction_inputs(_x, _Y, _h, _P, _out):
     _d6 = _P[D_6]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     engine_displacement = _P[P_engine_displacement]
@@ -429,9 +438,9 @@ def traction_inputs(_x, _Y, _h, _P, _out):
     omega_e = _x[X_omega_e]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _h[H_traction_road_grade]
-    road_grade_d1 = _h[H_traction_road_grade_d1]
-    road_grade_d2 = _h[H_traction_road_grade_d2]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
+    road_grade_d2 = _h[H_road_grade_d2]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
     y0_3 = _Y[0, 3]
@@ -503,17 +512,17 @@ def traction_solve(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     omega_e = _x[X_omega_e]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _h[H_traction_road_grade]
-    road_grade_d1 = _h[H_traction_road_grade_d1]
-    road_grade_d2 = _h[H_traction_road_grade_d2]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
+    road_grade_d2 = _h[H_road_grade_d2]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     y0_2 = _Y[0, 2]
@@ -564,7 +573,7 @@ def traction_eta_rate(_x, _Y, _h, _P, _out):
     _d14 = _P[D_14]
     _d20 = _P[D_20]
     _d23 = _P[D_23]
-    drive_ratio = _h[H_traction_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     engine_displacement = _P[P_engine_displacement]
@@ -596,8 +605,8 @@ def traction_xi(_x, _Y, _h, _P, _out):
     _d6 = _P[D_6]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     engine_displacement = _P[P_engine_displacement]
@@ -605,8 +614,8 @@ def traction_xi(_x, _Y, _h, _P, _out):
     friction_mep_2 = _P[P_friction_mep_2]
     omega_e = _x[X_omega_e]
     p_i = _x[X_p_i]
-    road_grade = _h[H_traction_road_grade]
-    road_grade_d1 = _h[H_traction_road_grade_d1]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
     _c0 = 1/drive_ratio
@@ -639,7 +648,7 @@ def traction_beta_det(_x, _Y, _h, _P):
     _d38 = _P[D_38]
     _d43 = _P[D_43]
     _d44 = _P[D_44]
-    drive_ratio = _h[H_traction_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     _c0 = _d29*p_i
@@ -656,11 +665,6 @@ def traction_zd_jacobian(_x, _Y, _h, _P, _out):
 
 
 MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'free': ('A_eff',), 'held': ('brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1', 'road_grade_d2'), 'solved': ('v', 'theta_d', 'p_i')}
-
-BRAKING_HELD = ('A_eff', 'drive_ratio', 'road_grade')
-H_braking_A_eff = 0
-H_braking_drive_ratio = 1
-H_braking_road_grade = 2
 
 
 @numba.njit(cache=True)
@@ -680,11 +684,11 @@ def braking_inputs(_x, _Y, _h, _P, _out):
     _d46 = _P[D_46]
     _d5 = _P[D_5]
     _d6 = _P[D_6]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     omega_e = _x[X_omega_e]
-    road_grade = _h[H_braking_road_grade]
+    road_grade = _h[H_road_grade]
     theta_d = _x[X_theta_d]
     v = _x[X_v]
     y0_1 = _Y[0, 1]
@@ -701,11 +705,11 @@ def braking_solve(_x, _Y, _h, _P, _out):
     _d46 = _P[D_46]
     _d5 = _P[D_5]
     _d6 = _P[D_6]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     omega_e = _x[X_omega_e]
-    road_grade = _h[H_braking_road_grade]
+    road_grade = _h[H_road_grade]
     theta_d = _x[X_theta_d]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
@@ -716,7 +720,7 @@ def braking_solve(_x, _Y, _h, _P, _out):
 @numba.njit(cache=True)
 def braking_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('omega_e', 'theta_d', 'p_i') in mode braking (eq. 16)."""
-    A_eff = _h[H_braking_A_eff]
+    A_eff = _h[H_A_eff]
     _d0 = _P[D_0]
     _d13 = _P[D_13]
     _d14 = _P[D_14]
@@ -735,7 +739,7 @@ def braking_eta_rate(_x, _Y, _h, _P, _out):
     _d47 = _P[D_47]
     _d48 = _P[D_48]
     _d49 = _P[D_49]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     driveshaft_damping = _P[P_driveshaft_damping]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     engine_displacement = _P[P_engine_displacement]
@@ -775,7 +779,7 @@ def braking_beta_det(_x, _Y, _h, _P):
 @numba.njit(cache=True)
 def braking_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode braking, row by row."""
-    A_eff = _h[H_braking_A_eff]
+    A_eff = _h[H_A_eff]
     _d29 = _P[D_29]
     _d32 = _P[D_32]
     _d34 = _P[D_34]
@@ -794,7 +798,7 @@ def braking_zd_jacobian(_x, _Y, _h, _P, _out):
     _d60 = _P[D_60]
     _d61 = _P[D_61]
     _d62 = _P[D_62]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     omega_e = _x[X_omega_e]
@@ -824,13 +828,6 @@ def braking_zd_jacobian(_x, _Y, _h, _P, _out):
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('omega_e', 'theta_d', 'p_i'), 'free': ('brake_force',), 'held': ('A_eff', 'drive_ratio', 'road_grade'), 'solved': ('v',)}
 
-LAUNCH_HELD = ('brake_force', 'drive_ratio', 'omega_e', 'road_grade', 'road_grade_d1')
-H_launch_brake_force = 0
-H_launch_drive_ratio = 1
-H_launch_omega_e = 2
-H_launch_road_grade = 3
-H_launch_road_grade_d1 = 4
-
 
 @numba.njit(cache=True)
 def launch_state(_x, _Y, _h, _P, _out):
@@ -842,9 +839,9 @@ def launch_state(_x, _Y, _h, _P, _out):
     _d6 = _P[D_6]
     _d63 = _P[D_63]
     _d64 = _P[D_64]
-    brake_force = _h[H_launch_brake_force]
-    drive_ratio = _h[H_launch_drive_ratio]
-    road_grade = _h[H_launch_road_grade]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
+    road_grade = _h[H_road_grade]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     _out[0] = y0_0
@@ -876,12 +873,12 @@ def launch_inputs(_x, _Y, _h, _P, _out):
     _d67 = _P[D_67]
     _d68 = _P[D_68]
     _d8 = _P[D_8]
-    brake_force = _h[H_launch_brake_force]
-    drive_ratio = _h[H_launch_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _h[H_launch_road_grade]
-    road_grade_d1 = _h[H_launch_road_grade_d1]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
     v = _x[X_v]
     y0_2 = _Y[0, 2]
     _c0 = _d29*p_i
@@ -923,11 +920,11 @@ def launch_solve(_x, _Y, _h, _P, _out):
     _d70 = _P[D_70]
     _d71 = _P[D_71]
     _d8 = _P[D_8]
-    brake_force = _h[H_launch_brake_force]
-    drive_ratio = _h[H_launch_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _h[H_launch_road_grade]
-    road_grade_d1 = _h[H_launch_road_grade_d1]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     y0_2 = _Y[0, 2]
@@ -958,7 +955,7 @@ def launch_eta_rate(_x, _Y, _h, _P, _out):
     _d20 = _P[D_20]
     _d65 = _P[D_65]
     _d72 = _P[D_72]
-    drive_ratio = _h[H_launch_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     p_i = _x[X_p_i]
@@ -977,10 +974,10 @@ def launch_xi(_x, _Y, _h, _P, _out):
     _d6 = _P[D_6]
     _d65 = _P[D_65]
     _d66 = _P[D_66]
-    brake_force = _h[H_launch_brake_force]
-    drive_ratio = _h[H_launch_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
-    road_grade = _h[H_launch_road_grade]
+    road_grade = _h[H_road_grade]
     v = _x[X_v]
     _out[0] = v
     _out[1] = -_d6*(_d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*v) + 0.5*_d5*v*abs(v) - _d66*drive_ratio*(0.25*_d20*p_i/math.pi + _d65) + brake_force)
@@ -1000,7 +997,7 @@ def launch_beta_det(_x, _Y, _h, _P):
     _d38 = _P[D_38]
     _d43 = _P[D_43]
     _d73 = _P[D_73]
-    drive_ratio = _h[H_launch_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     _c0 = _d29*p_i
@@ -1017,12 +1014,6 @@ def launch_zd_jacobian(_x, _Y, _h, _P, _out):
 
 
 MODES['launch'] = {'relative_degree': (2,), 'eta': ('theta_d',), 'free': ('A_eff',), 'held': ('brake_force', 'drive_ratio', 'omega_e', 'road_grade', 'road_grade_d1'), 'solved': ('v', 'p_i')}
-
-COAST_HELD = ('A_eff', 'drive_ratio', 'omega_e', 'road_grade')
-H_coast_A_eff = 0
-H_coast_drive_ratio = 1
-H_coast_omega_e = 2
-H_coast_road_grade = 3
 
 
 @numba.njit(cache=True)
@@ -1044,9 +1035,9 @@ def coast_inputs(_x, _Y, _h, _P, _out):
     _d6 = _P[D_6]
     _d65 = _P[D_65]
     _d66 = _P[D_66]
-    drive_ratio = _h[H_coast_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
-    road_grade = _h[H_coast_road_grade]
+    road_grade = _h[H_road_grade]
     v = _x[X_v]
     y0_1 = _Y[0, 1]
     _out[0] = _d46*(_d6*(_d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*v) + 0.5*_d5*v*abs(v) - _d66*drive_ratio*(0.25*_d20*p_i/math.pi + _d65)) + y0_1)
@@ -1064,9 +1055,9 @@ def coast_solve(_x, _Y, _h, _P, _out):
     _d6 = _P[D_6]
     _d65 = _P[D_65]
     _d66 = _P[D_66]
-    drive_ratio = _h[H_coast_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
-    road_grade = _h[H_coast_road_grade]
+    road_grade = _h[H_road_grade]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     _out[0] = y0_0
@@ -1076,7 +1067,7 @@ def coast_solve(_x, _Y, _h, _P, _out):
 @numba.njit(cache=True)
 def coast_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('theta_d', 'p_i') in mode coast (eq. 16)."""
-    A_eff = _h[H_coast_A_eff]
+    A_eff = _h[H_A_eff]
     _d20 = _P[D_20]
     _d29 = _P[D_29]
     _d31 = _P[D_31]
@@ -1093,7 +1084,7 @@ def coast_eta_rate(_x, _Y, _h, _P, _out):
     _d65 = _P[D_65]
     _d72 = _P[D_72]
     _d75 = _P[D_75]
-    drive_ratio = _h[H_coast_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     driveline_efficiency = _P[P_driveline_efficiency]
     driveshaft_stiffness = _P[P_driveshaft_stiffness]
     p_i = _x[X_p_i]
@@ -1124,7 +1115,7 @@ def coast_beta_det(_x, _Y, _h, _P):
 @numba.njit(cache=True)
 def coast_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode coast, row by row."""
-    A_eff = _h[H_coast_A_eff]
+    A_eff = _h[H_A_eff]
     _d29 = _P[D_29]
     _d32 = _P[D_32]
     _d34 = _P[D_34]
@@ -1140,7 +1131,7 @@ def coast_zd_jacobian(_x, _Y, _h, _P, _out):
     _d77 = _P[D_77]
     _d78 = _P[D_78]
     _d79 = _P[D_79]
-    drive_ratio = _h[H_coast_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     _c0 = 1/math.pi
@@ -1157,3 +1148,68 @@ def coast_zd_jacobian(_x, _Y, _h, _P, _out):
 
 
 MODES['coast'] = {'relative_degree': (1,), 'eta': ('theta_d', 'p_i'), 'free': ('brake_force',), 'held': ('A_eff', 'drive_ratio', 'omega_e', 'road_grade'), 'solved': ('v',)}
+
+
+@numba.njit(cache=True)
+def solve(m, _x, _Y, _h, _P, _out):
+    """solve of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_solve(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_solve(_x, _Y, _h, _P, _out)
+    elif m == 2:
+        launch_solve(_x, _Y, _h, _P, _out)
+    elif m == 3:
+        coast_solve(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def inputs(m, _x, _Y, _h, _P, _out):
+    """inputs of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_inputs(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_inputs(_x, _Y, _h, _P, _out)
+    elif m == 2:
+        launch_inputs(_x, _Y, _h, _P, _out)
+    elif m == 3:
+        coast_inputs(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def eta_rate(m, _x, _Y, _h, _P, _out):
+    """eta_rate of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_eta_rate(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_eta_rate(_x, _Y, _h, _P, _out)
+    elif m == 2:
+        launch_eta_rate(_x, _Y, _h, _P, _out)
+    elif m == 3:
+        coast_eta_rate(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def xi(m, _x, _Y, _h, _P, _out):
+    """xi of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_xi(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_xi(_x, _Y, _h, _P, _out)
+    elif m == 2:
+        launch_xi(_x, _Y, _h, _P, _out)
+    elif m == 3:
+        coast_xi(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def zd_jacobian(m, _x, _Y, _h, _P, _out):
+    """zd_jacobian of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_zd_jacobian(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_zd_jacobian(_x, _Y, _h, _P, _out)
+    elif m == 2:
+        launch_zd_jacobian(_x, _Y, _h, _P, _out)
+    elif m == 3:
+        coast_zd_jacobian(_x, _Y, _h, _P, _out)

@@ -15,10 +15,12 @@ INPUTS = ('A_eff', 'brake_force', 'drive_ratio', 'road_grade')
 PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'max_engine_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density')
 DRIVELINE = ('engaged',)
 N_STATES = 2
+N_INPUTS = 4
 SWITCHES_TO = (-1,)
 RELEASE_MARGIN = 0.1
 BISECTIONS = 40
 STABLE_LAMBDA_H = 1.0
+CLUTCH_OPEN, CLUTCH_SLIPPING, CLUTCH_LOCKED = 0, 1, 2
 X_v = 0
 X_p_i = 1
 U_A_eff = 0
@@ -553,3 +555,16 @@ def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_
         if not ((demand >= driver[5] and err > 0.0) or neutral):
             control[0] += err * hs
     return state, stops, evals, substeps, t_switch
+
+
+# the gear-change rule of invdyn.sp (HybridRules.compiled_rules), verbatim
+
+
+@numba.njit(cache=True)
+def change_gear_rule(clutch, x, ratio_old, ratio_new, P, out):
+    """The gear change of :func:`_change_gear` on arrays: ``clutch`` an index of
+    :data:`~invdyn.modeldef.CLUTCH_STATES`, ``x`` the state, ratios [1] (0 = neutral), ``P`` the
+    compiled module's parameter array; ``out`` receives the state, unchanged. Returns the new
+    clutch state's index: open in neutral, else locked."""
+    out[:] = x
+    return CLUTCH_OPEN if ratio_new == 0.0 else CLUTCH_LOCKED

@@ -7,9 +7,12 @@ The inverse of every mode as scalar numba code on arrays: the functions of
 import math  # noqa: F401
 
 import numba
+import numpy as np
 
 STATES = ('v', 'p_i')
 PARAMS = ('vehicle_mass', 'wheel_radius', 'drag_coefficient', 'frontal_area', 'air_density', 'rolling_coefficient', 'rolling_speed_scale', 'gravity', 'wheel_inertia', 'brake_hold_force', 'final_drive_ratio', 'driveline_efficiency', 'declutch_speed', 'launch_slip_width', 'engine_displacement', 'engine_inertia', 'idle_speed', 'max_engine_speed', 'intake_manifold_volume', 'intake_temperature', 'ambient_pressure', 'ambient_temperature', 'exhaust_pressure', 'gas_constant', 'heat_capacity_ratio', 'volumetric_efficiency', 'air_fuel_ratio', 'fuel_heating_value', 'indicated_efficiency', 'friction_mep_0', 'friction_mep_1', 'friction_mep_2', 'throttle_area_min', 'throttle_area_max', 'psi_linear_ratio', 'idle_fuel_rate', 'fuel_density')
+HELD = ('A_eff', 'brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1')
+MODE_NAMES = ('traction', 'braking')
 MODES = {}
 X_v = 0
 X_p_i = 1
@@ -50,6 +53,16 @@ P_throttle_area_max = 33
 P_psi_linear_ratio = 34
 P_idle_fuel_rate = 35
 P_fuel_density = 36
+H_A_eff = 0
+H_brake_force = 1
+H_drive_ratio = 2
+H_road_grade = 3
+H_road_grade_d1 = 4
+M_traction = 0
+M_braking = 1
+MODE_R = np.array([2, 1], dtype=np.int64)
+MODE_ETA = np.array([[-1, -1], [1, -1]], dtype=np.int64)
+MODE_SOLVED = np.array([[0, 1], [0, -1]], dtype=np.int64)
 N_PARAMS = 37
 N_DERIVED = 49
 D_0 = 37
@@ -224,12 +237,6 @@ def derive(_P):
     _P[D_47] = _c38*ambient_pressure
     _P[D_48] = _c17*_c40
 
-TRACTION_HELD = ('brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1')
-H_traction_brake_force = 0
-H_traction_drive_ratio = 1
-H_traction_road_grade = 2
-H_traction_road_grade_d1 = 3
-
 
 @numba.njit(cache=True)
 def traction_state(_x, _Y, _h, _P, _out):
@@ -247,11 +254,11 @@ def traction_state(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
-    road_grade = _h[H_traction_road_grade]
+    road_grade = _h[H_road_grade]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     _c0 = _d0*drive_ratio*y0_0
@@ -293,15 +300,15 @@ def traction_inputs(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _h[H_traction_road_grade]
-    road_grade_d1 = _h[H_traction_road_grade_d1]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
     v = _x[X_v]
     y0_2 = _Y[0, 2]
     _c0 = _d0*drive_ratio*v
@@ -360,14 +367,14 @@ def traction_solve(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     psi_linear_ratio = _P[P_psi_linear_ratio]
-    road_grade = _h[H_traction_road_grade]
-    road_grade_d1 = _h[H_traction_road_grade_d1]
+    road_grade = _h[H_road_grade]
+    road_grade_d1 = _h[H_road_grade_d1]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     y0_2 = _Y[0, 2]
@@ -421,13 +428,13 @@ def traction_xi(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    brake_force = _h[H_traction_brake_force]
-    drive_ratio = _h[H_traction_drive_ratio]
+    brake_force = _h[H_brake_force]
+    drive_ratio = _h[H_drive_ratio]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     p_i = _x[X_p_i]
-    road_grade = _h[H_traction_road_grade]
+    road_grade = _h[H_road_grade]
     v = _x[X_v]
     _c0 = _d0*drive_ratio*v
     _c1 = _c0 + _d1
@@ -456,7 +463,7 @@ def traction_beta_det(_x, _Y, _h, _P):
     _d31 = _P[D_31]
     _d32 = _P[D_32]
     _d4 = _P[D_4]
-    drive_ratio = _h[H_traction_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     v = _x[X_v]
@@ -468,11 +475,6 @@ def traction_beta_det(_x, _Y, _h, _P):
 
 
 MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'free': ('A_eff',), 'held': ('brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1'), 'solved': ('v', 'p_i')}
-
-BRAKING_HELD = ('A_eff', 'drive_ratio', 'road_grade')
-H_braking_A_eff = 0
-H_braking_drive_ratio = 1
-H_braking_road_grade = 2
 
 
 @numba.njit(cache=True)
@@ -499,12 +501,12 @@ def braking_inputs(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     p_i = _x[X_p_i]
-    road_grade = _h[H_braking_road_grade]
+    road_grade = _h[H_road_grade]
     v = _x[X_v]
     y0_1 = _Y[0, 1]
     _c0 = _d0*drive_ratio*v
@@ -532,12 +534,12 @@ def braking_solve(_x, _Y, _h, _P, _out):
     _d7 = _P[D_7]
     _d8 = _P[D_8]
     _d9 = _P[D_9]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     engine_displacement = _P[P_engine_displacement]
     friction_mep_1 = _P[P_friction_mep_1]
     friction_mep_2 = _P[P_friction_mep_2]
     p_i = _x[X_p_i]
-    road_grade = _h[H_braking_road_grade]
+    road_grade = _h[H_road_grade]
     y0_0 = _Y[0, 0]
     y0_1 = _Y[0, 1]
     _c0 = _d0*drive_ratio*y0_0
@@ -552,7 +554,7 @@ def braking_solve(_x, _Y, _h, _P, _out):
 @numba.njit(cache=True)
 def braking_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('p_i',) in mode braking (eq. 16)."""
-    A_eff = _h[H_braking_A_eff]
+    A_eff = _h[H_A_eff]
     _d0 = _P[D_0]
     _d1 = _P[D_1]
     _d17 = _P[D_17]
@@ -570,7 +572,7 @@ def braking_eta_rate(_x, _Y, _h, _P, _out):
     _d35 = _P[D_35]
     _d36 = _P[D_36]
     _d9 = _P[D_9]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     v = _x[X_v]
@@ -596,7 +598,7 @@ def braking_beta_det(_x, _Y, _h, _P):
     _d2 = _P[D_2]
     _d3 = _P[D_3]
     _d4 = _P[D_4]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     v = _x[X_v]
     _c0 = _d0*drive_ratio*v + _d1
     return float(-1/(0.5*_d3*drive_ratio**2*(_c0/math.sqrt(_c0**2 + _d2) + 1) + _d4))
@@ -605,7 +607,7 @@ def braking_beta_det(_x, _Y, _h, _P):
 @numba.njit(cache=True)
 def braking_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode braking, row by row."""
-    A_eff = _h[H_braking_A_eff]
+    A_eff = _h[H_A_eff]
     _d17 = _P[D_17]
     _d20 = _P[D_20]
     _d22 = _P[D_22]
@@ -623,7 +625,7 @@ def braking_zd_jacobian(_x, _Y, _h, _P, _out):
     _d46 = _P[D_46]
     _d47 = _P[D_47]
     _d48 = _P[D_48]
-    drive_ratio = _h[H_braking_drive_ratio]
+    drive_ratio = _h[H_drive_ratio]
     p_i = _x[X_p_i]
     psi_linear_ratio = _P[P_psi_linear_ratio]
     wheel_radius = _P[P_wheel_radius]
@@ -641,3 +643,44 @@ def braking_zd_jacobian(_x, _Y, _h, _P, _out):
 
 
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'free': ('brake_force',), 'held': ('A_eff', 'drive_ratio', 'road_grade'), 'solved': ('v',)}
+
+
+@numba.njit(cache=True)
+def solve(m, _x, _Y, _h, _P, _out):
+    """solve of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_solve(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_solve(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def inputs(m, _x, _Y, _h, _P, _out):
+    """inputs of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_inputs(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_inputs(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def eta_rate(m, _x, _Y, _h, _P, _out):
+    """eta_rate of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 1:
+        braking_eta_rate(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def xi(m, _x, _Y, _h, _P, _out):
+    """xi of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 0:
+        traction_xi(_x, _Y, _h, _P, _out)
+    elif m == 1:
+        braking_xi(_x, _Y, _h, _P, _out)
+
+
+@numba.njit(cache=True)
+def zd_jacobian(m, _x, _Y, _h, _P, _out):
+    """zd_jacobian of the mode with index ``m`` (``MODE_NAMES``)."""
+    if m == 1:
+        braking_zd_jacobian(_x, _Y, _h, _P, _out)

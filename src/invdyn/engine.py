@@ -1,0 +1,1196 @@
+"""The compiled hybrid inverse: one algorithm for every power train with hybrid rules.
+
+``python -m invdyn.codegen`` instantiates this module's :data:`ENGINE` per model in
+``generated/<model>_engine.py`` (as :mod:`invdyn.forward_kernel`'s kernel is instantiated in
+``<model>_compiled.py``): plain Python functions whose free names the generated module binds:
+
+* ``inv``: the model's compiled inverse module (its modes by index: ``solve``, ``inputs``,
+  ``eta_rate``, ``zd_jacobian``, ``xi``; ``inv.MODE_R``, ``inv.MODE_ETA``, ``inv.MODE_SOLVED``, the held
+  layout ``H_*``, the parameter indices ``P_*``);
+* ``fwd``: its compiled forward module (``advance``, ``fuel_rate``, ``switch_margin``,
+  ``on_switch``, ``wheel_force``, ``change_gear``, ``U_*``);
+* ``shift_rule``: the gear selector (:func:`invdyn.sp.shift_rule`);
+* the hybrid rules as tables over the clutch states ``CLUTCH_STATES`` (open, slipping,
+  locked): ``THROTTLE_MODE`` and ``BRAKE_MODE`` (the mode that solves for the throttle or for the
+  brake, -1 for none), ``SWITCH_STATE`` (the driveline state whose switch margin applies, -1:
+  none), ``DRIVELINE_OF`` / ``CLUTCH_OF``, ``HELD_AT_IDLE`` (the states the idle controller
+  holds at idle), and ``N_STATES``, ``R`` (the highest relative degree), ``GRADE_AT`` (the held
+  indices of the road grade and its time derivatives), ``X_V``, ``X_P_I``, and the constants below.
+
+The algorithm is the walker's (:mod:`invdyn.inverse`, whose module docstring describes the
+phases THROTTLE, BRAKE, SATURATED and CLOSED, the blends and the gear and clutch rules), marched
+along the output grid one step at a time, each step in parts split where a phase ends:
+
+* **THROTTLE**: the throttle mode's zero dynamics (none, or one affine state) are stepped
+  exactly for a forcing quadratic in time (an exponential integrator, as the walker's
+  ``_throttle_path``), the states follow from psi^-1. The phase ends where the throttle leaves
+  its range or the clutch's switch margin rises through 0, found by bisection on that path.
+* **BRAKE**: the brake mode's zero dynamics (one or more states) by exponential
+  Rosenbrock-Euler sub-steps (second order, stable for any stiffness: the driveshaft's modes);
+  ``substeps`` per grid step. It ends where the brake is released or the clutch switches,
+  bisected inside the sub-step where that happens.
+* **SATURATED / CLOSED**: the model's compiled forward step (``fwd.advance``, the forward
+  FMU's) with the throttle clamped; at every grid point the throttle's return is tried along a
+  blend, as the walker does.
+
+The reference between grid points is the smoothed cycle's quintic Hermite interpolant from its
+values and two more derivatives on the grid (error about dt^6 |v_d^(j+6)| / 46080: round-off
+at dt = 0.1 s) plus the blend, evaluated exactly (its smooth step from a table, cubic Hermite
+in it). What differs from the walker: the walker root-finds the phase ends on 256-cell scans
+and checks the throttle's range at three Gauss nodes per step, this at each step's end and
+midpoint; its brake phases iterate exponential steps to a tolerance, these are fixed
+sub-steps; its step means are Gauss sums, these Simpson sums over each part.
+"""
+from __future__ import annotations
+
+import importlib
+import math
+import time as _time
+
+import numba
+import numpy as np
+
+from .cycles import Cycle, rest_notes, with_rest_at_ends
+from .driver import MAX_ORDER, ImplicitDriver, smooth_step_down, smoothed_grade
+from .forward_kernel import param_vector
+from .hybrid import rules_for
+from .results import Interval, SimulationResult
+from .tracking import band_report, tolerance_band
+
+THROTTLE, BRAKE, SATURATED, CLOSED = 0, 1, 2, 3
+#: [N] brake force below -RELEASE releases the brake (the walker's _RELEASE)
+RELEASE = 1e-3
+#: relative output mismatch below which no blend starts (the walker's _TINY)
+TINY = 1e-9
+#: relative: a throttle this close to closed is at closed (the walker's _AT_CLOSED)
+AT_CLOSED = 1e-9
+#: [m/s] a speed that is rest (the walker's _AT_REST)
+AT_REST = 1e-6
+#: [s] the clamped phases' longest forward sub-step (the walker's CLAMPED_SUBSTEP)
+CLAMPED_SUBSTEP = 1e-3
+#: bisections that locate a phase's end inside a step (to 2^-44 of it)
+BISECTIONS = 44
+#: times a grid point's decisions may be taken again before the case is given up
+MAX_VISITS = 12
+#: switch times recorded per case (lock-ups, slips, rejoins)
+MAX_EVENTS = 4096
+#: rows of a case's trace
+TRACE_ROWS = ("phase", "gear", "clutch", "A_eff", "brake_force", "accel", "fuel_rate")
+N_TRACE = len(TRACE_ROWS)
+#: flags of a case
+OK, FAILED = 0, 1
+#: 1 / j! for j = 0 .. 10
+INV_FACTORIAL = tuple(1.0 / math.factorial(j) for j in range(11))
+
+
+# ----------------------------------------------------------------------------- numerics
+def _phi123(z):
+    """phi_1, phi_2, phi_3 of the exponential integrator: (e^z - 1) / z and the next two;
+    their series sum_j z^j / (j + k)! to z^7 for |z| < 0.05 (truncation below 1e-15)."""
+    if abs(z) < 0.05:
+        p1 = INV_FACTORIAL[8]
+        p2 = INV_FACTORIAL[9]
+        p3 = INV_FACTORIAL[10]
+        for j in range(6, -1, -1):
+            p1 = p1 * z + INV_FACTORIAL[j + 1]
+            p2 = p2 * z + INV_FACTORIAL[j + 2]
+            p3 = p3 * z + INV_FACTORIAL[j + 3]
+        return p1, p2, p3
+    em1 = math.expm1(z)
+    return em1 / z, (em1 - z) / (z * z), (em1 - z - 0.5 * z * z) / (z * z * z)
+
+
+def _phi1_times(A, b, n, out, M, T, E):
+    """out = phi_1(A) b for the n x n matrix A: the last column of exp([[A, b], [0, 0]])
+    (scaling and squaring, Taylor to degree 12: relative error below 1e-14). M, T, E:
+    (n + 1, n + 1) scratch."""
+    m = n + 1
+    for i in range(m):
+        for j in range(m):
+            M[i, j] = 0.0
+    norm = 0.0
+    for i in range(n):
+        row = abs(b[i])
+        for j in range(n):
+            M[i, j] = A[i, j]
+            row += abs(A[i, j])
+        M[i, n] = b[i]
+        norm = max(norm, row)
+    s = 0
+    while norm > 0.5:
+        norm *= 0.5
+        s += 1
+    scale = 0.5 ** s
+    for i in range(m):
+        for j in range(m):
+            M[i, j] *= scale
+    # E = I + M (I + M/2 (I + M/3 (...))), Horner
+    for i in range(m):
+        for j in range(m):
+            E[i, j] = (1.0 if i == j else 0.0) + M[i, j] / 12.0
+    for q in range(11, 0, -1):
+        for i in range(m):
+            for j in range(m):
+                acc = 0.0
+                for l in range(m):
+                    acc += M[i, l] * E[l, j]
+                T[i, j] = acc / q
+        for i in range(m):
+            for j in range(m):
+                E[i, j] = (1.0 if i == j else 0.0) + T[i, j]
+    for _ in range(s):
+        for i in range(m):
+            for j in range(m):
+                acc = 0.0
+                for l in range(m):
+                    acc += E[i, l] * E[l, j]
+                T[i, j] = acc
+        for i in range(m):
+            for j in range(m):
+                E[i, j] = T[i, j]
+    for i in range(n):
+        out[i] = E[i, n]
+
+
+def _hermite5(s, h, f0, d0, c0, f1, d1, c1):
+    """Quintic Hermite at fraction s of an interval of length h from the values, first and
+    second derivatives at both ends."""
+    s2 = s * s
+    s3 = s2 * s
+    s4 = s3 * s
+    s5 = s4 * s
+    return ((1.0 - 10.0 * s3 + 15.0 * s4 - 6.0 * s5) * f0 + (s - 6.0 * s3 + 8.0 * s4 - 3.0 * s5) * h * d0
+            + (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * h * h * c0 + (0.5 * s3 - s4 + 0.5 * s5) * h * h * c1
+            + (-4.0 * s3 + 7.0 * s4 - 3.0 * s5) * h * d1 + (10.0 * s3 - 15.0 * s4 + 6.0 * s5) * f1)
+
+
+def _signal(t, dt, A, order, out):
+    """out[j] = the j-th derivative at time t (j <= order) of a signal given on the grid with
+    its derivatives (A[j, k] at t_k = k dt); exact at grid points, between them quintic
+    Hermite where A has the next two derivatives, cubic where it has one."""
+    n = A.shape[1]
+    rows = A.shape[0]
+    u = t / dt
+    k = int(math.floor(u + 0.5))
+    if abs(u - k) <= 1e-9 or n == 1:
+        k = min(max(k, 0), n - 1)
+        for j in range(order + 1):
+            out[j] = A[j, k]
+        return
+    k = min(max(int(math.floor(u)), 0), n - 2)
+    s = u - k
+    for j in range(order + 1):
+        if j + 2 < rows:
+            out[j] = _hermite5(s, dt, A[j, k], A[j + 1, k], A[j + 2, k], A[j, k + 1], A[j + 1, k + 1], A[j + 2, k + 1])
+        else:
+            s2 = s * s
+            s3 = s2 * s
+            out[j] = ((2.0 * s3 - 3.0 * s2 + 1.0) * A[j, k] + (s3 - 2.0 * s2 + s) * dt * A[j + 1, k]
+                      + (-2.0 * s3 + 3.0 * s2) * A[j, k + 1] + (s3 - s2) * dt * A[j + 1, k + 1])
+
+
+def _smooth(x, order, ST):
+    """The order-th derivative of the driver's smooth step S from 1 at x = 0 to 0 at x = 1
+    (invdyn.driver.smooth_step_down), from its table ST[order, j] at x = j / (columns - 1)."""
+    if x <= 0.0:
+        return 1.0 if order == 0 else 0.0
+    if x >= 1.0:
+        return 0.0
+    m = ST.shape[1] - 1
+    u = x * m
+    j = min(int(u), m - 1)
+    s = u - j
+    h = 1.0 / m
+    s2 = s * s
+    s3 = s2 * s
+    return ((2.0 * s3 - 3.0 * s2 + 1.0) * ST[order, j] + (s3 - 2.0 * s2 + s) * h * ST[order + 1, j]
+            + (-2.0 * s3 + 3.0 * s2) * ST[order, j + 1] + (s3 - s2) * h * ST[order + 1, j + 1])
+
+
+def _add_blend(t, B, ST, order, y):
+    """Add the blend B (on, t0, T, number of coefficients, coefficients) and its derivatives up
+    to ``order`` at time t to y: e(t) = p(s) S(s / T), s = t - t0, p(s) = sum_j c_j s^j / j!."""
+    if B[0] == 0.0:
+        return
+    T = B[2]
+    s = t - B[1]
+    x = s / T
+    if x < 0.0 or x > 1.0:
+        return
+    nc = int(B[3])
+    for o in range(order + 1):
+        e = 0.0
+        binom = 1.0
+        for kk in range(o + 1):
+            m = o - kk
+            p = 0.0
+            fact = 1.0
+            power = 1.0
+            for j in range(m, nc):
+                if j > m:
+                    fact *= j - m
+                    power *= s
+                p += B[4 + j] * power / fact
+            e += binom * p * _smooth(x, kk, ST) / T**kk
+            binom = binom * (o - kk) / (kk + 1)
+        y[o] += e
+
+
+def _n_solved(m):
+    c = 0
+    for i in range(inv.MODE_SOLVED.shape[1]):
+        if inv.MODE_SOLVED[m, i] >= 0:
+            c += 1
+    return c
+
+
+def _n_eta(m):
+    c = 0
+    for i in range(inv.MODE_ETA.shape[1]):
+        if inv.MODE_ETA[m, i] >= 0:
+            c += 1
+    return c
+
+
+# ----------------------------------------------------------------------------- a case's context
+# A case's context c is the tuple (dt, P, Pf, VD, G, ST, Y, h, O, W, B, T): the grid step [s],
+# the inverse and forward parameter rows, the smoothed cycle and the road grade on the grid
+# with their derivatives, the smooth step's table, scratch (the reference Y, the held values h,
+# the generated functions' output O, W), the blend B (on, t0, T, number of coefficients,
+# coefficients) and the rejoin time T [s].
+
+def _reference(c, t, order):
+    """The reference y = v_d + blend and its derivatives up to ``order`` at t, into Y[0, :]."""
+    dt, VD, ST, Y, B = c[0], c[3], c[5], c[6], c[10]
+    y = Y[0]
+    _signal(t, dt, VD, order, y)
+    _add_blend(t, B, ST, order, y)
+
+
+def _held(c, area, brake, ratio, t):
+    """The held values at t: throttle area [m2], brake force [N], drive ratio, the road grade
+    [rad] and its time derivatives."""
+    dt, G, h, W = c[0], c[4], c[7], c[9]
+    h[inv.H_A_eff] = area
+    h[inv.H_brake_force] = brake
+    h[inv.H_drive_ratio] = ratio
+    ng = GRADE_AT.shape[0]
+    _signal(t, dt, G, ng - 1, W)
+    for j in range(ng):
+        h[GRADE_AT[j]] = W[j]
+
+
+def _grade(c, t):
+    dt, G, W = c[0], c[4], c[9]
+    _signal(t, dt, G, 0, W)
+    return W[0]
+
+
+def _solve(c, m, t, x, ratio, area):
+    """Mode m at t on the reference, its eta taken from x: psi^-1 into x, the free input
+    returned. A throttle mode holds the brake released, a brake mode the throttle at ``area``."""
+    P, Y, h, O = c[1], c[6], c[7], c[8]
+    _reference(c, t, inv.MODE_R[m])
+    _held(c, area, 0.0, ratio, t)
+    inv.solve(m, x, Y, h, P, O)
+    ns = _n_solved(m)
+    for i in range(ns):
+        x[inv.MODE_SOLVED[m, i]] = O[i]
+    return O[ns]
+
+
+def _brake_force(c, m, t, x, ratio, area):
+    """The brake force that brake mode m requires of the state x at t on the reference, the
+    vehicle held at rest both ways (the walker's _held_at_rest). [N]"""
+    P, Y, h, O = c[1], c[6], c[7], c[8]
+    _reference(c, t, 1)
+    _held(c, area, 0.0, ratio, t)
+    inv.inputs(m, x, Y, h, P, O)
+    return abs(O[0]) if Y[0, 0] <= 0.0 else O[0]
+
+
+def _xi(c, m, x, ratio, area, t, out):
+    """The output derivatives that the state x implies in mode m, into out[:r] (r: the mode's
+    relative degree); a vehicle at rest that its equations would roll back stays at rest."""
+    P, Y, h, O = c[1], c[6], c[7], c[8]
+    _held(c, area, 0.0, ratio, t)
+    for j in range(Y.shape[1]):
+        Y[0, j] = 0.0
+    inv.xi(m, x, Y, h, P, O)
+    r = inv.MODE_R[m]
+    for j in range(r):
+        out[j] = O[j]
+    if x[X_V] <= AT_REST and r > 1 and out[1] < 0.0:
+        for j in range(1, r):
+            out[j] = 0.0
+
+
+def _margin(c, clutch, x, ratio, brake, t, U):
+    """The switch margin of the clutch state (a lock-up or a slip where it rises through 0);
+    -1 where it never switches by itself."""
+    d = SWITCH_STATE[clutch]
+    if d < 0:
+        return -1.0
+    U[fwd.U_A_eff] = 0.0
+    U[fwd.U_brake_force] = brake
+    U[fwd.U_drive_ratio] = ratio
+    U[fwd.U_road_grade] = _grade(c, t)
+    return fwd.switch_margin(d, x, U, c[2])
+
+
+def _blend_to(c, ev, t0, match, nc):
+    """Make the reference pass through the output derivatives match[:nc] at t0, then return
+    onto v_d over the rejoin time (no blend where they are v_d's to TINY)."""
+    dt, VD, Y, B, T = c[0], c[3], c[6], c[10], c[11]
+    y = Y[0]
+    _signal(t0, dt, VD, nc - 1, y)
+    tiny = True
+    for j in range(nc):
+        e = match[j] - y[j]
+        B[4 + j] = e
+        if abs(e) >= TINY * (1.0 + abs(y[j])):
+            tiny = False
+    if tiny:
+        B[0] = 0.0
+        return
+    B[0], B[1], B[2], B[3] = 1.0, t0, T, nc
+    events, counts = ev
+    counts[0] += 1
+    _note(ev, 3, t0)
+
+
+def _start_blend(c, ev, t0, m, x, ratio, area, match):
+    """Blend from the output derivatives that x implies in mode m at t0 (match: scratch)."""
+    _xi(c, m, x, ratio, area, t0, match)
+    _blend_to(c, ev, t0, match, inv.MODE_R[m])
+
+
+def _note(ev, kind, t):
+    """Record an event: 1 a lock-up, 2 a slip, 3 a blend's start (a rejoin)."""
+    events, counts = ev
+    if counts[4] < events.shape[0]:
+        events[counts[4], 0] = kind
+        events[counts[4], 1] = t
+        counts[4] += 1
+
+
+def _save_blend(c, ev, Bold):
+    B = c[10]
+    for i in range(B.shape[0]):
+        Bold[i] = B[i]
+    Bold[B.shape[0]] = ev[1][0]
+    Bold[B.shape[0] + 1] = ev[1][4]
+
+
+def _restore_blend(c, ev, Bold):
+    """Undo a blend started for a rejoin that was refused (and its records)."""
+    B = c[10]
+    for i in range(B.shape[0]):
+        B[i] = Bold[i]
+    ev[1][0] = int(Bold[B.shape[0]])
+    ev[1][4] = int(Bold[B.shape[0] + 1])
+
+
+def _hold_idle(x, clutch, omega_idle):
+    """The states the idle controller holds in this clutch state, at idle."""
+    for i in range(N_STATES):
+        if HELD_AT_IDLE[clutch, i]:
+            x[i] = omega_idle
+
+
+def _switch_clutch(c, ev, clutch, x, t, xt):
+    """The driveline's own switch at t (a lock-up, or the clutch starting to slip): the state
+    reset by its ``on_switch``; returns the new clutch state."""
+    d = SWITCH_STATE[clutch]
+    fwd.on_switch(d, x, c[2], xt)
+    for i in range(N_STATES):
+        x[i] = xt[i]
+    new = CLUTCH_OF[fwd.SWITCHES_TO[d]]
+    _note(ev, 1 if new == LOCKED else 2, t)
+    return new
+
+
+def _closed_area(clutch, a_min, A_idle):
+    """The closed throttle: its minimum with the clutch locked, the idle area where the idle
+    controller holds the engine (slipping, open)."""
+    return a_min if clutch == LOCKED else A_idle
+
+
+def _throttle_bad(c, clutch, x, A, ratio, lim, t, U):
+    """Why the throttle phase cannot go on at the state x with throttle A: 0 it can, 1 below
+    closed, 2 above wide open (or the manifold at ambient), 3 the clutch switches."""
+    a_min, a_max, p_amb, A_idle = lim[0], lim[1], lim[2], lim[3]
+    if A > a_max * (1.0 + 1e-9) or x[X_P_I] >= p_amb:
+        return 2
+    if A < _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED):
+        return 1
+    if _margin(c, clutch, x, ratio, 0.0, t, U) >= 0.0:
+        return 3
+    return 0
+
+
+# ----------------------------------------------------------------------------- THROTTLE
+def _affine(c, m, t, x, ratio, eta0):
+    """(J, b) of the throttle mode's affine zero dynamics eta' = J eta + b along the reference
+    at t (x: scratch; its eta is set to eta0)."""
+    P, Y, h, O = c[1], c[6], c[7], c[8]
+    e = inv.MODE_ETA[m, 0]
+    x[e] = eta0
+    _solve(c, m, t, x, ratio, 0.0)
+    inv.eta_rate(m, x, Y, h, P, O)
+    s = O[0]
+    inv.zd_jacobian(m, x, Y, h, P, O)
+    return O[0], s - O[0] * eta0
+
+
+def _throttle_at(c, m, t0, b0, t1, x, ratio):
+    """The throttle path from the state x at t0 (b0: its forcing there) to t1: the state into
+    x, the throttle returned. One exponential step, exact for the forcing quadratic in time
+    (from its values at t0, the midpoint and t1; the walker's _throttle_path from its start)."""
+    e = inv.MODE_ETA[m, 0]
+    if e >= 0 and t1 > t0:
+        eta0 = x[e]
+        hs = t1 - t0
+        Jm, bm = _affine(c, m, 0.5 * (t0 + t1), x, ratio, eta0)
+        _, b1 = _affine(c, m, t1, x, ratio, eta0)
+        c1 = (-3.0 * b0 + 4.0 * bm - b1) / hs
+        c2 = 2.0 * (b0 - 2.0 * bm + b1) / (hs * hs)
+        zz = Jm * hs
+        p1, p2, p3 = _phi123(zz)
+        x[e] = math.exp(zz) * eta0 + hs * p1 * b0 + hs * hs * p2 * c1 + 2.0 * hs**3 * p3 * c2
+    return _solve(c, m, t1, x, ratio, 0.0)
+
+
+def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, counts):
+    """The throttle phase from the state x at t0 towards t1. Returns (the time it ends, why:
+    0 at t1, else as _throttle_bad); x is the state there; the throttle's integral over the
+    part is added to integ[0, k0]. A phase that ends inside is located by bisection on its path
+    to 2^-BISECTIONS of the part."""
+    m = THROTTLE_MODE[clutch]
+    e = inv.MODE_ETA[m, 0]
+    for i in range(N_STATES):
+        xs[i] = x[i]
+    A0 = _solve(c, m, t0, xs, ratio, 0.0)
+    why = _throttle_bad(c, clutch, xs, A0, ratio, lim, t0, U)
+    if why != 0:                        # out of range at its start: it ends there
+        for i in range(N_STATES):
+            x[i] = xs[i]
+        return t0, why
+    b0 = 0.0
+    if e >= 0:
+        _copy(xs, xt)
+        b0 = _affine(c, m, t0, xt, ratio, xs[e])[1]
+    counts[1] += 1
+    # the midpoint, then the end: the first out of range brackets the phase's end
+    t_end, why = t1, 0
+    tm = 0.5 * (t0 + t1)
+    _copy(xs, xt)
+    Am = _throttle_at(c, m, t0, b0, tm, xt, ratio)
+    why = _throttle_bad(c, clutch, xt, Am, ratio, lim, tm, U)
+    if why != 0:
+        t_end = tm
+    else:
+        _copy(xs, x)
+        A1 = _throttle_at(c, m, t0, b0, t1, x, ratio)
+        why = _throttle_bad(c, clutch, x, A1, ratio, lim, t1, U)
+        if why == 0:
+            integ[0, k0] += (t1 - t0) / 6.0 * (A0 + 4.0 * Am + A1)
+            return t1, 0
+    lo, hi = t0, t_end
+    for _ in range(BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        _copy(xs, xt)
+        Ab = _throttle_at(c, m, t0, b0, mid, xt, ratio)
+        if _throttle_bad(c, clutch, xt, Ab, ratio, lim, mid, U) != 0:
+            hi = mid
+        else:
+            lo = mid
+    _copy(xs, x)
+    A1 = _throttle_at(c, m, t0, b0, hi, x, ratio)
+    why = _throttle_bad(c, clutch, x, A1, ratio, lim, hi, U)     # out of range at hi, as every hi was
+    _copy(xs, xt)
+    Am = _throttle_at(c, m, t0, b0, 0.5 * (t0 + hi), xt, ratio)
+    integ[0, k0] += (hi - t0) / 6.0 * (A0 + 4.0 * Am + A1)
+    return hi, why
+
+
+def _copy(src, dst):
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+    return True
+
+
+# ----------------------------------------------------------------------------- BRAKE
+def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
+    """One exponential Rosenbrock-Euler step of brake mode m's zero dynamics from the state x
+    at t0 over hs (the rates and their Jacobian at eta(t0) on the reference at the midpoint:
+    second order; exact for linear dynamics with the reference frozen), eta updated in x."""
+    P, Y, h, O = c[1], c[6], c[7], c[8]
+    J, f, g, M, T, E = S
+    ne = _n_eta(m)
+    _solve(c, m, t0 + 0.5 * hs, x, ratio, area)
+    inv.eta_rate(m, x, Y, h, P, O)
+    for i in range(ne):
+        f[i] = O[i]
+    inv.zd_jacobian(m, x, Y, h, P, O)
+    if ne == 1:
+        x[inv.MODE_ETA[m, 0]] += hs * _phi123(O[0] * hs)[0] * f[0]
+        return
+    for i in range(ne):
+        for j in range(ne):
+            J[i, j] = O[i * ne + j] * hs
+        f[i] *= hs
+    _phi1_times(J, f, ne, g, M, T, E)
+    for i in range(ne):
+        x[inv.MODE_ETA[m, i]] += g[i]
+
+
+def _brake_state(c, m, t, x, ratio, area, neutral, hold, clutch, U):
+    """psi^-1 of brake mode m at t into x; returns (the brake force it reports [N]: held at
+    rest both ways, in neutral at rest at least the holding force, never negative; whether
+    the phase goes on: the force above -RELEASE and the clutch's switch margin below 0;
+    which ends it: 1 the release, 2 the clutch)."""
+    F = _solve(c, m, t, x, ratio, area)
+    y0 = c[6][0, 0]
+    if y0 <= 0.0:                       # held at rest both ways (the walker's _held_at_rest)
+        F = abs(F)
+    reported = F
+    if neutral and y0 <= 0.0 and reported < hold:
+        reported = hold
+    reported = max(reported, 0.0)
+    margin = _margin(c, clutch, x, ratio, max(F, 0.0), t, U)
+    if F + RELEASE < 0.0:
+        return reported, 1
+    if margin >= 0.0:
+        return reported, 2
+    return reported, 0
+
+
+def _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, stop):
+    """Brake mode m from x at t0 to t1 in nsub (even) sub-steps; the force's Simpson sum over
+    them added to integ[1, k0]. With ``stop`` it ends at the first sub-step whose end no longer
+    goes on: returns (that sub-step's index or -1, why)."""
+    hs = (t1 - t0) / nsub
+    F0, _ = _brake_state(c, m, t0, x, ratio, area, neutral, hold, clutch, U)
+    total = F0
+    for i in range(nsub):
+        ta = t0 + i * hs
+        _rosenbrock(c, m, ta, hs, x, ratio, area, S)
+        counts[1] += 1
+        F, why = _brake_state(c, m, ta + hs, x, ratio, area, neutral, hold, clutch, U)
+        if stop and why != 0:
+            return i, why
+        total += F * (4.0 if i % 2 == 0 else 2.0) if i < nsub - 1 else F
+    integ[1, k0] += hs / 3.0 * total
+    return -1, 0
+
+
+def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0, xs, xt, U, S, counts):
+    """The brake phase from the state x at t0 towards t1, the throttle closed (the idle area
+    where the idle controller holds the engine), ``substeps`` sub-steps per grid step. Returns
+    (the time it ends, why: 0 at t1, 1 released, 2 the clutch switches); x is the state there.
+    An end inside is bisected on one step of a fraction of the sub-step where it happens."""
+    m = BRAKE_MODE[clutch]
+    dt = c[0]
+    area = _closed_area(clutch, lim[0], lim[3])
+    hold = lim[4]
+    neutral = gear == 0
+    nsub = 2 * max(1, int(math.ceil(0.5 * substeps * (t1 - t0) / dt - 1e-9)))
+    _copy(x, xs)                        # the state at t0
+    i, why = _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, True)
+    if why == 0:
+        return t1, 0
+    hs = (t1 - t0) / nsub
+    ta = t0 + i * hs
+    _copy(xs, xt)                       # the state at the start of sub-step i
+    for j in range(i):
+        _rosenbrock(c, m, t0 + j * hs, hs, xt, ratio, area, S)
+    lo, hi = 0.0, 1.0
+    for _ in range(BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        _copy(xt, x)
+        _rosenbrock(c, m, ta, mid * hs, x, ratio, area, S)
+        if _brake_state(c, m, ta + mid * hs, x, ratio, area, neutral, hold, clutch, U)[1] != 0:
+            hi = mid
+        else:
+            lo = mid
+    t_end = ta + hi * hs
+    # the part to its end again, in even sub-steps, for the force's integral and the end state
+    _copy(xs, x)
+    n_end = 2 * max(1, int(math.ceil(0.5 * substeps * (t_end - t0) / dt - 1e-9)))
+    _brake_run(c, m, t0, t_end, n_end, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, False)
+    return t_end, why
+
+
+# ----------------------------------------------------------------------------- SATURATED, CLOSED
+def _clamped_part(c, t0, t1, x, clutch, area, ratio, omega_idle, integ, k0, U, Z, counts):
+    """The model run forward from x at t0 to t1 with the throttle clamped at ``area`` and the
+    brake off (fwd.advance, the forward FMU's step), up to the driveline's own switch if one
+    comes first. Returns (the time it ends, the clutch state there)."""
+    Pf = c[2]
+    _hold_idle(x, clutch, omega_idle)
+    for i in range(N_STATES):
+        Z[i] = x[i]
+    Z[N_STATES] = 0.0
+    Z[N_STATES + 1] = 0.0
+    U[fwd.U_A_eff] = area
+    U[fwd.U_brake_force] = 0.0
+    U[fwd.U_drive_ratio] = ratio
+    U[fwd.U_road_grade] = _grade(c, 0.5 * (t0 + t1))
+    end, _, _, _, t_switch = fwd.advance(DRIVELINE_OF[clutch], Z, U, Pf, t1 - t0, 0.0, CLAMPED_SUBSTEP, True)
+    counts[2] += 1
+    for i in range(N_STATES):
+        x[i] = Z[i]
+    if t_switch < 0.0:
+        integ[0, k0] += area * (t1 - t0)
+        return t1, clutch
+    integ[0, k0] += area * t_switch
+    return t0 + t_switch, CLUTCH_OF[end]
+
+
+def _output_rate(c, m, x, ratio, area, t, xi, out):
+    """out[:r + 1] = xi and the y^(r) that the throttle ``area`` gives from x (the inverse is
+    affine in it)."""
+    P, Y, h, O = c[1], c[6], c[7], c[8]
+    r = inv.MODE_R[m]
+    _held(c, 0.0, 0.0, ratio, t)
+    for j in range(r):
+        Y[0, j] = xi[j]
+    Y[0, r] = 0.0
+    inv.inputs(m, x, Y, h, P, O)
+    a0 = O[0]
+    Y[0, r] = 1.0
+    inv.inputs(m, x, Y, h, P, O)
+    a1 = O[0]
+    for j in range(r):
+        out[j] = xi[j]
+    out[r] = (area - a0) / (a1 - a0)
+
+
+def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure):
+    """The walker's test of a rejoin at grid point k (the blend set): the throttle path from x
+    along the reference over the rejoin time, at the grid points and the step midpoints.
+    Returns (the first time above wide open or -1, the first below closed or -1 (only ``low``),
+    the blend's largest departure from v_d [m/s])."""
+    dt, B, T = c[0], c[10], c[11]
+    m = THROTTLE_MODE[clutch]
+    e = inv.MODE_ETA[m, 0]
+    t0 = k * dt
+    k_end = min(n - 1, int(math.ceil((t0 + T) / dt - 1e-9)))
+    _copy(x, xs)
+    t_above, t_below, depart = -1.0, -1.0, abs(B[4]) if B[0] != 0.0 else 0.0
+    a_min, a_max, p_amb, A_idle = lim[0], lim[1], lim[2], lim[3]
+    floor = _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED)
+    A = _solve(c, m, t0, xs, ratio, 0.0)
+    ta = t0
+    for j in range(k, k_end + 1):
+        for half in range(2 if j > k else 1):
+            if j == k:
+                tt = t0
+                _copy(xs, xt)
+            else:
+                tt = ta + (0.5 if half == 0 else 1.0) * dt
+                _copy(xs, xt)
+                b0 = _affine(c, m, ta, xt, ratio, xs[e])[1] if e >= 0 else 0.0
+                _copy(xs, xt)
+                A = _throttle_at(c, m, ta, b0, tt, xt, ratio)
+            if A > a_max * (1.0 + 1e-9) or xt[X_P_I] >= p_amb:
+                if t_above < 0.0:
+                    t_above = tt
+            if low and A < floor and t_below < 0.0:
+                t_below = tt
+            if B[0] != 0.0:
+                y = _blend_value(c, tt)
+                depart = max(depart, abs(y))
+            if t_above >= 0.0 and (not low or t_below >= 0.0):
+                return t_above, t_below, depart
+        if j > k:
+            _copy(xt, xs)               # the grid point reached: the next step starts there
+            ta = ta + dt
+    return t_above, t_below, depart
+
+
+def _blend_value(c, t):
+    """The blend's value at t [m/s]."""
+    W = c[9]
+    W[0] = 0.0
+    _add_blend(t, c[10], c[5], 0, W)
+    return W[0]
+
+
+def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max_departure):
+    """Whether the throttle can take over at grid point k from a clamped phase: 0 it rejoins
+    (the blend from the achieved state kept), 1 its path goes above wide open first, 2 below
+    closed first (the walker's _rejoin). The blend matches the output derivatives x implies;
+    if that is refused (and from closed always) also the y^(r) that the clamped throttle gives."""
+    dt = c[0]
+    m = THROTTLE_MODE[clutch]
+    r = inv.MODE_R[m]
+    tk = k * dt
+    area = _closed_area(clutch, lim[0], lim[3]) if low else lim[1]
+    _xi(c, m, x, ratio, 0.0, tk, match)
+    verdict = 1
+    for attempt in range(2):
+        if low and attempt == 0:
+            continue
+        _save_blend(c, ev, Bold)
+        if attempt == 0:
+            _blend_to(c, ev, tk, match, r)
+        else:
+            _output_rate(c, m, x, ratio, area, tk, match, match[r + 1:])
+            _blend_to(c, ev, tk, match[r + 1:], r + 1)
+        t_above, t_below, depart = _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure)
+        first_interval = t_below >= 0.0 and t_below <= (k + 1) * dt + 1e-9 * dt and k + 1 < n
+        B = c[10]
+        departs = low and B[0] != 0.0 and depart > max(max_departure, abs(B[4]) * (1.0 + 1e-9))
+        if t_above < 0.0 and (t_below < 0.0 or (not first_interval and x[X_V] < c[3][0, k])) and not departs:
+            return 0
+        _restore_blend(c, ev, Bold)
+        verdict = 1 if t_above >= 0.0 and (t_below < 0.0 or t_above < t_below) else 2
+    return verdict
+
+
+def _coasts(c, k, x, clutch, lim, prescribed, wants):
+    """In neutral at grid point k: whether the vehicle must coast with the brake off (the
+    walker's coasts): the cycle prescribes neutral where the driver wants drive, or the brake
+    would have to push."""
+    if prescribed.shape[0] and wants[k]:
+        return True
+    area = _closed_area(clutch, lim[0], lim[3])
+    return _brake_force(c, BRAKE_MODE[clutch], k * c[0], x, 0.0, area) < -RELEASE
+
+
+# ----------------------------------------------------------------------------- one case
+def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, rejoin_time, substeps,
+             max_departure, trace, X_out, integ, events, counts):
+    """The hybrid inverse of one parameter set on the grid t_k = k dt.
+
+    ``P``, ``Pf``: the inverse and forward modules' parameter rows; ``ratios``: the total drive
+    ratio of each gear; ``ups``, ``downs``: the shift speeds [km/h]; ``ng``: gears; ``idle``:
+    (omega_idle [rad/s], p_idle [Pa], A_idle [m2]); ``x0``: the state at rest; ``VD``, ``G``:
+    the smoothed cycle [m/s] and road grade [rad] on the grid with their time derivatives (rows
+    0 .. R + 2); ``ST``: the smooth step's table (:func:`_smooth`); ``prescribed``: the cycle's
+    gear at each grid point, or empty for the selector; ``rejoin_time`` [s]; ``substeps``: brake
+    sub-steps per grid step; ``max_departure`` [m/s]: the farthest a blend from closed throttle
+    may take the reference from v_d (the walker's MAX_REJOIN_DEPARTURE).
+
+    Writes, where they have columns, ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid)
+    and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
+    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: blends, exponential steps,
+    forward runs, closed-throttle entries, events. Returns (flag, fuel [kg], distance [m],
+    largest |v - v_d| [m/s], clamped grid points, brake grid points).
+    """
+    n = VD.shape[1]
+    ns = N_STATES
+    a_min, a_max = P[inv.P_throttle_area_min], P[inv.P_throttle_area_max]
+    lim = np.array([a_min, a_max, P[inv.P_ambient_pressure], idle[2], P[inv.P_brake_hold_force]])
+    declutch = P[inv.P_declutch_speed]
+    omega_idle, A_idle = idle[0], idle[2]
+    want_trace = trace.shape[1] > 0
+    x = x0.copy()
+    xs = np.empty(ns)
+    xt = np.empty(ns)
+    Y = np.zeros((1, R + 2))
+    h = np.zeros(len(inv.HELD))
+    O = np.zeros(ns * ns + 2 * ns + 4)
+    W = np.zeros(R + 3)
+    U = np.zeros(len(fwd.INPUTS))
+    Z = np.zeros(ns + 2)
+    S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 1, ns + 1)), np.zeros((ns + 1, ns + 1)),
+         np.zeros((ns + 1, ns + 1)))
+    B = np.zeros(4 + R + 2)
+    Bold = np.zeros(B.shape[0] + 2)
+    match = np.zeros(2 * R + 4)
+    c = (dt, P, Pf, VD, G, ST, Y, h, O, W, B, rejoin_time)
+    ev = (events, counts)
+    scratch = integ if integ.shape[1] else np.zeros((2, n))
+    # the driver's wish from v_d (not a blend) and whether he brakes to a stop
+    # (sp.brakes_to_a_stop); stopped, the brake holds the vehicle on any grade
+    wants = np.empty(n, dtype=np.bool_)
+    stopping = np.empty(n, dtype=np.bool_)
+    ahead = False
+    k_want = n + n
+    for k in range(n - 1, -1, -1):
+        grade = G[0, k] if VD[0, k] > STOP_SPEED else 0.0
+        wants[k] = fwd.wheel_force(VD[0, k], VD[1, k], grade, Pf) > 0.0
+        if wants[k]:
+            ahead = False
+            k_want = k
+        elif VD[0, k] <= STOP_SPEED:
+            ahead = True
+        stopping[k] = ahead and (k_want - k) * dt >= SHORTEST_NEUTRAL - 1e-9
+    phase, gear, clutch = BRAKE, 0, OPEN
+    engaged_at, left_gear, shifted_at = -1e300, -1, -1e300
+    released_at = -1e300            # where the last brake phase handed over to the throttle
+    throttle_from = -1e300          # where the present throttle phase started
+    fuel = dist = dev = 0.0
+    n_clamped = n_brake = 0
+    prev_f = prev_v = 0.0
+    flag = OK
+    for k in range(n):
+        tk = k * dt
+        # (a) from t_{k-1} to t_k, phase by phase
+        if k > 0:
+            t = (k - 1) * dt
+            parts = 0
+            while t < tk - 1e-9 * dt:
+                parts += 1
+                if parts > 16:
+                    flag = FAILED
+                    break
+                ratio = ratios[gear - 1] if gear > 0 else 0.0
+                if phase == THROTTLE:
+                    t, why = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, scratch, k - 1, xs, xt, U, counts)
+                    if why == 1:        # below closed: the brake (CLOSED right after a release)
+                        if throttle_from == released_at and t - throttle_from < dt:
+                            phase = CLOSED
+                            counts[3] += 1
+                        else:
+                            phase = BRAKE
+                    elif why == 2:
+                        phase = SATURATED
+                    elif why == 3:      # the clutch locks or slips: blend from there
+                        clutch = _switch_clutch(c, ev, clutch, x, t, xt)
+                        _start_blend(c, ev, t, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
+                        throttle_from = t
+                elif phase == BRAKE:
+                    t, why = _brake_part(c, ev, t, tk, x, clutch, gear, ratio, lim, substeps, scratch, k - 1, xs, xt,
+                                         U, S, counts)
+                    if why == 2:
+                        clutch = _switch_clutch(c, ev, clutch, x, t, xt)
+                        # the brake goes on unless the new clutch state brakes harder than the
+                        # reference asks (a clutch that slips: the engine braking at idle)
+                        if _brake_force(c, BRAKE_MODE[clutch], t, x, ratio, _closed_area(clutch, a_min, A_idle)) < 0.0:
+                            why = 1
+                    if why == 1:        # released: the throttle, or in neutral the vehicle coasts
+                        if gear == 0:
+                            phase = CLOSED
+                        else:
+                            phase = THROTTLE
+                            _start_blend(c, ev, t, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
+                            released_at = throttle_from = t
+                else:
+                    area = a_max if phase == SATURATED else _closed_area(clutch, a_min, A_idle)
+                    t, new_clutch = _clamped_part(c, t, tk, x, clutch, area, ratio, omega_idle, scratch, k - 1, U, Z,
+                                                  counts)
+                    if new_clutch != clutch:
+                        _note(ev, 1 if new_clutch == LOCKED else 2, t)
+                        clutch = new_clutch
+                    if gear == 0 and t >= tk - 1e-9 * dt:
+                        # coasting in neutral: at rest where the cycle rests the brake holds it
+                        # (a blend from rest would take the reference below 0); else the
+                        # reference blends back from the state reached
+                        if x[X_V] <= AT_REST and VD[0, k] <= STOP_SPEED:
+                            B[0] = 0.0
+                        else:
+                            _start_blend(c, ev, tk, BRAKE_MODE[clutch], x, 0.0, _closed_area(clutch, a_min, A_idle),
+                                         match)
+            if flag != OK:
+                break
+        # (b) the decisions at t_k, as the walker's loop takes them
+        A_k = F_k = acc_k = 0.0
+        visits = 0
+        while True:
+            visits += 1
+            if visits > MAX_VISITS:
+                flag = FAILED
+                break
+            if prescribed.shape[0]:
+                new = prescribed[k]
+            else:
+                stops = stopping[k] and tk >= engaged_at + SHORTEST_NEUTRAL - 1e-9
+                blocked = left_gear if tk - shifted_at < SHORTEST_GEAR_HOLD - 1e-9 else -1
+                new = shift_rule(gear, 3.6 * x[X_V], phase == BRAKE, wants[k], stops, ng, ups, downs, declutch, blocked)
+            if new != gear:
+                if gear == 0:
+                    engaged_at = tk
+                left_gear, shifted_at = gear, tk
+                old, gear = gear, new
+                r_old = ratios[old - 1] if old > 0 else 0.0
+                ratio = ratios[gear - 1] if gear > 0 else 0.0
+                before = clutch
+                clutch = fwd.change_gear_rule(clutch, x, r_old, ratio, Pf, xt)
+                _copy(xt, x)
+                _hold_idle(x, clutch, omega_idle)
+                if before == LOCKED and clutch == SLIPPING:
+                    _note(ev, 2, tk)
+                if gear == 0:
+                    phase = BRAKE
+                elif phase == SATURATED:
+                    pass
+                elif phase == BRAKE and old != 0 and _brake_force(
+                        c, BRAKE_MODE[clutch], tk, x, ratio, _closed_area(clutch, a_min, A_idle)) >= 0.0:
+                    pass
+                else:
+                    phase = THROTTLE
+                    _start_blend(c, ev, tk, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
+                    throttle_from = tk
+            ratio = ratios[gear - 1] if gear > 0 else 0.0
+            if gear == 0 and (phase == BRAKE or phase == CLOSED):
+                phase = CLOSED if _coasts(c, k, x, clutch, lim, prescribed, wants) else BRAKE
+            if gear == 0 and phase == CLOSED:
+                A_k = _closed_area(clutch, a_min, A_idle)
+                break
+            if phase == THROTTLE:
+                _copy(x, xs)
+                A = _solve(c, THROTTLE_MODE[clutch], tk, xs, ratio, 0.0)
+                why = _throttle_bad(c, clutch, xs, A, ratio, lim, tk, U)
+                _copy(xs, x)
+                if why == 0:
+                    A_k, acc_k = A, Y[0, 1]
+                    break
+                if why == 3:
+                    clutch = _switch_clutch(c, ev, clutch, x, tk, xt)
+                    _start_blend(c, ev, tk, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
+                    throttle_from = tk
+                elif why == 1 and throttle_from == released_at and tk - throttle_from < dt:
+                    phase = CLOSED
+                    counts[3] += 1
+                else:
+                    phase = BRAKE if why == 1 else SATURATED
+                continue
+            if phase == BRAKE:
+                m = BRAKE_MODE[clutch]
+                area = _closed_area(clutch, a_min, A_idle)
+                F, _ = _brake_state(c, m, tk, x, ratio, area, gear == 0, lim[4], clutch, U)
+                A_k, F_k, acc_k = area, F, Y[0, 1]
+                break
+            # SATURATED, or CLOSED in gear: the throttle's return, else (CLOSED) the brake's
+            low = phase == CLOSED
+            verdict = _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max_departure)
+            if verdict == 0:
+                phase = THROTTLE
+                throttle_from = tk
+                continue
+            if low and verdict == 1:    # fell behind: catch up at wide open
+                phase = SATURATED
+                continue
+            if low:                     # the brake, if it now has to hold back
+                bm = BRAKE_MODE[clutch]
+                area = _closed_area(clutch, a_min, A_idle)
+                _save_blend(c, ev, Bold)
+                _start_blend(c, ev, tk, bm, x, ratio, area, match)
+                if _brake_force(c, bm, tk, x, ratio, area) > 0.0:
+                    phase = BRAKE
+                    continue
+                _restore_blend(c, ev, Bold)
+            _xi(c, THROTTLE_MODE[clutch], x, ratio, 0.0, tk, match)
+            A_k, acc_k = (_closed_area(clutch, a_min, A_idle) if low else a_max), match[1]
+            break
+        if flag != OK:
+            break
+        # (c) the outputs at t_k
+        v = x[X_V]
+        if not (v == v and x[X_P_I] == x[X_P_I]):
+            flag = FAILED
+            break
+        U[fwd.U_A_eff] = A_k
+        U[fwd.U_brake_force] = F_k
+        U[fwd.U_drive_ratio] = ratio
+        U[fwd.U_road_grade] = G[0, k]
+        f = fwd.fuel_rate(DRIVELINE_OF[clutch], x, U, Pf)
+        if k > 0:
+            fuel += 0.5 * (f + prev_f) * dt
+            dist += 0.5 * (v + prev_v) * dt
+        prev_f, prev_v = f, v
+        if phase == SATURATED or phase == CLOSED:
+            n_clamped += 1
+        if phase == BRAKE:
+            n_brake += 1
+        dev = max(dev, abs(v - VD[0, k]))
+        if want_trace:
+            trace[0, k] = phase
+            trace[1, k] = gear
+            trace[2, k] = clutch
+            trace[3, k] = A_k
+            trace[4, k] = F_k
+            trace[5, k] = acc_k
+            trace[6, k] = f
+            for i in range(ns):
+                X_out[i, k] = x[i]
+    return flag, fuel, dist, dev, n_clamped, n_brake
+
+
+def run_cases(pp, pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, rejoin_time, substeps,
+              max_departure, out, flags):
+    """:func:`run_case` for every row of the case tables (in parallel), no trace: out[i] =
+    (fuel [kg], distance [m], largest |v - v_d| [m/s], clamped grid points, brake grid points)."""
+    n_case = pp.shape[0]
+    for i in numba.prange(n_case):
+        events = np.zeros((1, 2))
+        counts = np.zeros(5, dtype=np.int64)
+        empty = np.zeros((0, 0))
+        flag, fuel, dist, dev, nc, nb = run_case(pp[i], pf[i], ratios[i], ups[i], downs[i], ng[i], idle[i], x0[i], dt,
+                                                 VD, G, ST, prescribed, rejoin_time, substeps, max_departure,
+                                                 np.zeros((N_TRACE, 0)), empty, np.zeros((2, 0)), events,
+                                                 counts)
+        flags[i] = flag
+        out[i, 0] = fuel
+        out[i, 1] = dist
+        out[i, 2] = dev
+        out[i, 3] = nc
+        out[i, 4] = nb
+
+
+#: the engine's functions, in the order codegen writes them (run_cases last: parallel)
+ENGINE = (_phi123, _phi1_times, _hermite5, _signal, _smooth, _add_blend, _n_solved, _n_eta, _reference, _held,
+          _grade, _solve, _brake_force, _xi, _margin, _blend_to, _start_blend, _note, _save_blend, _restore_blend,
+          _hold_idle, _switch_clutch, _closed_area, _throttle_bad, _affine, _throttle_at, _throttle_part, _copy,
+          _rosenbrock, _brake_state, _brake_run, _brake_part, _clamped_part, _output_rate, _path_in_range,
+          _blend_value, _rejoin, _coasts, run_case, run_cases)
+
+
+# ----------------------------------------------------------------------------- Python side
+#: columns of the smooth step's table (:func:`_smooth`: cubic Hermite between them; error about
+#: (1/4000)^4 |S^(k+4)| / 384, below 1e-12 for the orders a blend uses)
+SMOOTH_TABLE_POINTS = 4001
+#: [m/s] the walker's MAX_REJOIN_DEPARTURE
+MAX_REJOIN_DEPARTURE = 2.0 / 3.6
+
+
+def smooth_table(order: int) -> np.ndarray:
+    """S^(k)(x) of the driver's smooth step for k = 0 .. order + 1 at x = j / (points - 1)."""
+    x = np.linspace(0.0, 1.0, SMOOTH_TABLE_POINTS)
+    return np.ascontiguousarray([smooth_step_down(x, k) for k in range(order + 2)])
+
+
+class EngineGrid:
+    """What every case on one cycle shares: the grid, the smoothed cycle and road grade on it
+    with their derivatives (rows 0 .. R + 2 for the engine's Hermite interpolation), the cycle's
+    gears if it prescribes them, the tolerance band and the smooth step's table."""
+
+    def __init__(self, cycle: Cycle, a: float, dt: float, order: int):
+        if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
+            raise ValueError(f"dt must be in (0, 1] s, got {dt}")
+        self.cycle, self.a, self.dt = cycle, a, dt
+        cyc = self.lead_cycle = with_rest_at_ends(cycle, a)
+        n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
+        self.t = np.arange(n) * dt
+        rows = min(order + 2, MAX_ORDER)        # the driver's derivatives go to MAX_ORDER
+        self.VD = np.ascontiguousarray(ImplicitDriver(cyc.time, cyc.speed, a).derivatives(self.t, rows))
+        self.grade = smoothed_grade(cyc, a)
+        self.G = (np.ascontiguousarray(self.grade.derivatives(self.t, rows)) if self.grade is not None
+                  else np.zeros((rows + 1, n)))
+        gears = cyc.gear_at(self.t)
+        self.prescribed = np.zeros(0, dtype=np.int64) if gears is None else np.asarray(gears, dtype=np.int64)
+        self.lower, self.upper = tolerance_band(cyc, self.t)
+        self.ST = smooth_table(order)
+
+
+def _case_table(gen, inv, fwd, rules_list, params):
+    n = len(params)
+    pp = np.array([param_vector(P, inv) for P in params]).reshape(n, -1)
+    pf = np.array([param_vector(P, fwd) for P in params]).reshape(n, -1)
+    ng = np.array([P.n_gears for P in params], dtype=np.int64)
+    width = int(ng.max())
+    ratios = np.zeros((n, width))
+    ups = np.full((n, max(width - 1, 1)), np.inf)
+    downs = np.full((n, max(width - 1, 1)), -np.inf)
+    idle = np.zeros((n, 3))
+    x0 = np.zeros((n, gen.N_STATES))
+    for i, (P, rules) in enumerate(zip(params, rules_list)):
+        ratios[i, : P.n_gears] = np.asarray(P.gear_ratios) * P.final_drive_ratio
+        ups[i, : P.n_gears - 1] = P.upshift_speeds
+        downs[i, : P.n_gears - 1] = P.downshift_speeds
+        idle[i] = (rules.omega_idle, rules.p_idle, rules.A_idle)
+        start = rules.initial_state()
+        x0[i] = [start[name] for name in inv.STATES]
+    return pp, pf, ratios, ups, downs, ng, idle, x0
+
+
+def simulate_inverse_engine(cycle: Cycle, params, *, a: float = 5.0, dt: float = 0.1,
+                            rejoin_time: float | None = None, substeps: int = 2,
+                            grid: EngineGrid | None = None) -> SimulationResult:
+    """Inverse simulation of a power train over ``cycle`` on the compiled hybrid inverse: the
+    walker's :class:`SimulationResult` (:func:`invdyn.inverse.simulate_inverse`).
+
+    Parameters
+    ----------
+    cycle : the drive cycle; its gears, if it prescribes them, replace the selector.
+    params : the power train's parameters (their type picks the model).
+    a : tracking time constant of the implicit driver. [s]
+    dt : output grid step. [s]
+    rejoin_time : the blends' duration (default: the model's). [s]
+    substeps : exponential sub-steps of the brake phases' zero dynamics per grid step (even).
+    grid : a prepared :class:`EngineGrid` of this cycle, a and dt.
+    """
+    from . import sp
+    started = _time.perf_counter()
+    rules = rules_for(params)
+    model = rules.model
+    gen = importlib.import_module(model.engine)
+    rejoin_time = rules.rejoin_time if rejoin_time is None else float(rejoin_time)
+    if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
+        raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
+    if not (int(substeps) == substeps and substeps >= 2 and substeps % 2 == 0):
+        raise ValueError(f"substeps must be an even integer >= 2, got {substeps}")
+    grid = grid or EngineGrid(cycle, a, dt, gen.R)
+    sp.check_prescribed_gears(grid.lead_cycle, params)
+    pp, pf, ratios, ups, downs, ng, idle, x0 = _case_table(gen, gen.inv, gen.fwd, [rules], [params])
+    n = len(grid.t)
+    trace = np.zeros((len(TRACE_ROWS), n))
+    X = np.zeros((gen.N_STATES, n))
+    integ = np.zeros((2, n))
+    events = np.zeros((MAX_EVENTS, 2))
+    counts = np.zeros(5, dtype=np.int64)
+    flag, fuel, dist, dev, n_clamped, n_brake = gen.run_case(
+        pp[0], pf[0], ratios[0], ups[0], downs[0], ng[0], idle[0], x0[0], dt, grid.VD, grid.G, grid.ST,
+        grid.prescribed, rejoin_time, int(substeps), MAX_REJOIN_DEPARTURE, trace, X, integ, events, counts)
+    if flag != OK:
+        raise RuntimeError(f"compiled inverse: {model.name} on {cycle.name} did not finish (no progress or a "
+                           f"non-finite state)")
+    phase, gear = trace[0].astype(int), trace[1].astype(int)
+    x = {name: X[i] for i, name in enumerate(gen.inv.STATES)}
+    ratio = np.where(gear > 0, ratios[0][np.maximum(gear, 1) - 1], 0.0)
+    t = grid.t
+    v, A_eff, brake_force, accel, fuel_rate = x["v"], trace[3], trace[4], trace[5], trace[6]
+    omega_e = np.asarray(rules.engine_speed(x, ratio), dtype=float)
+    F_wheel = np.where(gear > 0, rules.hybrid.wheel_force(v, accel, grid.G[0], params) + brake_force, 0.0)
+    fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel_rate[1:] + fuel_rate[:-1]) * dt)])
+    distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+    hold = {name: np.concatenate([integ[j, :-1] / dt, values[-1:]]) for j, (name, values) in
+            enumerate((("A_eff", A_eff), ("brake_force", brake_force)))}
+    clamped = (phase == SATURATED) | (phase == CLOSED)
+    saturations = _intervals(t, np.abs(v - grid.VD[0]), clamped)
+    notes = rest_notes(grid.lead_cycle, a)
+    tracking = band_report(t, v, grid.lower, grid.upper)
+    notes.append("tracking: " + tracking.summary())
+    if saturations:
+        worst = max(s.max_deviation for s in saturations)
+        n_closed = int(np.sum(phase == CLOSED))
+        notes.append(f"throttle saturated at wide open in {len(saturations)} interval(s), largest speed deviation "
+                     f"{worst * 3.6:.2f} km/h" + (f" ({n_closed * dt:.1f} s of it at closed throttle with the brake "
+                                                  f"off: neither could follow)" if n_closed else ""))
+    ev = events[: int(counts[4])]
+    closed_area = np.where(trace[2] == 2, params.throttle_area_min, rules.A_idle)
+    names = ("throttle", "brake", "saturated", "closed")
+    stats = {"engine": "compiled", "model": model.name, "grid_points": n, "rejoin_time": rejoin_time,
+             "solver": f"compiled hybrid inverse (invdyn.engine): exponential steps of the zero dynamics, "
+                       f"{substeps} Rosenbrock sub-steps per grid step in brake phases, the compiled forward step "
+                       f"in clamped phases",
+             "blends": int(counts[0]), "exponential_steps": int(counts[1]), "forward_runs": int(counts[2]),
+             "closed_throttle_entries": int(counts[3]),
+             "lockup_times": [float(tt) for kind, tt in ev if kind == 1],
+             "slip_times": [float(tt) for kind, tt in ev if kind == 2],
+             "rejoins": [(float(tt), float(tt) + rejoin_time) for kind, tt in ev if kind == 3],
+             "modes": {name: int(np.sum(phase == j)) for j, name in enumerate(names)},
+             "switch_steps": np.flatnonzero(phase[:-1] != phase[1:]),
+             "closed_area": closed_area, "tracking": tracking}
+    result = SimulationResult(t=t.copy(), v_ref=grid.VD[0].copy(), v=v, A_eff=A_eff, brake_force=brake_force,
+                              gear=gear, omega_e=omega_e, p_i=x["p_i"], F_wheel=F_wheel, fuel_rate=fuel_rate,
+                              fuel_mass=fuel_mass, distance=distance, theta_d=x.get("theta_d"),
+                              A_eff_hold=hold["A_eff"], brake_force_hold=hold["brake_force"],
+                              road_grade=grid.G[0].copy(),
+                              road_grade_hold=grid.grade.step_means(t) if grid.grade is not None else np.zeros(n),
+                              saturations=saturations, notes=notes, stats=stats)
+    stats["wall_time"] = _time.perf_counter() - started
+    return result
+
+
+def _intervals(t, deviation, clamped) -> list:
+    """Runs of consecutive clamped grid points, each with its largest |v - v_d|."""
+    idx = np.flatnonzero(clamped)
+    if not len(idx):
+        return []
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    return [Interval(float(t[r[0]]), float(t[r[-1]]), float(deviation[r].max())) for r in runs]
