@@ -947,7 +947,18 @@ class _Walker:
 
 
 def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
-                     rejoin_time: float | None = None, rtol: float = 1e-8) -> SimulationResult:
+                     rejoin_time: float | None = None, substeps: int = 2) -> SimulationResult:
+    """Inverse dynamic simulation of a power train over ``cycle``, on the compiled hybrid
+    inverse (:func:`invdyn.engine.simulate_inverse_engine`, whose arguments these are)."""
+    from .engine import simulate_inverse_engine
+    if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
+        raise ValueError(f"dt must be in (0, 1] s, got {dt}")
+    return simulate_inverse_engine(cycle, params or sp.SPParams(), a=a, dt=dt, rejoin_time=rejoin_time,
+                                   substeps=substeps)
+
+
+def simulate_inverse_walker(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
+                            rejoin_time: float | None = None, rtol: float = 1e-8) -> SimulationResult:
     """Inverse dynamic simulation of a power train over ``cycle``.
 
     Parameters
