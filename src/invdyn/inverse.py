@@ -947,7 +947,7 @@ class _Walker:
 
 
 def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
-                     rejoin_time: float | None = None, substeps: int = 2) -> SimulationResult:
+                     rejoin_time: float | None = None, substeps: int = 8) -> SimulationResult:
     """Inverse dynamic simulation of a power train over ``cycle``, on the compiled hybrid
     inverse (:func:`invdyn.engine.simulate_inverse_engine`, whose arguments these are)."""
     from .engine import simulate_inverse_engine

@@ -42,7 +42,7 @@ MAX_VISITS = 12
 OK = 0
 FAILED = 1
 INV_FACTORIAL = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333, 0.001388888888888889, 0.0001984126984126984, 2.48015873015873e-05, 2.7557319223985893e-06, 2.755731922398589e-07)
-N_TRACE = 7
+N_TRACE = 8
 
 
 # the gear selector's rule, invdyn.sp.shift_rule, verbatim
@@ -254,19 +254,19 @@ def _n_eta(m):
 
 
 @numba.njit(cache=True)
-def _reference(c, t, order):
-    """The reference y = v_d + blend and its derivatives up to ``order`` at t, into Y[0, :]."""
-    dt, VD, ST, Y, B = c[0], c[3], c[5], c[6], c[10]
-    y = Y[0]
+def _ref(t, order, dt, VD, ST, K):
+    """The reference y = v_d + blend and its derivatives up to ``order`` at t, into K[0]."""
+    y = K[0]
     _signal(t, dt, VD, order, y)
-    _add_blend(t, B, ST, order, y)
+    _add_blend(t, K[4], ST, order, y)
 
 
 @numba.njit(cache=True)
-def _held(c, area, brake, ratio, t):
-    """The held values at t: throttle area [m2], brake force [N], drive ratio, the road grade
-    [rad] and its time derivatives."""
-    dt, G, h, W = c[0], c[4], c[7], c[9]
+def _hold(area, brake, ratio, t, dt, G, K):
+    """The held values at t into K[1]: throttle area [m2], brake force [N], drive ratio, the
+    road grade [rad] and its time derivatives."""
+    h = K[1]
+    W = K[3]
     h[inv.H_A_eff] = area
     h[inv.H_brake_force] = brake
     h[inv.H_drive_ratio] = ratio
@@ -277,20 +277,26 @@ def _held(c, area, brake, ratio, t):
 
 
 @numba.njit(cache=True)
-def _grade(c, t):
-    dt, G, W = c[0], c[4], c[9]
+def _grade(t, dt, G, K):
+    """The road grade at t. [rad]"""
+    W = K[3]
     _signal(t, dt, G, 0, W)
     return W[0]
 
 
 @numba.njit(cache=True)
-def _solve(c, m, t, x, ratio, area):
+def _reference(c, t, order):
+    _ref(t, order, c[0], c[3], c[5], c[6])
+
+
+@numba.njit(cache=True)
+def _solve_on(m, t, x, ratio, area, dt, P, VD, G, ST, K):
     """Mode m at t on the reference, its eta taken from x: psi^-1 into x, the free input
     returned. A throttle mode holds the brake released, a brake mode the throttle at ``area``."""
-    P, Y, h, O = c[1], c[6], c[7], c[8]
-    _reference(c, t, inv.MODE_R[m])
-    _held(c, area, 0.0, ratio, t)
-    inv.solve(m, x, Y, h, P, O)
+    _ref(t, inv.MODE_R[m], dt, VD, ST, K)
+    _hold(area, 0.0, ratio, t, dt, G, K)
+    O = K[2]
+    inv.solve(m, x, K[0:1], K[1], P, O)
     ns = _n_solved(m)
     for i in range(ns):
         x[inv.MODE_SOLVED[m, i]] = O[i]
@@ -298,25 +304,32 @@ def _solve(c, m, t, x, ratio, area):
 
 
 @numba.njit(cache=True)
+def _solve(c, m, t, x, ratio, area):
+    return _solve_on(m, t, x, ratio, area, c[0], c[1], c[3], c[4], c[5], c[6])
+
+
+@numba.njit(cache=True)
 def _brake_force(c, m, t, x, ratio, area):
     """The brake force that brake mode m requires of the state x at t on the reference, the
     vehicle held at rest both ways (the walker's _held_at_rest). [N]"""
-    P, Y, h, O = c[1], c[6], c[7], c[8]
-    _reference(c, t, 1)
-    _held(c, area, 0.0, ratio, t)
-    inv.inputs(m, x, Y, h, P, O)
-    return abs(O[0]) if Y[0, 0] <= 0.0 else O[0]
+    dt, P, G, K = c[0], c[1], c[4], c[6]
+    _ref(t, 1, dt, c[3], c[5], K)
+    _hold(area, 0.0, ratio, t, dt, G, K)
+    O = K[2]
+    inv.inputs(m, x, K[0:1], K[1], P, O)
+    return abs(O[0]) if K[0, 0] <= 0.0 else O[0]
 
 
 @numba.njit(cache=True)
 def _xi(c, m, x, ratio, area, t, out):
     """The output derivatives that the state x implies in mode m, into out[:r] (r: the mode's
     relative degree); a vehicle at rest that its equations would roll back stays at rest."""
-    P, Y, h, O = c[1], c[6], c[7], c[8]
-    _held(c, area, 0.0, ratio, t)
-    for j in range(Y.shape[1]):
-        Y[0, j] = 0.0
-    inv.xi(m, x, Y, h, P, O)
+    P, K = c[1], c[6]
+    _hold(area, 0.0, ratio, t, c[0], c[4], K)
+    for j in range(K.shape[1]):
+        K[0, j] = 0.0
+    O = K[2]
+    inv.xi(m, x, K[0:1], K[1], P, O)
     r = inv.MODE_R[m]
     for j in range(r):
         out[j] = O[j]
@@ -326,7 +339,7 @@ def _xi(c, m, x, ratio, area, t, out):
 
 
 @numba.njit(cache=True)
-def _margin(c, clutch, x, ratio, brake, t, U):
+def _margin_on(clutch, x, ratio, brake, t, dt, Pf, G, K, U):
     """The switch margin of the clutch state (a lock-up or a slip where it rises through 0);
     -1 where it never switches by itself."""
     d = SWITCH_STATE[clutch]
@@ -335,16 +348,22 @@ def _margin(c, clutch, x, ratio, brake, t, U):
     U[fwd.U_A_eff] = 0.0
     U[fwd.U_brake_force] = brake
     U[fwd.U_drive_ratio] = ratio
-    U[fwd.U_road_grade] = _grade(c, t)
-    return fwd.switch_margin(d, x, U, c[2])
+    U[fwd.U_road_grade] = _grade(t, dt, G, K)
+    return fwd.switch_margin(d, x, U, Pf)
+
+
+@numba.njit(cache=True)
+def _margin(c, clutch, x, ratio, brake, t, U):
+    return _margin_on(clutch, x, ratio, brake, t, c[0], c[2], c[4], c[6], U)
 
 
 @numba.njit(cache=True)
 def _blend_to(c, ev, t0, match, nc):
     """Make the reference pass through the output derivatives match[:nc] at t0, then return
     onto v_d over the rejoin time (no blend where they are v_d's to TINY)."""
-    dt, VD, Y, B, T = c[0], c[3], c[6], c[10], c[11]
-    y = Y[0]
+    dt, VD, K, T = c[0], c[3], c[6], c[7]
+    y = K[0]
+    B = K[4]
     _signal(t0, dt, VD, nc - 1, y)
     tiny = True
     for j in range(nc):
@@ -380,7 +399,7 @@ def _note(ev, kind, t):
 
 @numba.njit(cache=True)
 def _save_blend(c, ev, Bold):
-    B = c[10]
+    B = c[6][4]
     for i in range(B.shape[0]):
         Bold[i] = B[i]
     Bold[B.shape[0]] = ev[1][0]
@@ -390,7 +409,7 @@ def _save_blend(c, ev, Bold):
 @numba.njit(cache=True)
 def _restore_blend(c, ev, Bold):
     """Undo a blend started for a rejoin that was refused (and its records)."""
-    B = c[10]
+    B = c[6][4]
     for i in range(B.shape[0]):
         B[i] = Bold[i]
     ev[1][0] = int(Bold[B.shape[0]])
@@ -434,27 +453,32 @@ def _throttle_bad(c, clutch, x, A, ratio, lim, t, U):
         return 2
     if A < _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED):
         return 1
-    if _margin(c, clutch, x, ratio, 0.0, t, U) >= 0.0:
+    if SWITCH_STATE[clutch] >= 0 and _margin(c, clutch, x, ratio, 0.0, t, U) >= 0.0:
         return 3
     return 0
 
 
 @numba.njit(cache=True)
-def _affine(c, m, t, x, ratio, eta0):
+def _affine_on(m, t, x, ratio, eta0, dt, P, VD, G, ST, K):
     """(J, b) of the throttle mode's affine zero dynamics eta' = J eta + b along the reference
     at t (x: scratch; its eta is set to eta0)."""
-    P, Y, h, O = c[1], c[6], c[7], c[8]
     e = inv.MODE_ETA[m, 0]
     x[e] = eta0
-    _solve(c, m, t, x, ratio, 0.0)
-    inv.eta_rate(m, x, Y, h, P, O)
+    _solve_on(m, t, x, ratio, 0.0, dt, P, VD, G, ST, K)
+    O = K[2]
+    inv.eta_rate(m, x, K[0:1], K[1], P, O)
     s = O[0]
-    inv.zd_jacobian(m, x, Y, h, P, O)
+    inv.zd_jacobian(m, x, K[0:1], K[1], P, O)
     return O[0], s - O[0] * eta0
 
 
 @numba.njit(cache=True)
-def _throttle_at(c, m, t0, b0, t1, x, ratio):
+def _affine(c, m, t, x, ratio, eta0):
+    return _affine_on(m, t, x, ratio, eta0, c[0], c[1], c[3], c[4], c[5], c[6])
+
+
+@numba.njit(cache=True)
+def _throttle_on(m, t0, b0, t1, x, ratio, dt, P, VD, G, ST, K):
     """The throttle path from the state x at t0 (b0: its forcing there) to t1: the state into
     x, the throttle returned. One exponential step, exact for the forcing quadratic in time
     (from its values at t0, the midpoint and t1; the walker's _throttle_path from its start)."""
@@ -462,14 +486,19 @@ def _throttle_at(c, m, t0, b0, t1, x, ratio):
     if e >= 0 and t1 > t0:
         eta0 = x[e]
         hs = t1 - t0
-        Jm, bm = _affine(c, m, 0.5 * (t0 + t1), x, ratio, eta0)
-        _, b1 = _affine(c, m, t1, x, ratio, eta0)
+        Jm, bm = _affine_on(m, 0.5 * (t0 + t1), x, ratio, eta0, dt, P, VD, G, ST, K)
+        b1 = _affine_on(m, t1, x, ratio, eta0, dt, P, VD, G, ST, K)[1]
         c1 = (-3.0 * b0 + 4.0 * bm - b1) / hs
         c2 = 2.0 * (b0 - 2.0 * bm + b1) / (hs * hs)
         zz = Jm * hs
         p1, p2, p3 = _phi123(zz)
         x[e] = math.exp(zz) * eta0 + hs * p1 * b0 + hs * hs * p2 * c1 + 2.0 * hs**3 * p3 * c2
-    return _solve(c, m, t1, x, ratio, 0.0)
+    return _solve_on(m, t1, x, ratio, 0.0, dt, P, VD, G, ST, K)
+
+
+@numba.njit(cache=True)
+def _throttle_at(c, m, t0, b0, t1, x, ratio):
+    return _throttle_on(m, t0, b0, t1, x, ratio, c[0], c[1], c[3], c[4], c[5], c[6])
 
 
 @numba.njit(cache=True)
@@ -538,14 +567,15 @@ def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
     """One exponential Rosenbrock-Euler step of brake mode m's zero dynamics from the state x
     at t0 over hs (the rates and their Jacobian at eta(t0) on the reference at the midpoint:
     second order; exact for linear dynamics with the reference frozen), eta updated in x."""
-    P, Y, h, O = c[1], c[6], c[7], c[8]
+    dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
     J, f, g, M, T, E = S
     ne = _n_eta(m)
-    _solve(c, m, t0 + 0.5 * hs, x, ratio, area)
-    inv.eta_rate(m, x, Y, h, P, O)
+    _solve_on(m, t0 + 0.5 * hs, x, ratio, area, dt, P, VD, G, ST, K)
+    O = K[2]
+    inv.eta_rate(m, x, K[0:1], K[1], P, O)
     for i in range(ne):
         f[i] = O[i]
-    inv.zd_jacobian(m, x, Y, h, P, O)
+    inv.zd_jacobian(m, x, K[0:1], K[1], P, O)
     if ne == 1:
         x[inv.MODE_ETA[m, 0]] += hs * _phi123(O[0] * hs)[0] * f[0]
         return
@@ -564,15 +594,16 @@ def _brake_state(c, m, t, x, ratio, area, neutral, hold, clutch, U):
     rest both ways, in neutral at rest at least the holding force, never negative; whether
     the phase goes on: the force above -RELEASE and the clutch's switch margin below 0;
     which ends it: 1 the release, 2 the clutch)."""
-    F = _solve(c, m, t, x, ratio, area)
-    y0 = c[6][0, 0]
+    dt, G, K = c[0], c[4], c[6]
+    F = _solve_on(m, t, x, ratio, area, dt, c[1], c[3], G, c[5], K)
+    y0 = K[0, 0]
     if y0 <= 0.0:                       # held at rest both ways (the walker's _held_at_rest)
         F = abs(F)
     reported = F
     if neutral and y0 <= 0.0 and reported < hold:
         reported = hold
     reported = max(reported, 0.0)
-    margin = _margin(c, clutch, x, ratio, max(F, 0.0), t, U)
+    margin = _margin_on(clutch, x, ratio, max(F, 0.0), t, dt, c[2], G, K, U)
     if F + RELEASE < 0.0:
         return reported, 1
     if margin >= 0.0:
@@ -615,6 +646,7 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     _copy(x, xs)                        # the state at t0
     i, why = _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, True)
     if why == 0:
+        integ[0, k0] += area * (t1 - t0)
         return t1, 0
     hs = (t1 - t0) / nsub
     ta = t0 + i * hs
@@ -635,6 +667,7 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     _copy(xs, x)
     n_end = 2 * max(1, int(math.ceil(0.5 * substeps * (t_end - t0) / dt - 1e-9)))
     _brake_run(c, m, t0, t_end, n_end, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, False)
+    integ[0, k0] += area * (t_end - t0)
     return t_end, why
 
 
@@ -652,7 +685,7 @@ def _clamped_part(c, t0, t1, x, clutch, area, ratio, omega_idle, integ, k0, U, Z
     U[fwd.U_A_eff] = area
     U[fwd.U_brake_force] = 0.0
     U[fwd.U_drive_ratio] = ratio
-    U[fwd.U_road_grade] = _grade(c, 0.5 * (t0 + t1))
+    U[fwd.U_road_grade] = _grade(0.5 * (t0 + t1), c[0], c[4], c[6])
     end, _, _, _, t_switch = fwd.advance(DRIVELINE_OF[clutch], Z, U, Pf, t1 - t0, 0.0, CLAMPED_SUBSTEP, True)
     counts[2] += 1
     for i in range(N_STATES):
@@ -668,9 +701,10 @@ def _clamped_part(c, t0, t1, x, clutch, area, ratio, omega_idle, integ, k0, U, Z
 def _output_rate(c, m, x, ratio, area, t, xi, out):
     """out[:r + 1] = xi and the y^(r) that the throttle ``area`` gives from x (the inverse is
     affine in it)."""
-    P, Y, h, O = c[1], c[6], c[7], c[8]
+    P, K = c[1], c[6]
+    Y, h, O = K[0:1], K[1], K[2]
     r = inv.MODE_R[m]
-    _held(c, 0.0, 0.0, ratio, t)
+    _hold(0.0, 0.0, ratio, t, c[0], c[4], K)
     for j in range(r):
         Y[0, j] = xi[j]
     Y[0, r] = 0.0
@@ -690,7 +724,7 @@ def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure
     along the reference over the rejoin time, at the grid points and the step midpoints.
     Returns (the first time above wide open or -1, the first below closed or -1 (only ``low``),
     the blend's largest departure from v_d [m/s])."""
-    dt, B, T = c[0], c[10], c[11]
+    dt, B, T = c[0], c[6][4], c[7]
     m = THROTTLE_MODE[clutch]
     e = inv.MODE_ETA[m, 0]
     t0 = k * dt
@@ -731,9 +765,9 @@ def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure
 @numba.njit(cache=True)
 def _blend_value(c, t):
     """The blend's value at t [m/s]."""
-    W = c[9]
+    W = c[6][3]
     W[0] = 0.0
-    _add_blend(t, c[10], c[5], 0, W)
+    _add_blend(t, c[6][4], c[5], 0, W)
     return W[0]
 
 
@@ -761,7 +795,7 @@ def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max
             _blend_to(c, ev, tk, match[r + 1:], r + 1)
         t_above, t_below, depart = _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure)
         first_interval = t_below >= 0.0 and t_below <= (k + 1) * dt + 1e-9 * dt and k + 1 < n
-        B = c[10]
+        B = c[6][4]
         departs = low and B[0] != 0.0 and depart > max(max_departure, abs(B[4]) * (1.0 + 1e-9))
         if t_above < 0.0 and (t_below < 0.0 or (not first_interval and x[X_V] < c[3][0, k])) and not departs:
             return 0
@@ -811,18 +845,15 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     x = x0.copy()
     xs = np.empty(ns)
     xt = np.empty(ns)
-    Y = np.zeros((1, R + 2))
-    h = np.zeros(len(inv.HELD))
-    O = np.zeros(ns * ns + 2 * ns + 4)
-    W = np.zeros(R + 3)
+    K = np.zeros((5, max(ns * ns + 2 * ns + 4, len(inv.HELD), 4 + R + 2)))
     U = np.zeros(len(fwd.INPUTS))
     Z = np.zeros(ns + 2)
     S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 1, ns + 1)), np.zeros((ns + 1, ns + 1)),
          np.zeros((ns + 1, ns + 1)))
-    B = np.zeros(4 + R + 2)
+    B = K[4]
     Bold = np.zeros(B.shape[0] + 2)
     match = np.zeros(2 * R + 4)
-    c = (dt, P, Pf, VD, G, ST, Y, h, O, W, B, rejoin_time)
+    c = (dt, P, Pf, VD, G, ST, K, rejoin_time)
     ev = (events, counts)
     scratch = integ if integ.shape[1] else np.zeros((2, n))
     # the driver's wish from v_d (not a blend) and whether he brakes to a stop
@@ -908,6 +939,8 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                                          match)
             if flag != OK:
                 break
+            if want_trace:
+                trace[7, k - 1] = parts
         # (b) the decisions at t_k, as the walker's loop takes them
         A_k = F_k = acc_k = 0.0
         visits = 0
@@ -958,7 +991,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 why = _throttle_bad(c, clutch, xs, A, ratio, lim, tk, U)
                 _copy(xs, x)
                 if why == 0:
-                    A_k, acc_k = A, Y[0, 1]
+                    A_k, acc_k = A, K[0, 1]
                     break
                 if why == 3:
                     clutch = _switch_clutch(c, ev, clutch, x, tk, xt)
@@ -974,7 +1007,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 m = BRAKE_MODE[clutch]
                 area = _closed_area(clutch, a_min, A_idle)
                 F, _ = _brake_state(c, m, tk, x, ratio, area, gear == 0, lim[4], clutch, U)
-                A_k, F_k, acc_k = area, F, Y[0, 1]
+                A_k, F_k, acc_k = area, F, K[0, 1]
                 break
             # SATURATED, or CLOSED in gear: the throttle's return, else (CLOSED) the brake's
             low = phase == CLOSED
