@@ -126,7 +126,7 @@ def test_a_flagged_case_is_rerun_by_the_walker(monkeypatch):
     monkeypatch.setattr(batch, "run_kernel", flagged)
     cycle, P = load_cycle("NEDC"), sp.SPParams(vehicle_mass=1200.0)
     r = batch.simulate_inverse_compiled(cycle, P)
-    assert r.stats["engine"] == "walker (fallback)" and r.stats["fallback_reason"] == "fallback"
+    assert r.stats["engine"] == "hybrid inverse (fallback)" and r.stats["fallback_reason"] == "fallback"
     assert np.array_equal(r.fuel_mass, simulate_inverse(cycle, P).fuel_mass)
 
 

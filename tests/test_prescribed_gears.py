@@ -63,7 +63,7 @@ def test_a_launch_prescribed_late_waits_in_neutral(tmp_path, model):
 def test_compiled_sp_runs_a_prescribed_sequence_on_the_walker():
     cycle = load_cycle("NEDC_gears")
     r = simulate_inverse_compiled(cycle, MODELS["SP"])
-    assert r.stats["engine"] == "walker (prescribed gears)"
+    assert r.stats["engine"] == "hybrid inverse (prescribed gears)"
     np.testing.assert_array_equal(r.gear, _prescribed_on(r.t, cycle))
 
 

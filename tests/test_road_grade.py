@@ -236,7 +236,7 @@ def test_a_sharp_grade_ramp_keeps_the_round_trip_at_level_road_accuracy():
 def test_the_compiled_sp_runs_a_graded_cycle_on_the_walker():
     cycle = on_grade(cruise(), 2.0)
     r = simulate_inverse_compiled(cycle, MODELS["SP"])
-    assert r.stats["engine"] == "walker (road grade)"
+    assert r.stats["engine"] == "hybrid inverse (road grade)"
     assert np.max(r.road_grade) == pytest.approx(math.atan(0.02), rel=1e-12)
 
 

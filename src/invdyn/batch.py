@@ -1,61 +1,53 @@
-"""Compiled inverse simulation of the stiff power train (SP): many parameter sets, or one.
+"""SP's batch kernel: the stiff power train's inverse for many parameter sets at once.
 
-The solo walker (:func:`invdyn.inverse.simulate_inverse`) is hybrid and adaptive: it finds
-mode switches between grid points by root finding and integrates the brake and saturated
-phases with LSODA at ``rtol = 1e-8``. That costs a few hundred ms to over a second per NEDC
-run, mostly Python overhead. This module runs the *same phase logic on the same grid*, compiled with numba, one
-case per loop iteration (scalar code, parallel over the cases), with three simplifications
-that are the whole difference to the solo run:
+:func:`invdyn.inverse.simulate_inverse` runs every power train on the compiled hybrid inverse
+(:mod:`invdyn.engine`). This module is an older, SP-only kernel of the same phase logic, kept
+because it is still about 4 times faster on SP (its phases are specialised to SP's: relative
+degree 2, no zero dynamics in traction, one clutch state), which SP sweeps and SP's inverse FMU
+use; issue 13 replaces it by the engine once that is as fast. Its simplifications against the
+engine:
 
 * **Switch times between grid points**: throttle -> brake where the required throttle area,
   interpolated linearly between the grid points, crosses the closed throttle; brake ->
-  throttle at the first grid point whose brake force is below -1e-3 N (the walker's release
-  margin); throttle -> wide open by bisection of the exact inverse on the reference
-  interpolated (cubic Hermite) between the grid points. The walker root-finds all three.
+  throttle at the first grid point whose brake force is below -1e-3 N (the release margin);
+  throttle -> wide open by bisection of the exact inverse on the reference interpolated
+  (cubic Hermite) between the grid points. The engine bisects on its path for all three.
   The state is continuous across each switch, so the error is one of timing within a step.
 * **Brake phases**: the manifold pressure (the zero dynamics, a 1-D ODE per case) is stepped
-  by an exponential Rosenbrock-Euler scheme (second order; exact for the linear choked
-  closed-throttle case with the engine speed frozen at the sub-step's midpoint), ``substeps``
-  sub-steps per grid step, on the reference interpolated by cubic Hermite (as the walker does).
+  by an exponential Rosenbrock-Euler scheme, ``substeps`` sub-steps per grid step, on the
+  reference interpolated by cubic Hermite.
 * **Saturated phases** (wide-open throttle): (v, p_i) integrated forward with ``8 substeps``
   sub-steps per grid step (explicit midpoint in v, exponential Rosenbrock-Euler in p_i); at
-  each grid point the walker's rejoin test (the throttle path along a blend from the present
-  state stays below wide open for the rejoin time) decides the return.
+  each grid point the rejoin test (the throttle path along a blend from the present state
+  stays below wide open for the rejoin time) decides the return. No closed-throttle clamp.
 
-Everything else is the solo walker's: v = the reference (the smoothed cycle plus the blends)
+Everything else is the engine's: v = the reference (the smoothed cycle plus the blends)
 outside saturation, SP's modes ``traction`` and ``braking`` as codegen printed them for the
 compiler (``generated/sp_inverse_compiled.py``; the fuel flow and the wheel force from
-``generated/sp_compiled.py``: no equation is written here), the sampled gear selector with its braking/neutral
-rules, the blend back onto v_d after each gear change and rejoin (the walker's Taylor
-polynomial times the driver's smooth step), the brake phases at closed throttle (idle area in
-neutral, the holding force at rest), the fuel integrand max(model flow, idle flow) and the
-trapezoidal sums. A blend that is still active at a brake release is continued from its value
-and slope there (the walker restarts it at the release time between grid points).
+``generated/sp_compiled.py``: no equation is written here), the sampled gear selector with its
+braking/neutral rules, the blends, the brake phases at closed throttle (idle area in neutral,
+the holding force at rest), the fuel integrand and the trapezoidal sums. A blend that is still
+active at a brake release is continued from its value and slope there.
 
 Two entry points share the kernel ``_march`` and the per-cycle :class:`BatchGrid` (the
 smoothed cycle and its derivatives on the grid, the tolerance band, the blend tables):
 
 * :func:`simulate_inverse_batch`: per-case figures (fuel, distance, tracking) for a sweep.
-* :func:`simulate_inverse_compiled`: one case, the walker's whole :class:`SimulationResult`.
-  The kernel then also traces the inputs at the grid points and at each step's midpoint (the
-  smoothed cycle there by quintic Hermite from the grid; the brake-phase p_i there from the
-  sub-steps), from which the step means ``A_eff_hold`` / ``brake_force_hold`` follow by
-  Simpson as in the walker; engine speed, wheel force and fuel come from :mod:`invdyn.sp`'s
-  vectorised functions. The grid depends only on (cycle, a, dt) and is kept across calls
-  (:func:`shared_grid`; cycles are immutable). A single case runs on one thread.
+* :func:`simulate_inverse_compiled`: one case, the whole :class:`SimulationResult`.
+  The kernel then also traces the inputs at the grid points and at each step's midpoint, from
+  which the step means ``A_eff_hold`` / ``brake_force_hold`` follow by Simpson; engine speed,
+  wheel force and fuel come from :mod:`invdyn.sp`'s vectorised functions. The grid depends
+  only on (cycle, a, dt) and is kept across calls (:func:`shared_grid`; cycles are
+  immutable). A single case runs on one thread.
 
 Cases the kernel cannot finish (a non-finite state) come back flagged; both entry points rerun
-them with the solo walker, and cases whose closed throttle leaks more than idle needs are
-errors, as in the solo walker. FP is not compiled (its traction zero dynamics, launch slip and
-clutch lock-up need the walker's FP rules); FP cases run solo.
+them with :func:`invdyn.inverse.simulate_inverse`, and cases whose closed throttle leaks more
+than idle needs are errors. FP runs on the engine.
 
-Agreement with the solo walker (``tests/test_sweep_batch.py``, ``tests/test_compiled_inverse.py``;
-README *Design-space sweeps*): NEDC fuel within 1e-6 relative with and without saturation
-(tested at 1e-4); heavily saturated US06/WLTC cases within 7e-5, the worst found 1.6e-3 (a car
-that is at wide open for a third of US06, where a grazing brake release after a rejoin lands
-on another grid point). Whole results on NEDC and FTP-75: v within 7e-6 m/s, A_eff within
-6e-10 m2, p_i within 29 Pa, brake force within 1 N, the step means of A_eff within 7.4e-7 m2
-(at the few steps that hold a throttle <-> brake switch; elsewhere round-off).
+Agreement with :func:`invdyn.inverse.simulate_inverse` (``tests/test_sweep_batch.py``,
+``tests/test_compiled_inverse.py``; README *Design-space sweeps*): NEDC fuel within 1e-6
+relative with and without saturation; heavily saturated US06/WLTC cases within 1e-4 (the
+kernel has no closed-throttle clamp).
 """
 from __future__ import annotations
 
@@ -72,6 +64,7 @@ from .forward_kernel import param_vector
 from .generated import sp_compiled as _fwd, sp_inverse_compiled as _inv
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import ImplicitDriver, smooth_step_down
+from .inverse import simulate_inverse
 from .results import Interval, SimulationResult, fuel_per_100km, step_means
 from .tracking import band_report, tolerance_band
 
@@ -80,11 +73,11 @@ from .tracking import band_report, tolerance_band
 OK, FALLBACK, INVALID = 0, 1, 2
 FLAG_NAMES = {OK: "ok", FALLBACK: "fallback", INVALID: "invalid"}
 
-_RELEASE = 1e-3         # [N] as the solo walker: brake force below -_RELEASE releases the brake
-_TINY = 1e-9            # as the solo walker: output mismatch below which no blend starts
-_SP_REJOIN = sp.MODEL.hybrid.rejoin_time        # [s] SP's rejoin time, as the walker's
+_RELEASE = 1e-3         # [N] as the engine's: brake force below -_RELEASE releases the brake
+_TINY = 1e-9            # as the engine's: output mismatch below which no blend starts
+_SP_REJOIN = sp.MODEL.hybrid.rejoin_time        # [s] SP's rejoin time
 _STOP_SPEED = sp.STOP_SPEED  # [m/s] sp.brakes_to_a_stop: the smoothed speed that is a stop
-_SHORTEST_NEUTRAL = sp.SHORTEST_NEUTRAL   # [s] sp.brakes_to_a_stop and the walker's stops_at
+_SHORTEST_NEUTRAL = sp.SHORTEST_NEUTRAL   # [s] sp.brakes_to_a_stop and the selector's stops
 _SHORTEST_GEAR_HOLD = sp.SHORTEST_GEAR_HOLD   # [s] sp.select_gear's hold before a return
 
 # ----------------------------------------------------------------------------- the model's code
@@ -121,7 +114,7 @@ def _traction_held(ratio, S):
     h = S[_HT]
     h[_inv.H_brake_force] = 0.0
     h[_inv.H_drive_ratio] = ratio
-    h[_inv.H_road_grade] = 0.0         # level road: a grade runs on the walker
+    h[_inv.H_road_grade] = 0.0         # level road: a grade runs on the engine
     h[_inv.H_road_grade_d1] = 0.0
     return h
 
@@ -231,7 +224,7 @@ def _blend_ref(k, j, vd0, vd1, vd2, e0, e1, S0, S1, S2, dt):
 
 @numba.njit(cache=True, fastmath=True)
 def _can_rejoin(k, n, e0, e1, ratio, P, Y, S, vd0, vd1, vd2, S0, S1, S2, dt):
-    """The solo walker's test at a saturated grid point: does the throttle path along a blend
+    """The rejoin test at a saturated grid point: does the throttle path along a blend
     from the present state stay below wide open for the whole rejoin time? Returns the
     verdict and the number of inversions it took."""
     hi = min(n, k + S0.shape[0])
@@ -273,7 +266,7 @@ def _brake_steps(p, f0, nsub, dt, py0, py1, y0, y1, area, ratio, P, Y, S, want_m
 
 @numba.njit(cache=True, fastmath=True)
 def _held_brake_force(y0, y1, p, ratio, gear, P, Y, S):
-    """Brake force on the reference (y0, y1) at manifold pressure p, as the walker reports it:
+    """Brake force on the reference (y0, y1) at manifold pressure p, as the engine reports it:
     at rest in neutral at least the holding force, never negative. [N]"""
     F = _brake_force(y0, y1, p, ratio, P, Y, S)
     if gear == 0 and y0 <= 0.0 and F < P[_HOLD]:
@@ -283,7 +276,7 @@ def _held_brake_force(y0, y1, p, ratio, gear, P, Y, S):
 
 @numba.njit(cache=True, fastmath=True)
 def _brake_force_mid(exact, m0, m1, py0, py1, py2, y0, y1, y2, dt, p, ratio, gear, P, Y, S):
-    """The brake force at a step's midpoint as the walker takes it: on the reference's cubic
+    """The brake force at a step's midpoint as the engine takes it: on the reference's cubic
     Hermite between the grid points, on the exact reference (m0, m1) while a blend is active
     (the hold at rest switches on the sign of v there, so the two must not be mixed). [N]"""
     if exact:
@@ -302,11 +295,11 @@ COUNT_NAMES = ("exponential_steps", "wide_open_substeps", "rhs_evaluations", "in
 def _march(pp, pf, idle, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1, vm2, vc, lower, upper,
            S0, S1, S2, Sm0, Sm1, Sm2, substeps,
            fuel_out, dist_out, dev_out, excess_out, flag_out, brake_out, sat_out, count_out, trace):
-    """The solo walker's phase logic on the grid, one case per (parallel) loop iteration.
+    """The engine's phase logic on the grid, specialised to SP, one case per (parallel) loop iteration.
 
     Phases as in :mod:`invdyn.inverse`: THROTTLE (v = reference, static inverse), BRAKE
     (closed throttle, or the idle area in neutral; p integrated), SATURATED (wide open,
-    (v, p) integrated forward, rejoin tested at each grid point as the walker does).
+    (v, p) integrated forward, rejoin tested at each grid point as the engine does).
     ``vm*`` and ``Sm*`` are the smoothed cycle and the blend tables at the step midpoints:
     with ``trace`` the inputs there are recorded for the step means (rows ``TRACE_ROWS``).
     """
@@ -428,7 +421,7 @@ def _march(pp, pf, idle, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1
                         n_inv += 1
                     if A > a_max or p_tr >= pa:     # wide open inside (t_{k-1}, t_k]
                         # A grows steeply towards wide open: bisect for the switch time on the
-                        # reference interpolated between the grid points (the walker root-finds)
+                        # reference interpolated between the grid points (the engine bisects on its path)
                         lo, hi = 0.0, 1.0
                         v, p = py0, pp_tr
                         for _ in range(30):
@@ -562,7 +555,7 @@ def _march(pp, pf, idle, ratios, ups, downs, ngears, dt, vd0, vd1, vd2, vm0, vm1
                         p, pA, pp_tr = p_tr, A, p_tr
                     v = y0
             if not (v == v) or not (p == p):
-                flag = 1                    # not finite: leave it to the solo walker
+                flag = 1                    # not finite: leave it to the engine
                 break
             if braking:
                 nbrake += 1
@@ -699,7 +692,7 @@ def _midpoints(f, f1, f2, h):
 
 class BatchGrid:
     """The shared part of a batch on one cycle: grid, smoothed cycle (at the grid points and at
-    the step midpoints, where the walker takes the inputs for the step means), band, blend tables.
+    the step midpoints, where the inputs are taken for the step means), band, blend tables.
 
     It depends on (cycle, a, dt) only; :func:`shared_grid` keeps recent ones. Its arrays are
     read by the kernel and shared between calls: do not modify them.
@@ -722,7 +715,7 @@ class BatchGrid:
         self.vd0, self.vd1, self.vd2 = (np.ascontiguousarray(x) for x in Y[:3])
         # at the midpoints t_k + dt/2: quintic Hermite from the grid (each derivative from itself
         # and the next two; error about dt^6 |v_d^(r+6)| / 46080, round-off at dt = 0.1 s), at a
-        # tenth of the cost of evaluating the driver there (which the walker does)
+        # tenth of the cost of evaluating the driver there (which the engine does between grid points)
         self.vm0, self.vm1, self.vm2 = (_midpoints(Y[r], Y[r + 1], Y[r + 2], dt) for r in range(3))
         self.vc = np.ascontiguousarray(cyc.speed_at(self.t))
         self.lower, self.upper = (np.ascontiguousarray(x) for x in tolerance_band(cyc, self.t))
@@ -803,9 +796,9 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
     Parameters
     ----------
     cycle : the drive cycle.
-    params : list of :class:`invdyn.sp.SPParams` (FP parameters are not batched: use the solo walker).
+    params : list of :class:`invdyn.sp.SPParams`.
     a : tracking time constant of the implicit driver. [s]
-    dt : grid step, as in the solo walker. [s]
+    dt : grid step. [s]
     substeps : exponential sub-steps of the manifold pressure per grid step in brake phases.
     fallback : rerun each case the batch path cannot compute (saturation, invalid idle) with
         :func:`invdyn.inverse.simulate_inverse`; else such cases stay NaN.
@@ -837,7 +830,6 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
                 except ValueError as exc:
                     errors[i] = str(exc)
             continue
-        from .inverse import simulate_inverse
         t0 = _time.perf_counter()
         try:
             r = simulate_inverse(cycle, params[i], a=a, dt=dt)
@@ -863,7 +855,7 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
 
 # ----------------------------------------------------------------------------- one case, whole result
 def _saturation_intervals(t, deviation, saturated) -> list:
-    """The walker's saturation records: runs of consecutive saturated grid points, each with
+    """The saturation records: runs of consecutive saturated grid points, each with
     its largest |v - v_d|."""
     idx = np.flatnonzero(saturated)
     if not len(idx):
@@ -877,13 +869,13 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
     """Inverse simulation of SP over ``cycle`` through the compiled kernel: the result of
     :func:`invdyn.inverse.simulate_inverse`, with its fields, notes and statistics.
 
-    The kernel walks the walker's phases on the same grid with the fixed-step schemes of this
+    The kernel walks the engine's phases on the same grid with the fixed-step schemes of this
     module (module docstring: the differences are the switch times inside a grid step and the
     fixed-step brake and wide-open phases). A case it cannot finish (a non-finite state) or
-    whose idle is invalid is rerun by the walker, and so is a cycle that prescribes its gears or
+    whose idle is invalid is rerun by the engine, and so is a cycle that prescribes its gears or
     has a road grade (the kernel has the selector on level road only); ``stats["engine"]`` says
-    which ran (``"compiled"``, ``"walker (fallback)"``, ``"walker (prescribed gears)"`` or
-    ``"walker (road grade)"``).
+    which ran (``"compiled"``, ``"hybrid inverse (fallback)"``, ``"hybrid inverse (prescribed gears)"`` or
+    ``"hybrid inverse (road grade)"``).
 
     Parameters
     ----------
@@ -901,9 +893,8 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
                         f"(other power trains: invdyn.inverse.simulate_inverse)")
     started = _time.perf_counter()
     if cycle.gear is not None or cycle.road_grade is not None:     # the kernel: selector, level road
-        from .inverse import simulate_inverse
         r = simulate_inverse(cycle, P, a=a, dt=dt)
-        r.stats.update(engine="walker (prescribed gears)" if cycle.gear is not None else "walker (road grade)",
+        r.stats.update(engine="hybrid inverse (prescribed gears)" if cycle.gear is not None else "hybrid inverse (road grade)",
                        wall_time=_time.perf_counter() - started)
         return r
     if grid is None:
@@ -913,17 +904,15 @@ def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: 
     out = run_kernel(grid, [P], substeps, trace=True)
     flag, trace, counts = int(out[4][0]), out[7][0], out[8][0]
     if flag != OK:
-        from .inverse import simulate_inverse
         r = simulate_inverse(cycle, P, a=a, dt=dt)
-        r.stats.update(engine="walker (fallback)", fallback_reason=FLAG_NAMES[flag],
-                       solver="adaptive walker: root-found switches, LSODA brake and saturated phases",
+        r.stats.update(engine="hybrid inverse (fallback)", fallback_reason=FLAG_NAMES[flag],
                        wall_time=_time.perf_counter() - started)
         return r
     return _result_from_trace(grid, P, trace, counts, substeps, started)
 
 
 def _result_from_trace(grid: BatchGrid, P: sp.SPParams, trace, counts, substeps: int, started: float):
-    """The walker's :class:`SimulationResult` from one case's kernel trace and counters."""
+    """The :class:`SimulationResult` from one case's kernel trace and counters."""
     v, p_i, gear, phase, A_eff, brake_force, accel, A_mid, F_mid = trace
     gear = gear.astype(int)
     t, dt, a = grid.t, grid.dt, grid.a

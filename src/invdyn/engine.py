@@ -17,56 +17,51 @@
   holds at idle), and ``N_STATES``, ``R`` (the highest relative degree), ``GRADE_AT`` (the held
   indices of the road grade and its time derivatives), ``X_V``, ``X_P_I``, and the constants below.
 
-The algorithm is the walker's (:mod:`invdyn.inverse`, whose module docstring describes the
-phases THROTTLE, BRAKE, SATURATED and CLOSED, the blends and the gear and clutch rules), marched
-along the output grid one step at a time, each step in parts split where a phase ends:
+The phases, their modes and the rules between them are :mod:`invdyn.inverse`'s (its module
+docstring); here is how each is stepped along the output grid, one step at a time, each step
+in parts split where a phase ends:
 
-* **THROTTLE**: the throttle mode's zero dynamics (none, or one affine state) are stepped
-  exactly for a forcing quadratic in time (an exponential integrator, as the walker's
-  ``_throttle_path``), the states follow from psi^-1. The phase ends where the throttle leaves
-  its range or the clutch's switch margin rises through 0, found by bisection on that path.
-* **BRAKE**: the brake mode's zero dynamics (one or more states) by exponential
-  Rosenbrock-Euler sub-steps (second order, stable for any stiffness: the driveshaft's modes);
-  ``substeps`` per grid step. It ends where the brake is released or the clutch switches,
-  bisected inside the sub-step where that happens.
+* **THROTTLE**: the throttle mode's zero dynamics (none, or one affine state: FP's engine
+  speed) are stepped exactly for a forcing quadratic in time (an exponential integrator), the
+  states follow from psi^-1. The phase ends where the throttle leaves its range or the clutch's
+  switch margin rises through 0, checked at each part's midpoint and end and located by
+  bisection on the path.
+* **BRAKE**: the brake mode's zero dynamics (one or more states) by exponential Rosenbrock
+  sub-steps with the rates' time derivative (second order for any stiffness: the driveshaft's
+  modes); ``substeps`` per grid step. It ends where the brake is released or the clutch
+  switches, bisected inside the sub-step where that happens.
 * **SATURATED / CLOSED**: the model's compiled forward step (``fwd.advance``, the forward
   FMU's) with the throttle clamped; at every grid point the throttle's return is tried along a
-  blend, as the walker does.
+  blend over the rejoin time, at the grid points and the step midpoints.
 
-The reference between grid points is the smoothed cycle's quintic Hermite interpolant from its
-values and two more derivatives on the grid (error about dt^6 |v_d^(j+6)| / 46080: round-off
-at dt = 0.1 s) plus the blend, evaluated exactly (its smooth step from a table, cubic Hermite
-in it). What differs from the walker: the walker root-finds the phase ends on 256-cell scans
-and checks the throttle's range at three Gauss nodes per step, this at each step's end and
-midpoint; its brake phases iterate exponential steps to a tolerance, these are fixed
-sub-steps; its step means are Gauss sums, these Simpson sums over each part.
+The reference between grid points is the smoothed cycle's Hermite interpolant from its values
+and derivatives on the grid (quintic: error about dt^6 |v_d^(j+6)| / 46080, round-off at
+dt = 0.1 s) plus the blend, evaluated exactly (its smooth step from a table). The step means
+of the inputs are Simpson sums over each part of a step.
 """
 from __future__ import annotations
 
-import importlib
 import math
-import time as _time
 
 import numba
 import numpy as np
 
-from .cycles import Cycle, rest_notes, with_rest_at_ends
-from .driver import MAX_ORDER, ImplicitDriver, smooth_step_down, smoothed_grade
-from .forward_kernel import param_vector
-from .hybrid import rules_for
-from .results import Interval, SimulationResult
-from .tracking import band_report, tolerance_band
-
 THROTTLE, BRAKE, SATURATED, CLOSED = 0, 1, 2, 3
-#: [N] brake force below -RELEASE releases the brake (the walker's _RELEASE)
+#: [N] a brake force below -RELEASE releases the brake (a margin: a release right at a brake
+#: phase's start, where the throttle demand only grazed closed, is then an event)
 RELEASE = 1e-3
-#: relative output mismatch below which no blend starts (the walker's _TINY)
+#: relative output mismatch below which no blend starts
 TINY = 1e-9
-#: relative: a throttle this close to closed is at closed (the walker's _AT_CLOSED)
+#: relative: a throttle this close to closed is at closed (a rejoin from closed matches the
+#: closed throttle's output rate, so its path starts at closed to round-off: every test of
+#: "below closed" must take the same side of that)
 AT_CLOSED = 1e-9
-#: [m/s] a speed that is rest (the walker's _AT_REST)
+#: [m/s] a speed that is rest (the smoothed cycle rises from 0 as exp(-1/s))
 AT_REST = 1e-6
-#: [s] the clamped phases' longest forward sub-step (the walker's CLAMPED_SUBSTEP)
+#: [s] the clamped phases' longest forward sub-step: FP's fastest modes (driveshaft twist and
+#: shuffle, |lambda| up to about 100 1/s) then have |lambda h| <= 0.1 and RK4's error per step
+#: stays below 1e-7; a clamped phase's end state decides whether the throttle rejoins or a
+#: clutch slips
 CLAMPED_SUBSTEP = 1e-3
 #: bisections that locate a phase's end inside a step (to 2^-44 of it)
 BISECTIONS = 44
@@ -100,22 +95,24 @@ def _phi123(z):
     return em1 / z, (em1 - z) / (z * z), (em1 - z - 0.5 * z * z) / (z * z * z)
 
 
-def _phi1_times(A, b, n, out, M, T, E):
-    """out = phi_1(A) b for the n x n matrix A: the last column of exp([[A, b], [0, 0]])
-    (scaling and squaring, Taylor to degree 12: relative error below 1e-14). M, T, E:
-    (n + 1, n + 1) scratch."""
-    m = n + 1
+def _phi12_times(A, w, u, n, out, M, T, E):
+    """out = phi_1(A) w + phi_2(A) u for the n x n matrix A: the last column of the exponential
+    of [[A, u, w], [0, 0, 1], [0, 0, 0]] (scaling and squaring, Taylor to degree 12: relative
+    error below 1e-14). M, T, E: (n + 2, n + 2) scratch."""
+    m = n + 2
     for i in range(m):
         for j in range(m):
             M[i, j] = 0.0
-    norm = 0.0
+    norm = 1.0
     for i in range(n):
-        row = abs(b[i])
+        row = abs(w[i]) + abs(u[i])
         for j in range(n):
             M[i, j] = A[i, j]
             row += abs(A[i, j])
-        M[i, n] = b[i]
+        M[i, n] = u[i]
+        M[i, n + 1] = w[i]
         norm = max(norm, row)
+    M[n, n + 1] = 1.0
     s = 0
     while norm > 0.5:
         norm *= 0.5
@@ -149,7 +146,7 @@ def _phi1_times(A, b, n, out, M, T, E):
             for j in range(m):
                 E[i, j] = T[i, j]
     for i in range(n):
-        out[i] = E[i, n]
+        out[i] = E[i, n + 1]
 
 
 def _hermite5(s, h, f0, d0, c0, f1, d1, c1):
@@ -312,7 +309,7 @@ def _solve(c, m, t, x, ratio, area):
 
 def _brake_force(c, m, t, x, ratio, area):
     """The brake force that brake mode m requires of the state x at t on the reference, the
-    vehicle held at rest both ways (the walker's _held_at_rest). [N]"""
+    vehicle held at rest both ways: the dry-friction brake holds it against a force either way. [N]"""
     dt, P, G, K = c[0], c[1], c[4], c[6]
     _ref(t, 1, dt, c[3], c[5], K)
     _hold(area, 0.0, ratio, t, dt, G, K)
@@ -465,79 +462,86 @@ def _affine(c, m, t, x, ratio, eta0):
     return _affine_on(m, t, x, ratio, eta0, c[0], c[1], c[3], c[4], c[5], c[6])
 
 
-def _throttle_on(m, t0, b0, t1, x, ratio, dt, P, VD, G, ST, K):
-    """The throttle path from the state x at t0 (b0: its forcing there) to t1: the state into
-    x, the throttle returned. One exponential step, exact for the forcing quadratic in time
-    (from its values at t0, the midpoint and t1; the walker's _throttle_path from its start)."""
+def _throttle_step(m, t0, b0, J0, t1, x, xm, ratio, dt, P, VD, G, ST, K):
+    """The throttle path over one part [t0, t1] from the state x at t0 (b0, J0: the forcing
+    and the Jacobian of the zero dynamics there): the states at t1 into x and at the midpoint
+    into xm. Exponential steps exact for the forcing quadratic in time (its values at t0, the
+    midpoint and t1), the Jacobian frozen at each step's midpoint (to the midpoint: the mean of
+    J0 and J there). Returns (the throttle at t1, at the midpoint, the forcing and the Jacobian
+    at t1)."""
     e = inv.MODE_ETA[m, 0]
+    tm = 0.5 * (t0 + t1)
+    _copy(x, xm)
+    b1 = J1 = 0.0
     if e >= 0 and t1 > t0:
         eta0 = x[e]
         hs = t1 - t0
-        Jm, bm = _affine_on(m, 0.5 * (t0 + t1), x, ratio, eta0, dt, P, VD, G, ST, K)
-        b1 = _affine_on(m, t1, x, ratio, eta0, dt, P, VD, G, ST, K)[1]
+        Jm, bm = _affine_on(m, tm, xm, ratio, eta0, dt, P, VD, G, ST, K)
+        J1, b1 = _affine_on(m, t1, xm, ratio, eta0, dt, P, VD, G, ST, K)
         c1 = (-3.0 * b0 + 4.0 * bm - b1) / hs
         c2 = 2.0 * (b0 - 2.0 * bm + b1) / (hs * hs)
-        zz = Jm * hs
-        p1, p2, p3 = _phi123(zz)
-        x[e] = math.exp(zz) * eta0 + hs * p1 * b0 + hs * hs * p2 * c1 + 2.0 * hs**3 * p3 * c2
-    return _solve_on(m, t1, x, ratio, 0.0, dt, P, VD, G, ST, K)
+        x[e] = _exponential(Jm * hs, hs, eta0, b0, c1, c2)
+        # to the midpoint: its own quadratic (b at t0, the quarter and the midpoint)
+        Jq, bq = _affine_on(m, t0 + 0.25 * hs, xm, ratio, eta0, dt, P, VD, G, ST, K)
+        h2 = 0.5 * hs
+        xm[e] = _exponential(Jq * h2, h2, eta0, b0, (-3.0 * b0 + 4.0 * bq - bm) / h2, 2.0 * (b0 - 2.0 * bq + bm) / (h2 * h2))
+    Am = _solve_on(m, tm, xm, ratio, 0.0, dt, P, VD, G, ST, K)
+    A1 = _solve_on(m, t1, x, ratio, 0.0, dt, P, VD, G, ST, K)
+    return A1, Am, b1, J1
 
 
-def _throttle_at(c, m, t0, b0, t1, x, ratio):
-    return _throttle_on(m, t0, b0, t1, x, ratio, c[0], c[1], c[3], c[4], c[5], c[6])
+def _exponential(z, tau, eta0, b0, c1, c2):
+    """eta(tau) of eta' = J eta + b0 + c1 s + c2 s^2 from eta0, z = J tau."""
+    p1, p2, p3 = _phi123(z)
+    return math.exp(z) * eta0 + tau * p1 * b0 + tau * tau * p2 * c1 + 2.0 * tau**3 * p3 * c2
 
 
-def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, counts):
-    """The throttle phase from the state x at t0 towards t1. Returns (the time it ends, why:
-    0 at t1, else as _throttle_bad); x is the state there; the throttle's integral over the
-    part is added to integ[0, k0]. A phase that ends inside is located by bisection on its path
-    to 2^-BISECTIONS of the part."""
+def _throttle_start(c, m, t, x, ratio, xt):
+    """The throttle mode at t from x's eta: psi^-1 into x; returns (the throttle, the zero
+    dynamics' forcing and Jacobian there)."""
+    A = _solve(c, m, t, x, ratio, 0.0)
+    b = J = 0.0
+    if inv.MODE_ETA[m, 0] >= 0:
+        _copy(x, xt)
+        J, b = _affine(c, m, t, xt, ratio, x[inv.MODE_ETA[m, 0]])
+    return A, b, J
+
+
+def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, counts, A0, b0, J0):
+    """The throttle phase from the state x at t0 (psi^-1 there, throttle A0, forcing b0)
+    towards t1. Returns (the time it ends, why: 0 at t1, else as _throttle_bad; the throttle,
+    the forcing and the Jacobian there); x is the state there; the throttle's integral over the part is
+    added to integ[0, k0]. A phase that ends inside is located by bisection on its path to
+    2^-BISECTIONS of the part."""
+    dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
     m = THROTTLE_MODE[clutch]
-    e = inv.MODE_ETA[m, 0]
-    for i in range(N_STATES):
-        xs[i] = x[i]
-    A0 = _solve(c, m, t0, xs, ratio, 0.0)
-    why = _throttle_bad(c, clutch, xs, A0, ratio, lim, t0, U)
+    why = _throttle_bad(c, clutch, x, A0, ratio, lim, t0, U)
     if why != 0:                        # out of range at its start: it ends there
-        for i in range(N_STATES):
-            x[i] = xs[i]
-        return t0, why
-    b0 = 0.0
-    if e >= 0:
-        _copy(xs, xt)
-        b0 = _affine(c, m, t0, xt, ratio, xs[e])[1]
+        return t0, why, A0, b0, J0
+    _copy(x, xs)
     counts[1] += 1
+    A1, Am, b1, J1 = _throttle_step(m, t0, b0, J0, t1, x, xt, ratio, dt, P, VD, G, ST, K)
     # the midpoint, then the end: the first out of range brackets the phase's end
-    t_end, why = t1, 0
-    tm = 0.5 * (t0 + t1)
-    _copy(xs, xt)
-    Am = _throttle_at(c, m, t0, b0, tm, xt, ratio)
-    why = _throttle_bad(c, clutch, xt, Am, ratio, lim, tm, U)
-    if why != 0:
-        t_end = tm
-    else:
-        _copy(xs, x)
-        A1 = _throttle_at(c, m, t0, b0, t1, x, ratio)
-        why = _throttle_bad(c, clutch, x, A1, ratio, lim, t1, U)
-        if why == 0:
-            integ[0, k0] += (t1 - t0) / 6.0 * (A0 + 4.0 * Am + A1)
-            return t1, 0
+    t_end = t1
+    if _throttle_bad(c, clutch, xt, Am, ratio, lim, 0.5 * (t0 + t1), U) != 0:
+        t_end = 0.5 * (t0 + t1)
+    elif _throttle_bad(c, clutch, x, A1, ratio, lim, t1, U) == 0:
+        integ[0, k0] += (t1 - t0) / 6.0 * (A0 + 4.0 * Am + A1)
+        return t1, 0, A1, b1, J1
     lo, hi = t0, t_end
     for _ in range(BISECTIONS):
         mid = 0.5 * (lo + hi)
-        _copy(xs, xt)
-        Ab = _throttle_at(c, m, t0, b0, mid, xt, ratio)
-        if _throttle_bad(c, clutch, xt, Ab, ratio, lim, mid, U) != 0:
+        _copy(xs, x)
+        Ab = _throttle_step(m, t0, b0, J0, mid, x, xt, ratio, dt, P, VD, G, ST, K)[0]
+        if _throttle_bad(c, clutch, x, Ab, ratio, lim, mid, U) != 0:
             hi = mid
         else:
             lo = mid
     _copy(xs, x)
-    A1 = _throttle_at(c, m, t0, b0, hi, x, ratio)
+    A1, Am, b1, J1 = _throttle_step(m, t0, b0, J0, hi, x, xt, ratio, dt, P, VD, G, ST, K)
     why = _throttle_bad(c, clutch, x, A1, ratio, lim, hi, U)     # out of range at hi, as every hi was
-    _copy(xs, xt)
-    Am = _throttle_at(c, m, t0, b0, 0.5 * (t0 + hi), xt, ratio)
     integ[0, k0] += (hi - t0) / 6.0 * (A0 + 4.0 * Am + A1)
-    return hi, why
+    return hi, why, A1, b1, J1
 
 
 def _copy(src, dst):
@@ -548,26 +552,33 @@ def _copy(src, dst):
 
 # ----------------------------------------------------------------------------- BRAKE
 def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
-    """One exponential Rosenbrock-Euler step of brake mode m's zero dynamics from the state x
-    at t0 over hs (the rates and their Jacobian at eta(t0) on the reference at the midpoint:
-    second order; exact for linear dynamics with the reference frozen), eta updated in x."""
+    """One exponential Rosenbrock step of brake mode m's zero dynamics eta' = s(t, eta) from
+    the state x at t0 over hs: eta + hs phi_1(hs J) s + hs^2 phi_2(hs J) s_t, with J = ds/deta
+    and s_t = ds/dt (a difference over the step at eta(t0)) at the start: exact for dynamics
+    linear in eta and in t, second order for any stiffness (the driveshaft's modes)."""
     dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
-    J, f, g, M, T, E = S
+    J, f, g, M, T, E, f1 = S
     ne = _n_eta(m)
-    _solve_on(m, t0 + 0.5 * hs, x, ratio, area, dt, P, VD, G, ST, K)
     O = K[2]
+    _solve_on(m, t0 + hs, x, ratio, area, dt, P, VD, G, ST, K)
+    inv.eta_rate(m, x, K[0:1], K[1], P, O)
+    for i in range(ne):
+        f1[i] = O[i]
+    _solve_on(m, t0, x, ratio, area, dt, P, VD, G, ST, K)
     inv.eta_rate(m, x, K[0:1], K[1], P, O)
     for i in range(ne):
         f[i] = O[i]
     inv.zd_jacobian(m, x, K[0:1], K[1], P, O)
     if ne == 1:
-        x[inv.MODE_ETA[m, 0]] += hs * _phi123(O[0] * hs)[0] * f[0]
+        p1, p2, _ = _phi123(O[0] * hs)
+        x[inv.MODE_ETA[m, 0]] += hs * p1 * f[0] + hs * p2 * (f1[0] - f[0])
         return
     for i in range(ne):
         for j in range(ne):
             J[i, j] = O[i * ne + j] * hs
+        f1[i] = hs * (f1[i] - f[i])     # hs^2 s_t
         f[i] *= hs
-    _phi1_times(J, f, ne, g, M, T, E)
+    _phi12_times(J, f, f1, ne, g, M, T, E)
     for i in range(ne):
         x[inv.MODE_ETA[m, i]] += g[i]
 
@@ -580,7 +591,7 @@ def _brake_state(c, m, t, x, ratio, area, neutral, hold, clutch, U):
     dt, G, K = c[0], c[4], c[6]
     F = _solve_on(m, t, x, ratio, area, dt, c[1], c[3], G, c[5], K)
     y0 = K[0, 0]
-    if y0 <= 0.0:                       # held at rest both ways (the walker's _held_at_rest)
+    if y0 <= 0.0:                       # held at rest both ways
         F = abs(F)
     reported = F
     if neutral and y0 <= 0.0 and reported < hold:
@@ -699,45 +710,36 @@ def _output_rate(c, m, x, ratio, area, t, xi, out):
 
 
 def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure):
-    """The walker's test of a rejoin at grid point k (the blend set): the throttle path from x
+    """The test of a rejoin at grid point k (the blend set): the throttle path from x
     along the reference over the rejoin time, at the grid points and the step midpoints.
     Returns (the first time above wide open or -1, the first below closed or -1 (only ``low``),
     the blend's largest departure from v_d [m/s])."""
     dt, B, T = c[0], c[6][4], c[7]
     m = THROTTLE_MODE[clutch]
-    e = inv.MODE_ETA[m, 0]
     t0 = k * dt
     k_end = min(n - 1, int(math.ceil((t0 + T) / dt - 1e-9)))
     _copy(x, xs)
     t_above, t_below, depart = -1.0, -1.0, abs(B[4]) if B[0] != 0.0 else 0.0
     a_min, a_max, p_amb, A_idle = lim[0], lim[1], lim[2], lim[3]
     floor = _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED)
-    A = _solve(c, m, t0, xs, ratio, 0.0)
-    ta = t0
+    A, b, J = _throttle_start(c, m, t0, xs, ratio, xt)
     for j in range(k, k_end + 1):
-        for half in range(2 if j > k else 1):
-            if j == k:
-                tt = t0
-                _copy(xs, xt)
-            else:
-                tt = ta + (0.5 if half == 0 else 1.0) * dt
-                _copy(xs, xt)
-                b0 = _affine(c, m, ta, xt, ratio, xs[e])[1] if e >= 0 else 0.0
-                _copy(xs, xt)
-                A = _throttle_at(c, m, ta, b0, tt, xt, ratio)
-            if A > a_max * (1.0 + 1e-9) or xt[X_P_I] >= p_amb:
-                if t_above < 0.0:
+        if j > k:                       # the step to grid point j: its midpoint, then its end
+            A, Am, b, J = _throttle_step(m, (j - 1) * dt, b, J, j * dt, xs, xt, ratio, dt, c[1], c[3], c[4], c[5], c[6])
+            for tt, xx, AA in ((j * dt - 0.5 * dt, xt, Am), (j * dt, xs, A)):
+                if t_above < 0.0 and (AA > a_max * (1.0 + 1e-9) or xx[X_P_I] >= p_amb):
                     t_above = tt
-            if low and A < floor and t_below < 0.0:
-                t_below = tt
-            if B[0] != 0.0:
-                y = _blend_value(c, tt)
-                depart = max(depart, abs(y))
-            if t_above >= 0.0 and (not low or t_below >= 0.0):
-                return t_above, t_below, depart
-        if j > k:
-            _copy(xt, xs)               # the grid point reached: the next step starts there
-            ta = ta + dt
+                if low and AA < floor and t_below < 0.0:
+                    t_below = tt
+                if B[0] != 0.0:
+                    depart = max(depart, abs(_blend_value(c, tt)))
+        else:
+            if A > a_max * (1.0 + 1e-9) or xs[X_P_I] >= p_amb:
+                t_above = t0
+            if low and A < floor:
+                t_below = t0
+        if t_above >= 0.0 and (not low or t_below >= 0.0):
+            break
     return t_above, t_below, depart
 
 
@@ -752,7 +754,7 @@ def _blend_value(c, t):
 def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max_departure):
     """Whether the throttle can take over at grid point k from a clamped phase: 0 it rejoins
     (the blend from the achieved state kept), 1 its path goes above wide open first, 2 below
-    closed first (the walker's _rejoin). The blend matches the output derivatives x implies;
+    closed first. The blend matches the output derivatives x implies;
     if that is refused (and from closed always) also the y^(r) that the clamped throttle gives."""
     dt = c[0]
     m = THROTTLE_MODE[clutch]
@@ -782,8 +784,7 @@ def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max
 
 
 def _coasts(c, k, x, clutch, lim, prescribed, wants):
-    """In neutral at grid point k: whether the vehicle must coast with the brake off (the
-    walker's coasts): the cycle prescribes neutral where the driver wants drive, or the brake
+    """In neutral at grid point k: whether the vehicle must coast with the brake off: the cycle prescribes neutral where the driver wants drive, or the brake
     would have to push."""
     if prescribed.shape[0] and wants[k]:
         return True
@@ -803,7 +804,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     0 .. R + 2); ``ST``: the smooth step's table (:func:`_smooth`); ``prescribed``: the cycle's
     gear at each grid point, or empty for the selector; ``rejoin_time`` [s]; ``substeps``: brake
     sub-steps per grid step; ``max_departure`` [m/s]: the farthest a blend from closed throttle
-    may take the reference from v_d (the walker's MAX_REJOIN_DEPARTURE).
+    may take the reference from v_d (invdyn.inverse.MAX_REJOIN_DEPARTURE).
 
     Writes, where they have columns, ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid)
     and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
@@ -824,8 +825,8 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     K = np.zeros((5, max(ns * ns + 2 * ns + 4, len(inv.HELD), 4 + R + 2)))
     U = np.zeros(len(fwd.INPUTS))
     Z = np.zeros(ns + 2)
-    S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 1, ns + 1)), np.zeros((ns + 1, ns + 1)),
-         np.zeros((ns + 1, ns + 1)))
+    S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 2, ns + 2)), np.zeros((ns + 2, ns + 2)),
+         np.zeros((ns + 2, ns + 2)), np.zeros(ns))
     B = K[4]
     Bold = np.zeros(B.shape[0] + 2)
     match = np.zeros(2 * R + 4)
@@ -854,6 +855,10 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     fuel = dist = dev = 0.0
     n_clamped = n_brake = 0
     prev_f = prev_v = 0.0
+    # the throttle and its zero dynamics' forcing at the present state, while they hold (a
+    # throttle part that reached t_k and nothing changed since)
+    A_cur = b_cur = J_cur = 0.0
+    cur_ok = False
     flag = OK
     for k in range(n):
         tk = k * dt
@@ -868,7 +873,11 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                     break
                 ratio = ratios[gear - 1] if gear > 0 else 0.0
                 if phase == THROTTLE:
-                    t, why = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, scratch, k - 1, xs, xt, U, counts)
+                    if not cur_ok:
+                        A_cur, b_cur, J_cur = _throttle_start(c, THROTTLE_MODE[clutch], t, x, ratio, xt)
+                    t, why, A_cur, b_cur, J_cur = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, scratch, k - 1,
+                                                                 xs, xt, U, counts, A_cur, b_cur, J_cur)
+                    cur_ok = why == 0
                     if why == 1:        # below closed: the brake (CLOSED right after a release)
                         if throttle_from == released_at and t - throttle_from < dt:
                             phase = CLOSED
@@ -917,7 +926,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 break
             if want_trace:
                 trace[7, k - 1] = parts
-        # (b) the decisions at t_k, as the walker's loop takes them
+        # (b) the decisions at t_k: the gear, neutral's coasting, the phase's own at a grid point
         A_k = F_k = acc_k = 0.0
         visits = 0
         while True:
@@ -925,6 +934,8 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
             if visits > MAX_VISITS:
                 flag = FAILED
                 break
+            if visits > 1 or phase != THROTTLE:
+                cur_ok = False
             if prescribed.shape[0]:
                 new = prescribed[k]
             else:
@@ -932,6 +943,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 blocked = left_gear if tk - shifted_at < SHORTEST_GEAR_HOLD - 1e-9 else -1
                 new = shift_rule(gear, 3.6 * x[X_V], phase == BRAKE, wants[k], stops, ng, ups, downs, declutch, blocked)
             if new != gear:
+                cur_ok = False
                 if gear == 0:
                     engaged_at = tk
                 left_gear, shifted_at = gear, tk
@@ -962,13 +974,15 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 A_k = _closed_area(clutch, a_min, A_idle)
                 break
             if phase == THROTTLE:
-                _copy(x, xs)
-                A = _solve(c, THROTTLE_MODE[clutch], tk, xs, ratio, 0.0)
-                why = _throttle_bad(c, clutch, xs, A, ratio, lim, tk, U)
-                _copy(xs, x)
+                if not cur_ok:
+                    A_cur, b_cur, J_cur = _throttle_start(c, THROTTLE_MODE[clutch], tk, x, ratio, xt)
+                    cur_ok = True
+                why = _throttle_bad(c, clutch, x, A_cur, ratio, lim, tk, U)
                 if why == 0:
-                    A_k, acc_k = A, K[0, 1]
+                    _reference(c, tk, 1)
+                    A_k, acc_k = A_cur, K[0, 1]
                     break
+                cur_ok = False
                 if why == 3:
                     clutch = _switch_clutch(c, ev, clutch, x, tk, xt)
                     _start_blend(c, ev, tk, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
@@ -1063,164 +1077,8 @@ def run_cases(pp, pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribe
 
 
 #: the engine's functions, in the order codegen writes them (run_cases last: parallel)
-ENGINE = (_phi123, _phi1_times, _hermite5, _signal, _smooth, _add_blend, _n_solved, _n_eta, _ref, _hold, _grade,
+ENGINE = (_phi123, _phi12_times, _hermite5, _signal, _smooth, _add_blend, _n_solved, _n_eta, _ref, _hold, _grade,
           _reference, _solve_on, _solve, _brake_force, _xi, _margin_on, _margin, _blend_to, _start_blend, _note,
           _save_blend, _restore_blend, _hold_idle, _switch_clutch, _closed_area, _throttle_bad, _affine_on, _affine,
-          _throttle_on, _throttle_at, _throttle_part, _copy, _rosenbrock, _brake_state, _brake_run, _brake_part,
+          _throttle_step, _exponential, _throttle_start, _throttle_part, _copy, _rosenbrock, _brake_state, _brake_run, _brake_part,
           _clamped_part, _output_rate, _path_in_range, _blend_value, _rejoin, _coasts, run_case, run_cases)
-
-
-# ----------------------------------------------------------------------------- Python side
-#: columns of the smooth step's table (:func:`_smooth`: cubic Hermite between them; error about
-#: (1/4000)^4 |S^(k+4)| / 384, below 1e-12 for the orders a blend uses)
-SMOOTH_TABLE_POINTS = 4001
-#: [m/s] the walker's MAX_REJOIN_DEPARTURE
-MAX_REJOIN_DEPARTURE = 2.0 / 3.6
-
-
-def smooth_table(order: int) -> np.ndarray:
-    """S^(k)(x) of the driver's smooth step for k = 0 .. order + 1 at x = j / (points - 1)."""
-    x = np.linspace(0.0, 1.0, SMOOTH_TABLE_POINTS)
-    return np.ascontiguousarray([smooth_step_down(x, k) for k in range(order + 2)])
-
-
-class EngineGrid:
-    """What every case on one cycle shares: the grid, the smoothed cycle and road grade on it
-    with their derivatives (rows 0 .. R + 2 for the engine's Hermite interpolation), the cycle's
-    gears if it prescribes them, the tolerance band and the smooth step's table."""
-
-    def __init__(self, cycle: Cycle, a: float, dt: float, order: int):
-        if not (np.isfinite(dt) and 0.0 < dt <= 1.0):
-            raise ValueError(f"dt must be in (0, 1] s, got {dt}")
-        self.cycle, self.a, self.dt = cycle, a, dt
-        cyc = self.lead_cycle = with_rest_at_ends(cycle, a)
-        n = int(np.floor(cyc.time[-1] / dt + 1e-9)) + 1
-        self.t = np.arange(n) * dt
-        rows = min(order + 2, MAX_ORDER)        # the driver's derivatives go to MAX_ORDER
-        self.VD = np.ascontiguousarray(ImplicitDriver(cyc.time, cyc.speed, a).derivatives(self.t, rows))
-        self.grade = smoothed_grade(cyc, a)
-        self.G = (np.ascontiguousarray(self.grade.derivatives(self.t, rows)) if self.grade is not None
-                  else np.zeros((rows + 1, n)))
-        gears = cyc.gear_at(self.t)
-        self.prescribed = np.zeros(0, dtype=np.int64) if gears is None else np.asarray(gears, dtype=np.int64)
-        self.lower, self.upper = tolerance_band(cyc, self.t)
-        self.ST = smooth_table(order)
-
-
-def _case_table(gen, inv, fwd, rules_list, params):
-    n = len(params)
-    pp = np.array([param_vector(P, inv) for P in params]).reshape(n, -1)
-    pf = np.array([param_vector(P, fwd) for P in params]).reshape(n, -1)
-    ng = np.array([P.n_gears for P in params], dtype=np.int64)
-    width = int(ng.max())
-    ratios = np.zeros((n, width))
-    ups = np.full((n, max(width - 1, 1)), np.inf)
-    downs = np.full((n, max(width - 1, 1)), -np.inf)
-    idle = np.zeros((n, 3))
-    x0 = np.zeros((n, gen.N_STATES))
-    for i, (P, rules) in enumerate(zip(params, rules_list)):
-        ratios[i, : P.n_gears] = np.asarray(P.gear_ratios) * P.final_drive_ratio
-        ups[i, : P.n_gears - 1] = P.upshift_speeds
-        downs[i, : P.n_gears - 1] = P.downshift_speeds
-        idle[i] = (rules.omega_idle, rules.p_idle, rules.A_idle)
-        start = rules.initial_state()
-        x0[i] = [start[name] for name in inv.STATES]
-    return pp, pf, ratios, ups, downs, ng, idle, x0
-
-
-def simulate_inverse_engine(cycle: Cycle, params, *, a: float = 5.0, dt: float = 0.1,
-                            rejoin_time: float | None = None, substeps: int = 8,
-                            grid: EngineGrid | None = None) -> SimulationResult:
-    """Inverse simulation of a power train over ``cycle`` on the compiled hybrid inverse: the
-    walker's :class:`SimulationResult` (:func:`invdyn.inverse.simulate_inverse`).
-
-    Parameters
-    ----------
-    cycle : the drive cycle; its gears, if it prescribes them, replace the selector.
-    params : the power train's parameters (their type picks the model).
-    a : tracking time constant of the implicit driver. [s]
-    dt : output grid step. [s]
-    rejoin_time : the blends' duration (default: the model's). [s]
-    substeps : exponential sub-steps of the brake phases' zero dynamics per grid step (even).
-    grid : a prepared :class:`EngineGrid` of this cycle, a and dt.
-    """
-    from . import sp
-    started = _time.perf_counter()
-    rules = rules_for(params)
-    model = rules.model
-    gen = importlib.import_module(model.engine)
-    rejoin_time = rules.rejoin_time if rejoin_time is None else float(rejoin_time)
-    if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
-        raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
-    if not (int(substeps) == substeps and substeps >= 2 and substeps % 2 == 0):
-        raise ValueError(f"substeps must be an even integer >= 2, got {substeps}")
-    grid = grid or EngineGrid(cycle, a, dt, gen.R)
-    sp.check_prescribed_gears(grid.lead_cycle, params)
-    pp, pf, ratios, ups, downs, ng, idle, x0 = _case_table(gen, gen.inv, gen.fwd, [rules], [params])
-    n = len(grid.t)
-    trace = np.zeros((len(TRACE_ROWS), n))
-    X = np.zeros((gen.N_STATES, n))
-    integ = np.zeros((2, n))
-    events = np.zeros((MAX_EVENTS, 2))
-    counts = np.zeros(5, dtype=np.int64)
-    flag, fuel, dist, dev, n_clamped, n_brake = gen.run_case(
-        pp[0], pf[0], ratios[0], ups[0], downs[0], ng[0], idle[0], x0[0], dt, grid.VD, grid.G, grid.ST,
-        grid.prescribed, rejoin_time, int(substeps), MAX_REJOIN_DEPARTURE, trace, X, integ, events, counts)
-    if flag != OK:
-        raise RuntimeError(f"compiled inverse: {model.name} on {cycle.name} did not finish (no progress or a "
-                           f"non-finite state)")
-    phase, gear = trace[0].astype(int), trace[1].astype(int)
-    x = {name: X[i] for i, name in enumerate(gen.inv.STATES)}
-    ratio = np.where(gear > 0, ratios[0][np.maximum(gear, 1) - 1], 0.0)
-    t = grid.t
-    v, A_eff, brake_force, accel, fuel_rate = x["v"], trace[3], trace[4], trace[5], trace[6]
-    omega_e = np.asarray(rules.engine_speed(x, ratio), dtype=float)
-    F_wheel = np.where(gear > 0, rules.hybrid.wheel_force(v, accel, grid.G[0], params) + brake_force, 0.0)
-    fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel_rate[1:] + fuel_rate[:-1]) * dt)])
-    distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
-    hold = {name: np.concatenate([integ[j, :-1] / dt, values[-1:]]) for j, (name, values) in
-            enumerate((("A_eff", A_eff), ("brake_force", brake_force)))}
-    clamped = (phase == SATURATED) | (phase == CLOSED)
-    saturations = _intervals(t, np.abs(v - grid.VD[0]), clamped)
-    notes = rest_notes(grid.lead_cycle, a)
-    tracking = band_report(t, v, grid.lower, grid.upper)
-    notes.append("tracking: " + tracking.summary())
-    if saturations:
-        worst = max(s.max_deviation for s in saturations)
-        n_closed = int(np.sum(phase == CLOSED))
-        notes.append(f"throttle saturated at wide open in {len(saturations)} interval(s), largest speed deviation "
-                     f"{worst * 3.6:.2f} km/h" + (f" ({n_closed * dt:.1f} s of it at closed throttle with the brake "
-                                                  f"off: neither could follow)" if n_closed else ""))
-    ev = events[: int(counts[4])]
-    closed_area = np.where(trace[2] == 2, params.throttle_area_min, rules.A_idle)
-    names = ("throttle", "brake", "saturated", "closed")
-    stats = {"engine": "compiled", "model": model.name, "grid_points": n, "rejoin_time": rejoin_time,
-             "solver": f"compiled hybrid inverse (invdyn.engine): exponential steps of the zero dynamics, "
-                       f"{substeps} Rosenbrock sub-steps per grid step in brake phases, the compiled forward step "
-                       f"in clamped phases",
-             "blends": int(counts[0]), "exponential_steps": int(counts[1]), "forward_runs": int(counts[2]),
-             "closed_throttle_entries": int(counts[3]),
-             "lockup_times": [float(tt) for kind, tt in ev if kind == 1],
-             "slip_times": [float(tt) for kind, tt in ev if kind == 2],
-             "rejoins": [(float(tt), float(tt) + rejoin_time) for kind, tt in ev if kind == 3],
-             "modes": {name: int(np.sum(phase == j)) for j, name in enumerate(names)},
-             "switch_steps": np.flatnonzero(trace[7, :-1] > 1),
-             "closed_area": closed_area, "tracking": tracking}
-    result = SimulationResult(t=t.copy(), v_ref=grid.VD[0].copy(), v=v, A_eff=A_eff, brake_force=brake_force,
-                              gear=gear, omega_e=omega_e, p_i=x["p_i"], F_wheel=F_wheel, fuel_rate=fuel_rate,
-                              fuel_mass=fuel_mass, distance=distance, theta_d=x.get("theta_d"),
-                              A_eff_hold=hold["A_eff"], brake_force_hold=hold["brake_force"],
-                              road_grade=grid.G[0].copy(),
-                              road_grade_hold=grid.grade.step_means(t) if grid.grade is not None else np.zeros(n),
-                              saturations=saturations, notes=notes, stats=stats)
-    stats["wall_time"] = _time.perf_counter() - started
-    return result
-
-
-def _intervals(t, deviation, clamped) -> list:
-    """Runs of consecutive clamped grid points, each with its largest |v - v_d|."""
-    idx = np.flatnonzero(clamped)
-    if not len(idx):
-        return []
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-    return [Interval(float(t[r[0]]), float(t[r[-1]]), float(deviation[r].max())) for r in runs]

@@ -337,9 +337,9 @@ INVERSE = FmuSpec(
             "Internal time grid of the inverse simulation; outputs are linear between grid points",
             start=0.1, min=1e-3, max=1.0),
         Var("solver", "parameter", "fixed", "String", None,
-            "Inverse solver: 'compiled' (numba kernel on the grid, fixed-step brake and wide-open "
-            "phases; milliseconds per cycle) or 'walker' (adaptive: mode switches root-found between "
-            "grid points, LSODA at rtol 1e-8; about a second per cycle); they agree to 1e-6 in fuel",
+            "Inverse solver: 'compiled' (SP's batch kernel on the grid; milliseconds per cycle) or "
+            "'walker' (the hybrid inverse every power train runs: mode switches located inside the grid "
+            "steps; tens of milliseconds per cycle); they agree to 1e-5 in fuel",
             start="compiled"),
         *sp_parameter_vars(),
         *_output_vars(INVERSE_OUTPUTS),

@@ -56,7 +56,7 @@ CLUTCH_CHATTER_WINDOW = 0.5
 DEPARTURE = 0.2 * KMH
 #: [m/s] largest departure inside a rejoin: the blend starts from the achieved state and
 #: returns within the rejoin time; it must not leave the cycles' tolerance band by itself
-REJOIN_DEPARTURE = MAX_REJOIN_DEPARTURE     # the walker refuses rejoins beyond it
+REJOIN_DEPARTURE = MAX_REJOIN_DEPARTURE     # the inverse refuses rejoins beyond it
 #: [m/s] the open-loop replay of the step means must give back the inverse's speed this closely
 ROUND_TRIP = 0.5 * KMH
 #: [m/s] a speed at rest

@@ -86,12 +86,17 @@ class ModelEntry:
 REGISTRY: dict[str, ModelEntry] = {e.name: e for e in (
     ModelEntry(sp.MODEL, INVERSE, FORWARD, "cycle", INVERSE_OUTPUTS, SPForwardStepper, batch_inverse=True,
                precompile="from invdyn.batch import simulate_inverse_compiled; from invdyn.cycles import load_cycle; "
+                          "from invdyn.inverse import simulate_inverse; "
                           "simulate_inverse_compiled(load_cycle('NEDC', builtin_dir='cycles')); "
+                          "simulate_inverse(load_cycle('NEDC', builtin_dir='cycles')); "
                           "from invdyn.forward import SPForwardStepper; SPForwardStepper().step(0.0, 0.1, 1e-4, 0.0, 1)"),
     # one step in a driveline state compiles the whole kernel; these visit all three anyway
     ModelEntry(fp.MODEL, FP_INVERSE, FP_FORWARD, "cycle", FP_INVERSE_OUTPUTS, FPForwardStepper,
                precompile="from invdyn.fp_forward import FPForwardStepper; s = FPForwardStepper(); "
-                          "[s.step(0.1 * k, 0.1, 3e-5, 0.0, g) for k, g in enumerate((0, 1, 1, 2))]"),
+                          "[s.step(0.1 * k, 0.1, 3e-5, 0.0, g) for k, g in enumerate((0, 1, 1, 2))]; "
+                          "from invdyn.cycles import load_cycle; from invdyn.fp import FPParams; "
+                          "from invdyn.inverse import simulate_inverse; "
+                          "simulate_inverse(load_cycle('NEDC', builtin_dir='cycles'), FPParams())"),
     ModelEntry(de.MODEL, DE_INVERSE, DE_FORWARD, "setpoints"),
 )}
 """Model name -> entry."""
