@@ -1,4 +1,4 @@
-"""Benchmark: one SP inverse run, compiled kernel vs the walker, broken down, in one run.
+"""Benchmark: one SP inverse run, SP's batch kernel vs the hybrid inverse, broken down, in one run.
 
 Everything is measured in this process, on this machine, so the ratios are meaningful (never
 compare with numbers from another run: the machines here are shared and noisy; the load
@@ -13,7 +13,8 @@ average is printed with the figures). Per cycle:
   tolerance band, blend tables), ``kernel`` (run_kernel with the trace, case table included)
   and ``assembly`` (the SimulationResult from the trace: sp functions, step means, tracking
   report, notes).
-* ``walker``: :func:`invdyn.inverse.simulate_inverse`, the baseline.
+* ``walker``: :func:`invdyn.inverse.simulate_inverse` (the compiled hybrid inverse every
+  power train runs), the baseline.
 
 Medians of ``--repeats`` runs (at least 7), minima in brackets.
 
@@ -72,9 +73,9 @@ def bench_cycle(name: str, P, a: float, dt: float, repeats: int, walker_repeats:
     print(f"  walker                 {fmt(walker)}")
     st = r.stats
     print(f"  compiled: {st['ode_steps']} fixed steps, {st['ode_rhs_evaluations']} RHS evaluations, "
-          f"{st['inversions']} static inversions; walker: {w.stats['grid_solver_steps']} grid-solver steps "
-          f"({w.stats['grid_solver_rhs_evaluations']} rate evaluations), {w.stats['exponential_steps']} exponential "
-          f"steps, {w.stats['ode_steps']} LSODA steps ({w.stats['ode_rhs_evaluations']} RHS evaluations)")
+          f"{st['inversions']} static inversions; hybrid inverse: {w.stats['exponential_steps']} exponential "
+          f"steps, {w.stats['forward_substeps']} forward RK4 sub-steps ({w.stats['ode_rhs_evaluations']} rate "
+          f"evaluations)")
 
 
 def main(argv=None) -> int:

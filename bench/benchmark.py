@@ -14,7 +14,7 @@ numbers from another run). The forward PID runs on the compiled forward step (RK
 at most 10 ms, the driver sampled every 10 ms), as the compiled inverse is compiled: the
 like-for-like pair. The continuous PID integrated by LSODA in Python (the oracle of
 ``tests/_lsoda_oracle.py``, the path the headline ratio used to quote) is a secondary row, SP
-sedan on NEDC with the paper's tuning only. The walker's brake phases use ``--rtol``.
+sedan on NEDC with the paper's tuning only, at ``--rtol``.
 Then the FMUs through fmpy, each in a fresh Python process (``FMU2Slave``; the clock runs
 from ``fmi2Instantiate`` through the last ``fmi2DoStep``, initialisation included, unzipping
 and loading the binary excluded): the first run in the process ("cold", the FMU imports the
@@ -113,12 +113,13 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
             "tuning": tuning.name, "cycle": cycle_name, "simulated_s": cycle.duration}
     rows = []
 
-    times, r = timed(lambda: simulate_inverse(cycle, P, a=tuning.a, rtol=rtol), repeats)
+    simulate_inverse(cycle, P, a=tuning.a)           # compile or load the numba cache
+    times, r = timed(lambda: simulate_inverse(cycle, P, a=tuning.a), repeats)
     st = r.stats
-    rows.append(_row(case, "inverse", times, st["ode_steps"] + st["exponential_steps"] + st["grid_solver_steps"],
-                     st["ode_rhs_evaluations"] + st["grid_solver_rhs_evaluations"],
-                     "static on the grid; exponential steps (throttle zero dynamics); grid solver (brake "
-                     "zero dynamics); compiled forward step, RK4 on 1 ms sub-steps (wide open, closed)",
+    rows.append(_row(case, "inverse", times, st["ode_steps"], st["ode_rhs_evaluations"],
+                     "compiled hybrid inverse: exponential steps of the zero dynamics on the grid (throttle), "
+                     "2 Rosenbrock sub-steps per grid step (brake); compiled forward step, RK4 on 1 ms sub-steps "
+                     "(wide open, closed)",
                      {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
                       "grid_points": st["grid_points"], **_tracking(r, cycle)}))
     if model == "SP":
@@ -371,7 +372,7 @@ def markdown(data: dict) -> str:
     m = data["machine"]
     lines = [f"Machine: {m['cpu'] or m['platform']}, {m['cpu_count']} CPUs, load {m['load_average_1min']:.1f} at the start; "
              f"Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}, fmpy {m['fmpy']}; "
-             f"{m['date']}. {data['repeats']} repeat(s), median; rtol {data['rtol']:g} for the walker's brake phases.",
+             f"{m['date']}. {data['repeats']} repeat(s), median; rtol {data['rtol']:g} for the LSODA row.",
              "", "### Every run", "",
              "| combination | method | driver | wall [ms] | steps | RHS evals | solver | fuel [L/100 km] | in band |",
              "|---|---|---|---:|---:|---:|---|---:|---|"]
@@ -391,7 +392,7 @@ def markdown(data: dict) -> str:
         lines.append(f"| {c['combination']} | {_ms(c['forward_wall_s'])} | {_ms(c['inverse_wall_s'])} | "
                      f"{c['forward_over_inverse_wall']:.1f}x | {c['forward_over_inverse_steps']:.1f}x | {comp} |")
     lines += ["", "Forward is the PID on the compiled forward step (RK4, 10 ms sub-steps, the driver sampled every "
-              "10 ms); inverse is the walker; compiled is the SP batch kernel with the grid built in the call. "
+              "10 ms); inverse is the compiled hybrid inverse (invdyn.inverse); compiled is the SP batch kernel with the grid built in the call. "
               "Forward and compiled are the like-for-like pair: both compiled, same model, same cycle."]
     for c in data["combinations"]:
         if "lsoda_forward_wall_s" in c:

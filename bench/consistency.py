@@ -78,7 +78,7 @@ SCAN_INVERSE = tuple((f"a{a:g}", dict(a=float(a))) for a in (2, 3, 4, 5))
 NOISE_CASES = (
     ("forward", "kp8e-5", 0.30, dict(), dict(control_period=0.005, max_substep=0.0025)),
     ("forward", "kp8e-5", 0.45, dict(), dict(control_period=0.005, max_substep=0.0025)),
-    ("inverse", "a5", 0.30, dict(rtol=1e-8), dict(rtol=1e-10)),
+    ("inverse", "a5", 0.30, dict(substeps=2), dict(substeps=4)),
     ("inverse", "a5", 0.30, dict(dt=0.1), dict(dt=0.05)),
 )
 
@@ -455,7 +455,7 @@ def md_mass_engine(runs, p2) -> list[str]:
                                                f"{on['time_either_off_smoothed_cycle_s']:.1f}")
         lines.append(f"| {model} | {method} | {h['max_abs_dv_kmh']:.3g} | {h['rms_dv_kmh']:.3g} | "
                      f"{'-' if outside is None else f'{outside:.1e}'} | {on_cells} |")
-    lines += ["", "Off v_ref: time the inverse speed is not on the smoothed cycle (the walker's blend back onto it after a "
+    lines += ["", "Off v_ref: time the inverse speed is not on the smoothed cycle (the inverse's blend back onto it after a "
               "gear change, a clutch lock-up or a switch from braking to traction; blend time SP 2 s, FP 0.5 s). "
               f"Accel sign changes: of dv/dt on the 0.1 s grid, |dv/dt| < {ACCEL_DEADBAND} m/s2 ignored. "
               "Throttle strokes: total travel of A_eff over the full throttle range."]

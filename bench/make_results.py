@@ -120,14 +120,13 @@ def page() -> str:
         "",
         benchmark_summary(),
         "",
-        "Where a target is missed, what limits it (profiles: `python bench/profile_walker.py`, "
-        "`python bench/bench_compiled.py`): the walker (`invdyn.inverse`, SP and FP) is numpy code around "
-        "the generated inversion functions; its time goes to the brake phases' zero dynamics (solved on the "
-        "grid, vectorised in time), to the driver's derivative evaluations and to the throttle phases' "
-        "exponential steps, each a few hundred small numpy calls per phase. Only SP has a compiled path "
-        "(`invdyn.batch`, numba); codegen now also writes every mode of every model as scalar numba code "
-        "(`generated/<model>_inverse_compiled.py`), the building blocks of a compiled engine for FP, which "
-        "does not exist yet. A forward FMU's step through fmpy is bounded by the Python bridge: the inverse "
+        "Where a target is missed, what limits it (profile: `python bench/bench_compiled.py`): the hybrid "
+        "inverse (`invdyn.inverse`, SP and FP) is compiled (`invdyn.engine`, instantiated per model by "
+        "codegen); its time goes to the brake phases' Rosenbrock sub-steps (FP: a 3-state matrix exponential "
+        "each), to the throttle phases' exponential steps (four solutions of psi^-1 per step) and to locating "
+        "the phase ends by bisection. SP's batch kernel (`invdyn.batch`) is specialised to SP and about four "
+        "times faster; it runs SP sweeps and SP's inverse FMU until the engine catches up. A forward FMU's "
+        "step through fmpy is bounded by the Python bridge: the inverse "
         "FMU's read-off step, which computes nothing, costs about 40 us; the forward step's own work (RK4 "
         "and the outputs) is about 40 us more. The compiled SP run on a 1 Hz cycle "
         "(FTP-75, UDDS) spends most of its time building the smoothed cycle (one kernel term per breakpoint "
@@ -142,7 +141,7 @@ def page() -> str:
         "gear fed open loop to the forward FMU: the worst |v_forward - v_inverse| per model and cycle, and the "
         "property checker's figures of the same run (`invdyn check`): the largest excess beyond the cycle's "
         "tolerance band (where the engine cannot follow: saturation), the time the throttle is clamped, the "
-        "gear changes. The SP inverse FMU runs the compiled kernel (`invdyn.batch`), FP the walker.",
+        "gear changes. The SP inverse FMU runs the batch kernel (`invdyn.batch`), FP the hybrid inverse.",
         "",
         _include(RESULTS / "corpus_round_trip.md", "python bench/corpus_round_trip.py"),
         "",

@@ -1,10 +1,13 @@
-"""The compiled one-case inverse (invdyn.batch.simulate_inverse_compiled) against the walker.
+"""SP's batch kernel, one case (invdyn.batch.simulate_inverse_compiled), against the hybrid
+inverse every power train runs (invdyn.inverse.simulate_inverse, on invdyn.engine).
 
-Both walk the same phases on the same grid with the same static SP inverse; the compiled path
+Both walk the same phases on the same grid with the same static SP inverse; the batch kernel
 differs in two ways only (invdyn.batch docstring): a switch between phases is placed inside
-its grid step by interpolation, not root finding, and brake / wide-open phases are stepped by
-fixed-step exponential schemes, not LSODA at rtol 1e-8. Each tolerance below names which of
-the two it covers and what was measured.
+its grid step by interpolation, not bisection on the phase's path, and wide-open phases are
+stepped by its own fixed-step scheme. Each tolerance below names which of the two it covers and
+what was measured (the tolerances were set against the adaptive walker the hybrid inverse
+replaced; the values measured against the hybrid inverse are the same or smaller, except where
+said).
 """
 from __future__ import annotations
 
@@ -69,14 +72,17 @@ def test_states_and_inputs_agree_with_the_walker(pair):
     assert c.distance[-1] == pytest.approx(w.distance[-1], rel=1e-8)      # v as above
 
 
-def test_step_means_agree_with_the_walker(pair):
-    """The compiled path takes Simpson's rule from the grid values and the step midpoint; the
-    walker integrates each phase over its own part of the step (Gauss nodes), so they differ
-    where a step is not one smooth piece: a gear change at the step's end (Simpson weighs in the
-    new gear's throttle, after the jump), a phase switch inside it, the standstill hold starting
-    inside it or at its end. Measured there up to 6.0e-6 m2 (FTP-75: the throttle jump at a shift
-    over 6) and 556 N (2000 N hold over 28 % of the step); elsewhere up to 6.9e-7 m2 in 1.3 % of the steps
-    (the kernel's Hermite reference inside blends) and 0.74 N. Bounds about 1.5 x those."""
+def test_step_means_agree_with_the_hybrid_inverse(pair):
+    """The batch kernel takes Simpson's rule from the grid values and the step midpoint; the
+    hybrid inverse takes it over each phase's own part of the step (its brake sub-steps), so they
+    differ where a step is not one smooth piece: a gear change at the step's end (Simpson weighs
+    in the new gear's throttle, after the jump), a phase switch inside it, the standstill hold
+    starting or ending inside it or at its end. The hold switches on the sign of the smoothed
+    speed, which at the end of a stop and at a launch from rest is 1e-15 m/s at the step's
+    midpoint: the two interpolants of it there differ in round-off, and one holds 2000 N where
+    the other does not (Simpson: 2000 x 4/6 = 1333 N). Measured there up to 6.0e-6 m2 (FTP-75:
+    the throttle jump at a shift over 6) and 1333 N; elsewhere up to 5.6e-10 m2 and 0.74 N.
+    Bounds about 1.5 x those (the brake force's: the 1333 N of one hold's Simpson weight)."""
     _, _, c, w = pair
     dA = np.abs(c.A_eff_hold - w.A_eff_hold)[:-1]
     dF = np.abs(c.brake_force_hold - w.brake_force_hold)[:-1]
@@ -86,8 +92,9 @@ def test_step_means_agree_with_the_walker(pair):
     ends = np.maximum(w.brake_force[:-1], w.brake_force[1:])
     special |= w.brake_force_hold[:-1] > ends + 1.0            # the hold begins inside the step
     special |= np.abs(np.diff(w.brake_force)) > 1000.0         # or at its end (Simpson: 2000 N / 6)
-    assert dA[special].max() < 1e-5 and dF[special].max() < 850.0
-    assert dA[~special].max() < 1e-6 and np.count_nonzero(dA[~special] > 1e-9) <= 0.02 * len(dA)
+    special |= (w.gear[:-1] == 0) & (np.minimum(w.v_ref[:-1], w.v_ref[1:]) < 1e-6)    # a stop's last step
+    assert dA[special].max() < 1e-5 and dF[special].max() < 1400.0
+    assert dA[~special].max() < 1e-9
     assert dF[~special].max() < 5.0
 
 

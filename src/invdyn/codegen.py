@@ -48,7 +48,7 @@ class _Printer(NumPyPrinter):
 
     def _print_Piecewise(self, expr):
         """Nested ``numpy.where`` (first true condition wins, as ``numpy.select``): select
-        broadcasts every branch and costs tens of microseconds on the walker's scalars."""
+        broadcasts every branch and costs tens of microseconds on the scalars of one grid point."""
         out = "numpy.nan"
         for value, condition in reversed(expr.args):
             if condition == sp.true:
@@ -509,7 +509,7 @@ def generate_engine_source(model: ModelDefinition) -> str:
               f"STOP_SPEED = {_sp.STOP_SPEED!r}\n", f"SHORTEST_NEUTRAL = {_sp.SHORTEST_NEUTRAL!r}\n",
               f"SHORTEST_GEAR_HOLD = {_sp.SHORTEST_GEAR_HOLD!r}\n"]
     for name in ("THROTTLE", "BRAKE", "SATURATED", "CLOSED", "RELEASE", "TINY", "AT_CLOSED", "AT_REST",
-                 "CLAMPED_SUBSTEP", "BISECTIONS", "MAX_VISITS", "OK", "FAILED", "INV_FACTORIAL", "N_TRACE"):
+                 "CLAMPED_SUBSTEP", "BISECTIONS", "MAX_VISITS", "OK", "FAILED", "INV_FACTORIAL", "N_TRACE", "N_COUNTS"):
         parts.append(f"{name} = {getattr(engine, name)!r}\n")
     parts.append("\n\n# the gear selector's rule, invdyn.sp.shift_rule, verbatim\n\n@numba.njit(cache=True)\n"
                  + inspect.getsource(_sp.shift_rule))

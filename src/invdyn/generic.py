@@ -1,6 +1,6 @@
 """Inverse and forward simulation of any single-mode model definition (your own model).
 
-The power trains have a hybrid walker (:mod:`invdyn.inverse`); a model of your own with one
+The power trains have a compiled hybrid inverse (:mod:`invdyn.inverse`); a model of your own with one
 mode needs only this: the desired outputs come from a table (time plus one column per
 output), smoothed by the implicit driver, and the mode's generated inverse
 (``python -m invdyn.codegen``) turns them into states and inputs. Zero dynamics, if any, must

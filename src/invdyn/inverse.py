@@ -41,21 +41,23 @@ from __future__ import annotations
 
 import importlib
 import time as _time
+from functools import lru_cache
 
 import numpy as np
 
 from . import sp
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import MAX_ORDER, ImplicitDriver, smooth_step_down, smoothed_grade
-from .engine import CLOSED, MAX_EVENTS, OK, SATURATED, TRACE_ROWS
+from .engine import CLOSED, COUNTS, MAX_EVENTS, OK, SATURATED, TRACE_ROWS
 from .forward_kernel import param_vector
 from .hybrid import rules_for
 from .results import Interval, SimulationResult
 from .tracking import band_report, tolerance_band
 
 #: columns of the smooth step's table (engine._smooth: cubic Hermite between them; error about
-#: (1/4000)^4 |S^(k+4)| / 384, below 1e-12 for the orders a blend uses)
-SMOOTH_TABLE_POINTS = 4001
+#: h^4 |S^(k+4)| / 384: at 4001 columns measured up to 1.6e-9 of the third derivative's range,
+#: 256 times less at 16001; tests/test_engine.py)
+SMOOTH_TABLE_POINTS = 16001
 #: [m/s] the most a rejoin's blend from closed throttle may take the reference from the smoothed
 #: cycle, unless it starts farther (the property checker's bound on a rejoin's departure,
 #: invdyn.properties.REJOIN_DEPARTURE). Matching the closed throttle's y^(r) of a driveline that
@@ -65,10 +67,14 @@ SMOOTH_TABLE_POINTS = 4001
 MAX_REJOIN_DEPARTURE = 2.0 / 3.6
 
 
+@lru_cache(maxsize=None)
 def smooth_table(order: int) -> np.ndarray:
-    """S^(k)(x) of the driver's smooth step for k = 0 .. order + 1 at x = j / (points - 1)."""
+    """S^(k)(x) of the driver's smooth step for k = 0 .. order + 1 at x = j / (points - 1)
+    (read-only: shared by every run)."""
     x = np.linspace(0.0, 1.0, SMOOTH_TABLE_POINTS)
-    return np.ascontiguousarray([smooth_step_down(x, k) for k in range(order + 2)])
+    table = np.ascontiguousarray([smooth_step_down(x, k) for k in range(order + 2)])
+    table.flags.writeable = False
+    return table
 
 
 class InverseGrid:
@@ -152,7 +158,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     X = np.zeros((gen.N_STATES, n))
     integ = np.zeros((2, n))
     events = np.zeros((MAX_EVENTS, 2))
-    counts = np.zeros(5, dtype=np.int64)
+    counts = np.zeros(len(COUNTS), dtype=np.int64)
     flag = gen.run_case(
         pp[0], pf[0], ratios[0], ups[0], downs[0], ng[0], idle[0], x0[0], dt, grid.VD, grid.G, grid.ST,
         grid.prescribed, rejoin_time, int(substeps), MAX_REJOIN_DEPARTURE, trace, X, integ, events, counts)[0]
@@ -188,8 +194,9 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
              "solver": f"compiled hybrid inverse (invdyn.engine): exponential steps of the zero dynamics, "
                        f"{substeps} Rosenbrock sub-steps per grid step in brake phases, the compiled forward step "
                        f"in clamped phases",
-             "blends": int(counts[0]), "exponential_steps": int(counts[1]), "forward_runs": int(counts[2]),
-             "closed_throttle_entries": int(counts[3]),
+             **{name: int(value) for name, value in zip(COUNTS, counts) if name != "events"},
+             # steps of every kind, and rate evaluations (two per exponential step)
+             "ode_steps": int(counts[1] + counts[2]), "ode_rhs_evaluations": int(2 * counts[1] + counts[5]),
              "lockup_times": [float(tt) for kind, tt in ev if kind == 1],
              "slip_times": [float(tt) for kind, tt in ev if kind == 2],
              "rejoins": [(float(tt), float(tt) + rejoin_time) for kind, tt in ev if kind == 3],

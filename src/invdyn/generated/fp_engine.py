@@ -43,6 +43,7 @@ OK = 0
 FAILED = 1
 INV_FACTORIAL = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333, 0.001388888888888889, 0.0001984126984126984, 2.48015873015873e-05, 2.7557319223985893e-06, 2.755731922398589e-07)
 N_TRACE = 8
+N_COUNTS = 6
 
 
 # the gear selector's rule, invdyn.sp.shift_rule, verbatim
@@ -703,8 +704,9 @@ def _clamped_part(c, t0, t1, x, clutch, area, ratio, omega_idle, integ, k0, U, Z
     U[fwd.U_brake_force] = 0.0
     U[fwd.U_drive_ratio] = ratio
     U[fwd.U_road_grade] = _grade(0.5 * (t0 + t1), c[0], c[4], c[6])
-    end, _, _, _, t_switch = fwd.advance(DRIVELINE_OF[clutch], Z, U, Pf, t1 - t0, 0.0, CLAMPED_SUBSTEP, True)
-    counts[2] += 1
+    end, _, evals, substeps, t_switch = fwd.advance(DRIVELINE_OF[clutch], Z, U, Pf, t1 - t0, 0.0, CLAMPED_SUBSTEP, True)
+    counts[2] += substeps
+    counts[5] += evals
     for i in range(N_STATES):
         x[i] = Z[i]
     if t_switch < 0.0:
@@ -838,8 +840,9 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
 
     Writes, where they have columns, ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid)
     and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
-    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: blends, exponential steps,
-    forward runs, closed-throttle entries, events. Returns (flag, fuel [kg], distance [m],
+    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: blends, exponential steps
+    (throttle parts and brake sub-steps, two rate evaluations each), the forward step's RK4
+    sub-steps, closed-throttle entries, events, the forward step's rate evaluations. Returns (flag, fuel [kg], distance [m],
     largest |v - v_d| [m/s], clamped grid points, brake grid points).
     """
     n = VD.shape[1]
@@ -1093,7 +1096,7 @@ def run_cases(pp, pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribe
     n_case = pp.shape[0]
     for i in numba.prange(n_case):
         events = np.zeros((1, 2))
-        counts = np.zeros(5, dtype=np.int64)
+        counts = np.zeros(N_COUNTS, dtype=np.int64)
         empty = np.zeros((0, 0))
         flag, fuel, dist, dev, nc, nb = run_case(pp[i], pf[i], ratios[i], ups[i], downs[i], ng[i], idle[i], x0[i], dt,
                                                  VD, G, ST, prescribed, rejoin_time, substeps, max_departure,
