@@ -40,18 +40,22 @@ def test_phi_functions_against_quadrature(z):
 @pytest.mark.parametrize("n", [1, 2, 3, 4])
 def test_phi12_times_against_the_eigendecomposition(n):
     """phi_1(A) w + phi_2(A) u through the augmented exponential against A = V diag(lambda) V^-1
-    with the scalar phi functions, for symmetric A with eigenvalues from -60 to +1 (a brake
-    sub-step of FP's driveshaft modes is about -10); 1e-11 relative: the Taylor series' 1e-14
-    times the squarings' growth."""
+    with the scalar phi functions, for A with eigenvalues from -60 to +1 (a brake sub-step of
+    FP's driveshaft modes is about -10) in a badly scaled basis (entries from 1e-4 to 1e4, as
+    the zero dynamics mix Pa and rad/s); 1e-11 relative (measured 2e-14: the degree-10 Taylor
+    series after balancing and scaling to norm 1/2 is good to about 1e-11)."""
     rng = np.random.default_rng(n)
     M, T, E = (np.zeros((n + 2, n + 2)) for _ in range(3))
     for _ in range(20):
         Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
         lam = rng.uniform(-60.0, 1.0, n)
-        A = Q @ np.diag(lam) @ Q.T
+        D = np.diag(10.0 ** rng.uniform(-2.0, 2.0, n))
+        Q = D @ Q                                     # A = Q diag(lam) Q^-1, Q no longer orthogonal
+        Qi = np.linalg.inv(Q)
+        A = Q @ np.diag(lam) @ Qi
         w, u = rng.standard_normal(n), rng.standard_normal(n)
-        want = Q @ (np.array([_phi_reference(1, z) for z in lam]) * (Q.T @ w)) + \
-            Q @ (np.array([_phi_reference(2, z) for z in lam]) * (Q.T @ u))
+        want = Q @ (np.array([_phi_reference(1, z) for z in lam]) * (Qi @ w)) + \
+            Q @ (np.array([_phi_reference(2, z) for z in lam]) * (Qi @ u))
         got = np.zeros(n)
         fp_engine._phi12_times(np.ascontiguousarray(A), w, u, n, got, M, T, E)
         np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-11 * np.max(np.abs(want)))

@@ -37,7 +37,7 @@ TINY = 1e-09
 AT_CLOSED = 1e-09
 AT_REST = 1e-06
 CLAMPED_SUBSTEP = 0.001
-BISECTIONS = 44
+BISECTIONS = 36
 MAX_VISITS = 12
 OK = 0
 FAILED = 1
@@ -98,20 +98,40 @@ def _phi123(z):
 @numba.njit(cache=True)
 def _phi12_times(A, w, u, n, out, M, T, E):
     """out = phi_1(A) w + phi_2(A) u for the n x n matrix A: the last column of the exponential
-    of [[A, u, w], [0, 0, 1], [0, 0, 0]] (scaling and squaring, Taylor to degree 12: relative
-    error below 1e-14). M, T, E: (n + 2, n + 2) scratch."""
+    of [[A, u, w], [0, 0, 1], [0, 0, 0]] by scaling and squaring with Taylor to degree 10
+    (relative error about 1e-11), after Osborne's balancing of A (three sweeps of a diagonal
+    similarity: the zero dynamics mix units, Pa beside rad/s, and balancing cuts the squarings
+    from about six to two). M, T, E: (n + 2, n + 2) scratch, T's first row also holds the
+    balancing's scales."""
     m = n + 2
     for i in range(m):
         for j in range(m):
             M[i, j] = 0.0
-    norm = 1.0
     for i in range(n):
-        row = abs(w[i]) + abs(u[i])
         for j in range(n):
             M[i, j] = A[i, j]
-            row += abs(A[i, j])
-        M[i, n] = u[i]
-        M[i, n + 1] = w[i]
+        T[0, i] = 1.0
+    for _sweep in range(3):
+        for i in range(n):
+            col = 0.0
+            row = 0.0
+            for j in range(n):
+                if j != i:
+                    col += abs(M[j, i])
+                    row += abs(M[i, j])
+            if col > 0.0 and row > 0.0:
+                f = math.sqrt(row / col)
+                T[0, i] *= f
+                for j in range(n):
+                    M[j, i] *= f
+                    M[i, j] /= f
+    norm = 1.0
+    for i in range(n):
+        M[i, n] = u[i] / T[0, i]
+        M[i, n + 1] = w[i] / T[0, i]
+        row = 0.0
+        for j in range(m):
+            row += abs(M[i, j])
         norm = max(norm, row)
     M[n, n + 1] = 1.0
     s = 0
@@ -119,14 +139,16 @@ def _phi12_times(A, w, u, n, out, M, T, E):
         norm *= 0.5
         s += 1
     scale = 0.5 ** s
+    for i in range(n):
+        out[i] = T[0, i]                # the scales, before T is overwritten
     for i in range(m):
         for j in range(m):
             M[i, j] *= scale
     # E = I + M (I + M/2 (I + M/3 (...))), Horner
     for i in range(m):
         for j in range(m):
-            E[i, j] = (1.0 if i == j else 0.0) + M[i, j] / 12.0
-    for q in range(11, 0, -1):
+            E[i, j] = (1.0 if i == j else 0.0) + M[i, j] / 10.0
+    for q in range(9, 0, -1):
         for i in range(m):
             for j in range(m):
                 acc = 0.0
@@ -147,7 +169,7 @@ def _phi12_times(A, w, u, n, out, M, T, E):
             for j in range(m):
                 E[i, j] = T[i, j]
     for i in range(n):
-        out[i] = E[i, n + 1]
+        out[i] = E[i, n + 1] * out[i]
 
 
 @numba.njit(cache=True)
