@@ -9,7 +9,7 @@ Each mutant replaces one exact piece of source text (it must occur exactly once)
 the generated inverse modules where the model definition changed, runs the tests named for it
 (``-x``: the first failure is enough) and puts everything back, also on Ctrl-C. A mutant is
 *caught* when those tests fail. By default the tests that compare the compiled SP kernel with
-the walker (two implementations of the same physics, ``TWIN``) are left out: the physics has to
+the hybrid inverse (two implementations of the same phase logic, ``TWIN``) are left out: the physics has to
 be caught by tests against independent answers. Exit status 1 when a mutant survives.
 
 Grow the list: when a bug slips through to a user, add it here with the test that now catches it.
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "invdyn"
 GENERATED = PACKAGE / "generated"
 
-#: Tests that compare the compiled SP kernel (batch.py) with the walker (inverse.py): they
+#: Tests that compare the compiled SP kernel (batch.py) with the hybrid inverse (inverse.py): they
 #: catch a bug in one twin, not a bug in the physics both restate.
 TWIN = ("tests/test_compiled_inverse.py", "tests/test_sweep_batch.py",
         "tests/test_fmus.py::test_inverse_fmu_matches_in_process_nedc",
@@ -69,10 +69,15 @@ MUTANTS = (
            ("tests/test_numerics_oracles.py", "tests/test_cycles.py", "tests/test_tracking.py"),
            "US cycles' tolerance band and mph files off by 1e-4"),
     Mutant("rejoin-time-ignored", "src/invdyn/inverse.py",
-           "rejoin_time = rules.rejoin_time if rejoin_time is None else rejoin_time",
+           "rejoin_time = rules.rejoin_time if rejoin_time is None else float(rejoin_time)",
            "rejoin_time = rules.rejoin_time",
            ("tests/test_numerics_oracles.py",),
            "a user's rejoin_time has no effect"),
+    Mutant("brake-step-time-rate-dropped", "src/invdyn/engine.py",
+           "f1[i] = hs * (f1[i] - f[i])     # hs^2 s_t", "f1[i] = 0.0     # hs^2 s_t",
+           ("tests/test_engine.py::test_halving_the_brake_sub_steps_leaves_the_run",),
+           "the brake phases' Rosenbrock step loses the rates' time derivative: first order, FP's fuel "
+           "moves by 8e-6 when the sub-steps are halved", regenerate=True),
     Mutant("unstable-mode-integrated-forward", "src/invdyn/stable_inversion.py",
            "            if lj.real < 0:\n                z[j] = _forward_mode",
            "            if lj.real < 100.0:\n                z[j] = _forward_mode",

@@ -49,7 +49,7 @@ def test_same_fields_notes_and_modes(pair):
     assert c.stats["tracking"].max_excess == pytest.approx(w.stats["tracking"].max_excess, abs=1e-6)
 
 
-def test_states_and_inputs_agree_with_the_walker(pair):
+def test_states_and_inputs_agree_with_the_hybrid_inverse(pair):
     _, _, c, w = pair
     # v is the reference (smoothed cycle plus blends) in both; a blend after a gear change starts
     # from the manifold pressure that the brake phase before it left, fixed-step vs LSODA.
@@ -98,12 +98,12 @@ def test_step_means_agree_with_the_hybrid_inverse(pair):
     assert dF[~special].max() < 5.0
 
 
-@pytest.mark.xfail(strict=True, reason="the compiled kernel lacks the walker's closed-throttle clamp (CLOSED) and its "
+@pytest.mark.xfail(strict=True, reason="the batch kernel lacks the hybrid inverse's closed-throttle clamp (CLOSED) and its "
                    "input-continuous rejoin from a clamp, so their saturated intervals differ; issue 13 replaces "
                    "both by one engine")
 def test_saturating_small_engine_on_us06():
     """A 1.6 L engine is at wide open for 78 s of US06. The kernel integrates the saturated
-    phases forward and tests the rejoin as the walker does (no fallback). Measured: the same 8
+    phases forward and tests the rejoin as the hybrid inverse does (no fallback). Measured: the same 8
     intervals with the same bounds, the same saturated grid points (779), fuel within 5e-6.
     A brake release after a rejoin that lands on the neighbouring grid point moves v by up to
     0.15 m/s for a few seconds, hence the 0.3 m/s bound."""
@@ -122,7 +122,7 @@ def test_saturating_small_engine_on_us06():
     assert c.notes[0] == w.notes[0]                  # the tracking summary agrees word for word
 
 
-def test_a_flagged_case_is_rerun_by_the_walker(monkeypatch):
+def test_a_flagged_case_is_rerun_by_the_hybrid_inverse(monkeypatch):
     real = batch.run_kernel
 
     def flagged(grid, params, substeps=2, trace=False):
@@ -137,7 +137,7 @@ def test_a_flagged_case_is_rerun_by_the_walker(monkeypatch):
     assert np.array_equal(r.fuel_mass, simulate_inverse(cycle, P).fuel_mass)
 
 
-def test_invalid_idle_is_the_walkers_error():
+def test_invalid_idle_is_the_hybrid_inverses_error():
     with pytest.raises(ValueError, match="throttle_area_min"):
         batch.simulate_inverse_compiled(load_cycle("NEDC"), sp.SPParams(engine_displacement=1.0e-3))
 
@@ -179,7 +179,7 @@ def test_counts_are_those_of_the_fixed_step_schemes():
 
 def test_open_loop_replay_of_the_step_means_returns_the_speed():
     """The forward model, fed the compiled result's step means and gear over the first ECE-15
-    (195 s), comes back to its speed as closely as it does for the walker's inputs: measured
+    (195 s), comes back to its speed as closely as it does for the hybrid inverse's inputs: measured
     9.8e-3 m/s for both. Held instantaneous inputs drift to 5.1e-2 m/s, beyond 2e-2."""
     cycle, P = load_cycle("NEDC"), sp.SPParams()
     c = batch.simulate_inverse_compiled(cycle, P)

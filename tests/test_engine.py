@@ -144,12 +144,12 @@ def test_blend_derivatives_are_those_of_its_value():
 @pytest.mark.parametrize("params, cycle", [(sp.SPParams(), "FTP75"), (fp.FPParams(), "NEDC")],
                          ids=["SP-FTP75", "FP-NEDC"])
 def test_halving_the_brake_sub_steps_leaves_the_run(params, cycle):
-    """The brake phases' sub-steps from 2 (the default) to 4: fuel within 1e-5 relative and the
-    speed within 0.01 km/h (measured on FP NEDC: 7.389661 against 7.389661 L/100 km; at the
-    former first-order scheme 2 against 8 sub-steps differed by 1.2e-5)."""
+    """The brake phases' sub-steps from 2 (the default) to 4: fuel within 1e-6 relative and the
+    speed within 0.01 km/h (measured: fuel 1.1e-7 for FP, 1.1e-8 for SP; speed 1.4e-4 km/h;
+    without the rates' time derivative the step is first order and FP's fuel moved by 8.4e-6)."""
     c = load_cycle(cycle)
     coarse, fine = simulate_inverse(c, params, substeps=2), simulate_inverse(c, params, substeps=4)
-    assert coarse.fuel_mass[-1] == pytest.approx(fine.fuel_mass[-1], rel=1e-5)
+    assert coarse.fuel_mass[-1] == pytest.approx(fine.fuel_mass[-1], rel=1e-6)
     assert np.max(np.abs(coarse.v - fine.v)) * 3.6 < 0.01
     assert np.array_equal(coarse.gear, fine.gear)
 

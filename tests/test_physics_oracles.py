@@ -405,7 +405,7 @@ def test_fp_engine_braking_at_constant_speed_downhill(gear, kmh):
 @pytest.mark.parametrize("model", ["SP", "FP"])
 @pytest.mark.parametrize("grade", [0.0, GRADE_RUN], ids=["level", "uphill5%"])
 def test_inverse_simulation_holds_the_plateaus_with_the_oracle_torque(model, grade):
-    """Whole inverse runs (walker, generated code, gear selector): on the plateaus the vehicle is
+    """Whole inverse runs (the hybrid inverse, generated code, gear selector): on the plateaus the vehicle is
     at constant speed, so the wheel force is the road load and the engine gives its torque."""
     params, result = inverse_run(model, grade)
     # never at wide open (a moment at closed throttle with the brake off, where neither input

@@ -60,7 +60,7 @@ def test_a_launch_prescribed_late_waits_in_neutral(tmp_path, model):
     assert check.ok, check.summary()
 
 
-def test_compiled_sp_runs_a_prescribed_sequence_on_the_walker():
+def test_compiled_sp_runs_a_prescribed_sequence_on_the_hybrid_inverse():
     cycle = load_cycle("NEDC_gears")
     r = simulate_inverse_compiled(cycle, MODELS["SP"])
     assert r.stats["engine"] == "hybrid inverse (prescribed gears)"

@@ -233,7 +233,7 @@ def test_a_sharp_grade_ramp_keeps_the_round_trip_at_level_road_accuracy():
         assert np.max(np.abs(replay_forward(r, P) - r.v)) < 0.1 * KMH, model
 
 
-def test_the_compiled_sp_runs_a_graded_cycle_on_the_walker():
+def test_the_compiled_sp_runs_a_graded_cycle_on_the_hybrid_inverse():
     cycle = on_grade(cruise(), 2.0)
     r = simulate_inverse_compiled(cycle, MODELS["SP"])
     assert r.stats["engine"] == "hybrid inverse (road grade)"
@@ -338,7 +338,7 @@ def test_the_replay_holds_the_grade_of_each_step():
     assert np.max(np.abs(replay_forward(r, MODELS["SP"]) - r.v)) > 10 * ROUND_TRIP
 
 
-def test_a_sweep_over_a_graded_cycle_runs_each_case_on_the_walker(tmp_path):
+def test_a_sweep_over_a_graded_cycle_runs_each_case_on_the_hybrid_inverse(tmp_path):
     """A sweep whose cycle is a file with a grade column: the SP cases run solo (the compiled
     batch has no grade), and heavier vehicles use more fuel on the climb, as on level road."""
     from invdyn import sweep

@@ -1,4 +1,4 @@
-"""The compiled SP batch inverse against the generated inverse and the solo walker."""
+"""The compiled SP batch inverse against the generated inverse and the hybrid inverse (invdyn.inverse)."""
 from __future__ import annotations
 
 import math
@@ -65,11 +65,10 @@ def solo_and_batch():
 
 
 def test_batch_equals_solo_on_nedc(solo_and_batch):
-    """Fuel within 1e-4 relative (measured: below 1e-6). The batch path walks the solo
-    walker's phases on the same grid; it differs only in the timing of a switch inside one
-    grid step (interpolated, not root-found) and in the brake-phase manifold pressure
-    (exponential sub-steps, not LSODA at rtol 1e-8), which enters the fuel mostly through the
-    idle-flow floor. Distance within 1e-7 (v is the reference in both); brake-phase grid points
+    """Fuel within 1e-4 relative (measured: below 1e-6). The batch path walks the hybrid
+    inverse's phases on the same grid; it differs only in the timing of a switch inside one
+    grid step (interpolated, not bisected on the path) and in the brake-phase manifold pressure
+    (its own exponential sub-steps), which enters the fuel mostly through the idle-flow floor. Distance within 1e-7 (v is the reference in both); brake-phase grid points
     within 2 of the solo count (one switch may land on the neighbouring grid point)."""
     solo, res = solo_and_batch
     assert res.engine == ["batch"] * len(CASES) and res.flags == ["ok"] * len(CASES)
@@ -82,13 +81,13 @@ def test_batch_equals_solo_on_nedc(solo_and_batch):
         assert res.max_deviation[i] == pytest.approx(float(np.max(np.abs(r.v - vc))), abs=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="the batch kernel lacks the walker's closed-throttle clamp (CLOSED) and its "
-                   "input-continuous rejoin from a clamp: saturation time 30.8 s against the walker's 25.9 s; "
+@pytest.mark.xfail(strict=True, reason="the batch kernel lacks the hybrid inverse's closed-throttle clamp (CLOSED) and its "
+                   "input-continuous rejoin from a clamp: saturation time 30.8 s against the adaptive walker's 25.9 s; "
                    "issue 13 replaces both by one engine")
 def test_saturating_case_on_the_batch_path():
     """A 1900 kg car on 0.45 m wheels with a long final drive cannot follow the EUDC: wide open
     for about 31 s. The batch path integrates the saturated phases forward and rejoins as the
-    walker does: fuel within 1e-4 (measured 8e-7), saturated time within 0.3 s (3 grid points)."""
+    hybrid inverse does: fuel within 1e-4 (measured 8e-7), saturated time within 0.3 s (3 grid points)."""
     P = sp.SPParams(vehicle_mass=1900.0, wheel_radius=0.45, final_drive_ratio=3.4)
     res = batch.simulate_inverse_batch(NEDC, [sp.SPParams(), P])
     assert res.flags == ["ok", "ok"] and res.engine == ["batch", "batch"]
@@ -101,7 +100,7 @@ def test_saturating_case_on_the_batch_path():
 
 
 def test_cases_the_kernel_leaves_go_solo(monkeypatch):
-    """A case the kernel flags (non-finite state) is rerun by the solo walker."""
+    """A case the kernel flags (non-finite state) is rerun by the hybrid inverse."""
     real = batch.run_kernel
 
     def flag_second(grid, params, substeps=2, trace=False):
