@@ -503,32 +503,32 @@ def _affine(c, m, t, x, ratio, eta0):
 
 
 @numba.njit(cache=True)
-def _throttle_step(m, t0, b0, J0, t1, x, xm, ratio, dt, P, VD, G, ST, K):
-    """The throttle path over one part [t0, t1] from the state x at t0 (b0, J0: the forcing
-    and the Jacobian of the zero dynamics there): the states at t1 into x and at the midpoint
-    into xm. Exponential steps exact for the forcing quadratic in time (its values at t0, the
-    midpoint and t1), the Jacobian frozen at each step's midpoint (to the midpoint: the mean of
-    J0 and J there). Returns (the throttle at t1, at the midpoint, the forcing and the Jacobian
-    at t1)."""
+def _throttle_step(m, t0, b0, t1, x, xm, ratio, dt, P, VD, G, ST, K):
+    """The throttle path over one part [t0, t1] from the state x at t0 (b0: the zero dynamics'
+    forcing there): the states at t1 into x and at the midpoint into xm. Exponential steps
+    exact for a forcing quadratic in time (to t1: its values at t0, the midpoint and t1; to the
+    midpoint: at t0, the quarter and the midpoint, which Simpson's step mean needs as accurate
+    as the end), the Jacobian frozen at each step's midpoint. Returns (the throttle at t1, at
+    the midpoint, the forcing at t1)."""
     e = inv.MODE_ETA[m, 0]
     tm = 0.5 * (t0 + t1)
     _copy(x, xm)
-    b1 = J1 = 0.0
+    b1 = 0.0
     if e >= 0 and t1 > t0:
         eta0 = x[e]
         hs = t1 - t0
         Jm, bm = _affine_on(m, tm, xm, ratio, eta0, dt, P, VD, G, ST, K)
-        J1, b1 = _affine_on(m, t1, xm, ratio, eta0, dt, P, VD, G, ST, K)
+        b1 = _affine_on(m, t1, xm, ratio, eta0, dt, P, VD, G, ST, K)[1]
         c1 = (-3.0 * b0 + 4.0 * bm - b1) / hs
         c2 = 2.0 * (b0 - 2.0 * bm + b1) / (hs * hs)
         x[e] = _exponential(Jm * hs, hs, eta0, b0, c1, c2)
-        # to the midpoint: its own quadratic (b at t0, the quarter and the midpoint)
         Jq, bq = _affine_on(m, t0 + 0.25 * hs, xm, ratio, eta0, dt, P, VD, G, ST, K)
         h2 = 0.5 * hs
-        xm[e] = _exponential(Jq * h2, h2, eta0, b0, (-3.0 * b0 + 4.0 * bq - bm) / h2, 2.0 * (b0 - 2.0 * bq + bm) / (h2 * h2))
+        xm[e] = _exponential(Jq * h2, h2, eta0, b0, (-3.0 * b0 + 4.0 * bq - bm) / h2,
+                             2.0 * (b0 - 2.0 * bq + bm) / (h2 * h2))
     Am = _solve_on(m, tm, xm, ratio, 0.0, dt, P, VD, G, ST, K)
     A1 = _solve_on(m, t1, x, ratio, 0.0, dt, P, VD, G, ST, K)
-    return A1, Am, b1, J1
+    return A1, Am, b1
 
 
 @numba.njit(cache=True)
@@ -541,51 +541,51 @@ def _exponential(z, tau, eta0, b0, c1, c2):
 @numba.njit(cache=True)
 def _throttle_start(c, m, t, x, ratio, xt):
     """The throttle mode at t from x's eta: psi^-1 into x; returns (the throttle, the zero
-    dynamics' forcing and Jacobian there)."""
+    dynamics' forcing there)."""
     A = _solve(c, m, t, x, ratio, 0.0)
-    b = J = 0.0
+    b = 0.0
     if inv.MODE_ETA[m, 0] >= 0:
         _copy(x, xt)
-        J, b = _affine(c, m, t, xt, ratio, x[inv.MODE_ETA[m, 0]])
-    return A, b, J
+        b = _affine(c, m, t, xt, ratio, x[inv.MODE_ETA[m, 0]])[1]
+    return A, b
 
 
 @numba.njit(cache=True)
-def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, counts, A0, b0, J0):
+def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, counts, A0, b0):
     """The throttle phase from the state x at t0 (psi^-1 there, throttle A0, forcing b0)
-    towards t1. Returns (the time it ends, why: 0 at t1, else as _throttle_bad; the throttle,
-    the forcing and the Jacobian there); x is the state there; the throttle's integral over the part is
+    towards t1. Returns (the time it ends, why: 0 at t1, else as _throttle_bad; the throttle
+    and the forcing there); x is the state there; the throttle's integral over the part is
     added to integ[0, k0]. A phase that ends inside is located by bisection on its path to
     2^-BISECTIONS of the part."""
     dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
     m = THROTTLE_MODE[clutch]
     why = _throttle_bad(c, clutch, x, A0, ratio, lim, t0, U)
     if why != 0:                        # out of range at its start: it ends there
-        return t0, why, A0, b0, J0
+        return t0, why, A0, b0
     _copy(x, xs)
     counts[1] += 1
-    A1, Am, b1, J1 = _throttle_step(m, t0, b0, J0, t1, x, xt, ratio, dt, P, VD, G, ST, K)
+    A1, Am, b1 = _throttle_step(m, t0, b0, t1, x, xt, ratio, dt, P, VD, G, ST, K)
     # the midpoint, then the end: the first out of range brackets the phase's end
     t_end = t1
     if _throttle_bad(c, clutch, xt, Am, ratio, lim, 0.5 * (t0 + t1), U) != 0:
         t_end = 0.5 * (t0 + t1)
     elif _throttle_bad(c, clutch, x, A1, ratio, lim, t1, U) == 0:
         integ[0, k0] += (t1 - t0) / 6.0 * (A0 + 4.0 * Am + A1)
-        return t1, 0, A1, b1, J1
+        return t1, 0, A1, b1
     lo, hi = t0, t_end
     for _ in range(BISECTIONS):
         mid = 0.5 * (lo + hi)
         _copy(xs, x)
-        Ab = _throttle_step(m, t0, b0, J0, mid, x, xt, ratio, dt, P, VD, G, ST, K)[0]
+        Ab = _throttle_step(m, t0, b0, mid, x, xt, ratio, dt, P, VD, G, ST, K)[0]
         if _throttle_bad(c, clutch, x, Ab, ratio, lim, mid, U) != 0:
             hi = mid
         else:
             lo = mid
     _copy(xs, x)
-    A1, Am, b1, J1 = _throttle_step(m, t0, b0, J0, hi, x, xt, ratio, dt, P, VD, G, ST, K)
+    A1, Am, b1 = _throttle_step(m, t0, b0, hi, x, xt, ratio, dt, P, VD, G, ST, K)
     why = _throttle_bad(c, clutch, x, A1, ratio, lim, hi, U)     # out of range at hi, as every hi was
     integ[0, k0] += (hi - t0) / 6.0 * (A0 + 4.0 * Am + A1)
-    return hi, why, A1, b1, J1
+    return hi, why, A1, b1
 
 
 @numba.njit(cache=True)
@@ -773,10 +773,10 @@ def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure
     t_above, t_below, depart = -1.0, -1.0, abs(B[4]) if B[0] != 0.0 else 0.0
     a_min, a_max, p_amb, A_idle = lim[0], lim[1], lim[2], lim[3]
     floor = _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED)
-    A, b, J = _throttle_start(c, m, t0, xs, ratio, xt)
+    A, b = _throttle_start(c, m, t0, xs, ratio, xt)
     for j in range(k, k_end + 1):
         if j > k:                       # the step to grid point j: its midpoint, then its end
-            A, Am, b, J = _throttle_step(m, (j - 1) * dt, b, J, j * dt, xs, xt, ratio, dt, c[1], c[3], c[4], c[5], c[6])
+            A, Am, b = _throttle_step(m, (j - 1) * dt, b, j * dt, xs, xt, ratio, dt, c[1], c[3], c[4], c[5], c[6])
             for tt, xx, AA in ((j * dt - 0.5 * dt, xt, Am), (j * dt, xs, A)):
                 if t_above < 0.0 and (AA > a_max * (1.0 + 1e-9) or xx[X_P_I] >= p_amb):
                     t_above = tt
@@ -838,8 +838,8 @@ def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max
 
 @numba.njit(cache=True)
 def _coasts(c, k, x, clutch, lim, prescribed, wants):
-    """In neutral at grid point k: whether the vehicle must coast with the brake off: the cycle prescribes neutral where the driver wants drive, or the brake
-    would have to push."""
+    """In neutral at grid point k: whether the vehicle must coast with the brake off: the cycle
+    prescribes neutral where the driver wants drive, or the brake would have to push."""
     if prescribed.shape[0] and wants[k]:
         return True
     area = _closed_area(clutch, lim[0], lim[3])
@@ -862,10 +862,11 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
 
     Writes, where they have columns, ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid)
     and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
-    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: blends, exponential steps
-    (throttle parts and brake sub-steps, two rate evaluations each), the forward step's RK4
-    sub-steps, closed-throttle entries, events, the forward step's rate evaluations. Returns (flag, fuel [kg], distance [m],
-    largest |v - v_d| [m/s], clamped grid points, brake grid points).
+    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: :data:`COUNTS` (blends,
+    exponential steps: throttle parts and brake sub-steps, two rate evaluations each; the forward
+    step's RK4 sub-steps; closed-throttle entries; events; the forward step's rate evaluations).
+    Returns (flag, fuel [kg], distance [m], largest |v - v_d| [m/s], clamped grid points, brake
+    grid points).
     """
     n = VD.shape[1]
     ns = N_STATES
@@ -912,7 +913,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     prev_f = prev_v = 0.0
     # the throttle and its zero dynamics' forcing at the present state, while they hold (a
     # throttle part that reached t_k and nothing changed since)
-    A_cur = b_cur = J_cur = 0.0
+    A_cur = b_cur = 0.0
     cur_ok = False
     flag = OK
     for k in range(n):
@@ -929,9 +930,9 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 ratio = ratios[gear - 1] if gear > 0 else 0.0
                 if phase == THROTTLE:
                     if not cur_ok:
-                        A_cur, b_cur, J_cur = _throttle_start(c, THROTTLE_MODE[clutch], t, x, ratio, xt)
-                    t, why, A_cur, b_cur, J_cur = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, scratch, k - 1,
-                                                                 xs, xt, U, counts, A_cur, b_cur, J_cur)
+                        A_cur, b_cur = _throttle_start(c, THROTTLE_MODE[clutch], t, x, ratio, xt)
+                    t, why, A_cur, b_cur = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, scratch, k - 1, xs, xt,
+                                                          U, counts, A_cur, b_cur)
                     cur_ok = why == 0
                     if why == 1:        # below closed: the brake (CLOSED right after a release)
                         if throttle_from == released_at and t - throttle_from < dt:
@@ -1030,7 +1031,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 break
             if phase == THROTTLE:
                 if not cur_ok:
-                    A_cur, b_cur, J_cur = _throttle_start(c, THROTTLE_MODE[clutch], tk, x, ratio, xt)
+                    A_cur, b_cur = _throttle_start(c, THROTTLE_MODE[clutch], tk, x, ratio, xt)
                     cur_ok = True
                 why = _throttle_bad(c, clutch, x, A_cur, ratio, lim, tk, U)
                 if why == 0:
