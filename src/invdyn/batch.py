@@ -64,8 +64,8 @@ from .forward_kernel import param_vector
 from .generated import sp_compiled as _fwd, sp_inverse_compiled as _inv
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import ImplicitDriver, smooth_step_down
-from .inverse import simulate_inverse
-from .results import Interval, SimulationResult, fuel_per_100km, step_means
+from .inverse import saturation_intervals, simulate_inverse
+from .results import SimulationResult, fuel_per_100km, step_means
 from .tracking import band_report, tolerance_band
 
 
@@ -854,16 +854,6 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
 
 
 # ----------------------------------------------------------------------------- one case, whole result
-def _saturation_intervals(t, deviation, saturated) -> list:
-    """The saturation records: runs of consecutive saturated grid points, each with
-    its largest |v - v_d|."""
-    idx = np.flatnonzero(saturated)
-    if not len(idx):
-        return []
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-    return [Interval(float(t[r[0]]), float(t[r[-1]]), float(deviation[r].max())) for r in runs]
-
-
 def simulate_inverse_compiled(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
                               grid: BatchGrid | None = None, substeps: int = 2) -> SimulationResult:
     """Inverse simulation of SP over ``cycle`` through the compiled kernel: the result of
@@ -921,7 +911,7 @@ def _result_from_trace(grid: BatchGrid, P: sp.SPParams, trace, counts, substeps:
     fuel = sp.fuel_rate(omega_e, p_i, P)
     fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel[1:] + fuel[:-1]) * dt)])
     distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
-    saturations = _saturation_intervals(t, np.abs(v - grid.vd0), phase == 2)
+    saturations = saturation_intervals(t, np.abs(v - grid.vd0), phase == 2)
     notes = rest_notes(grid.lead_cycle, a)
     tracking = band_report(t, v, grid.lower, grid.upper)
     notes.append("tracking: " + tracking.summary())

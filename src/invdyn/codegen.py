@@ -497,7 +497,7 @@ def generate_engine_source(model: ModelDefinition) -> str:
     parts += [f"{c.upper()} = {i}\n" for i, c in enumerate(CLUTCH_STATES)]
     parts += [f"N_STATES = {len(model.states)}\n",
               f"R = {max(a.relative_degree[0] for a in analyses)}\n",
-              f"X_V = inv.X_v\nX_P_I = inv.X_p_i\n",
+              "X_V = inv.X_v\nX_P_I = inv.X_p_i\n",
               f"THROTTLE_MODE = np.array({index(h.throttle_modes, modes)!r}, dtype=np.int64)\n",
               f"BRAKE_MODE = np.array({index(h.brake_modes, modes)!r}, dtype=np.int64)\n",
               f"DRIVELINE_OF = np.array({index(h.driveline_of, driveline)!r}, dtype=np.int64)\n",

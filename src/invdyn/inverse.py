@@ -51,6 +51,7 @@ from .driver import MAX_ORDER, ImplicitDriver, smooth_step_down, smoothed_grade
 from .engine import CLOSED, COUNTS, MAX_EVENTS, OK, SATURATED, TRACE_ROWS
 from .forward_kernel import param_vector
 from .hybrid import rules_for
+from .modeldef import CLUTCH_STATES
 from .results import Interval, SimulationResult
 from .tracking import band_report, tolerance_band
 
@@ -150,7 +151,10 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
         raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
     if not (int(substeps) == substeps and substeps >= 2 and substeps % 2 == 0):
         raise ValueError(f"substeps must be an even integer >= 2, got {substeps}")
-    grid = grid or InverseGrid(cycle, a, dt, gen.R)
+    if grid is None:
+        grid = InverseGrid(cycle, a, dt, gen.R)
+    elif grid.cycle is not cycle or grid.a != a or grid.dt != dt or grid.ST.shape[0] < gen.R + 2:
+        raise ValueError("grid was prepared for another cycle, a, dt or model")
     sp.check_prescribed_gears(grid.lead_cycle, params)
     pp, pf, ratios, ups, downs, ng, idle, x0 = _case_table(gen, [rules], [params])
     n = len(grid.t)
@@ -177,7 +181,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     hold = {name: np.concatenate([integ[j, :-1] / dt, values[-1:]]) for j, (name, values) in
             enumerate((("A_eff", A_eff), ("brake_force", brake_force)))}
     clamped = (phase == SATURATED) | (phase == CLOSED)
-    saturations = _intervals(t, np.abs(v - grid.VD[0]), clamped)
+    saturations = saturation_intervals(t, np.abs(v - grid.VD[0]), clamped)
     notes = rest_notes(grid.lead_cycle, a)
     tracking = band_report(t, v, grid.lower, grid.upper)
     notes.append("tracking: " + tracking.summary())
@@ -187,8 +191,9 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
         notes.append(f"throttle saturated at wide open in {len(saturations)} interval(s), largest speed deviation "
                      f"{worst * 3.6:.2f} km/h" + (f" ({n_closed * dt:.1f} s of it at closed throttle with the brake "
                                                   f"off: neither could follow)" if n_closed else ""))
-    ev = events[: int(counts[4])]
-    closed_area = np.where(trace[2] == 2, params.throttle_area_min, rules.A_idle)
+    ev = events[: int(counts[COUNTS.index("events")])]
+    locked = trace[TRACE_ROWS.index("clutch")] == CLUTCH_STATES.index("locked")
+    closed_area = np.where(locked, params.throttle_area_min, rules.A_idle)
     names = ("throttle", "brake", "saturated", "closed")
     stats = {"engine": "compiled", "model": model.name, "grid_points": n, "rejoin_time": rejoin_time,
              "solver": f"compiled hybrid inverse (invdyn.engine): exponential steps of the zero dynamics, "
@@ -201,7 +206,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
              "slip_times": [float(tt) for kind, tt in ev if kind == 2],
              "rejoins": [(float(tt), float(tt) + rejoin_time) for kind, tt in ev if kind == 3],
              "modes": {name: int(np.sum(phase == j)) for j, name in enumerate(names)},
-             "switch_steps": np.flatnonzero(trace[7, :-1] > 1),
+             "switch_steps": np.flatnonzero(trace[TRACE_ROWS.index("parts"), :-1] > 1),
              "closed_area": closed_area, "tracking": tracking}
     result = SimulationResult(t=t.copy(), v_ref=grid.VD[0].copy(), v=v, A_eff=A_eff, brake_force=brake_force,
                               gear=gear, omega_e=omega_e, p_i=x["p_i"], F_wheel=F_wheel, fuel_rate=fuel_rate,
@@ -214,8 +219,9 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     return result
 
 
-def _intervals(t, deviation, clamped) -> list:
-    """Runs of consecutive clamped grid points, each with its largest |v - v_d|."""
+def saturation_intervals(t, deviation, clamped) -> list:
+    """The saturation records: runs of consecutive clamped grid points, each with its largest
+    |v - v_d| (``deviation``)."""
     idx = np.flatnonzero(clamped)
     if not len(idx):
         return []
