@@ -42,8 +42,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import forward_kernel, sp
+from . import sp
 from .modeldef import CLUTCH_STATES, DrivelineState, HybridRules, Mode, ModelDefinition, Signal, param_field
+from .modeldef import change_gear as change_gear_compiled
 from .ops import NUMERIC
 from .sp import SPParams
 
@@ -322,7 +323,7 @@ def change_gear(x, clutch: str, ratio_old: float, ratio_new: float, P: FPParams)
     if clutch == "locked" and ratio_old == 0.0 and ratio_new > 0.0:
         raise ValueError("clutch locked in neutral: the clutch state and the old ratio disagree")
     x = {k: float(val) for k, val in x.items()}
-    return forward_kernel.change_gear(MODEL, x, clutch, ratio_old, ratio_new, P)
+    return change_gear_compiled(MODEL, x, clutch, ratio_old, ratio_new, P)
 
 
 # ----------------------------------------------------------------------------- the rule, compiled

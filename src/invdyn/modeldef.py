@@ -20,8 +20,11 @@ inverse as constants that the caller passes (a gear ratio, a closed-throttle are
 """
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field, fields
 from typing import Callable, Mapping
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -336,3 +339,50 @@ class SymbolicParams:
 def param_field(default, unit, doc, lo=None, hi=None):
     """A parameter dataclass field with its unit, one-line justification and valid range."""
     return field(default=default, metadata={"unit": unit, "description": doc, "min": lo, "max": hi})
+
+
+# ----------------------------------------------------------------------------- the generated compiled modules
+def param_vector(P, gen) -> np.ndarray:
+    """The parameter dataclass ``P`` as the float array that the generated compiled module
+    ``gen`` indexes: its ``PARAMS``, then the parameter-only subexpressions of its equations
+    (``gen.derive`` fills them)."""
+    out = np.empty(gen.N_PARAMS + gen.N_DERIVED)
+    out[: gen.N_PARAMS] = [float(getattr(P, name)) for name in gen.PARAMS]
+    gen.derive(out)
+    return out
+
+
+def change_gear(model, x: dict, clutch: str, ratio_old: float, ratio_new: float, P) -> tuple[dict, str]:
+    """A power train's compiled gear-change rule (its ``HybridRules.compiled_rules``, in its
+    generated compiled module) on a state dict: (the new state, the new clutch state).
+
+    Parameters
+    ----------
+    model
+        The :class:`~invdyn.modeldef.ModelDefinition`.
+    x
+        State by name; keys that are not states are kept.
+    clutch
+        One of :data:`~invdyn.modeldef.CLUTCH_STATES`.
+    ratio_old, ratio_new
+        Total drive ratios before and after [1], 0 = neutral.
+    P
+        The model's parameter dataclass.
+
+    Raises
+    ------
+    ValueError
+        For an unknown clutch state or a ratio that is not finite and >= 0 (numba's compiled
+        code cannot raise with a message worth reading).
+    """
+    if clutch not in CLUTCH_STATES:
+        raise ValueError(f"clutch state {clutch!r} is not one of {CLUTCH_STATES}")
+    if not (np.isfinite(ratio_new) and ratio_new >= 0.0 and np.isfinite(ratio_old) and ratio_old >= 0.0):
+        raise ValueError(f"drive ratios must be finite and >= 0, got {ratio_old} -> {ratio_new}")
+    # imported at call time: codegen imports the model's module to write this generated one
+    gen = importlib.import_module(model.compiled)
+    z = np.array([x[name] for name in gen.STATES], dtype=float)
+    out = np.empty_like(z)
+    new = gen.change_gear_rule(CLUTCH_STATES.index(clutch), z, float(ratio_old), float(ratio_new),
+                               param_vector(P, gen), out)
+    return {**x, **dict(zip(gen.STATES, out.tolist()))}, CLUTCH_STATES[new]

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from . import forward_kernel
 from .cycles import Cycle, CycleError
 from .modeldef import DrivelineState, HybridRules, Mode, ModelDefinition, Signal
+from .modeldef import change_gear as change_gear_compiled
 from .ops import NUMERIC
 
 
@@ -492,7 +492,7 @@ def _change_gear(x, clutch, ratio_old, ratio_new, P: SPParams):
     state as it is; "open" stands for neutral. The wrapper for dicts of :func:`change_gear_rule`
     (compiled): (x as a new dict, "open" or "locked"); ValueError for an unknown clutch state or
     a ratio that is not finite and >= 0."""
-    return forward_kernel.change_gear(MODEL, x, clutch, ratio_old, ratio_new, P)
+    return change_gear_compiled(MODEL, x, clutch, ratio_old, ratio_new, P)
 
 
 # Plain Python in the style of invdyn.forward_kernel.KERNEL (HybridRules.compiled_rules): codegen
