@@ -398,7 +398,8 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
     after them (``D_<k>``, filled by ``derive``: :func:`invdyn.forward_kernel.param_vector`
     builds the array); vector results go into ``_out``. Per mode (``MODE_NAMES`` order):
     ``MODE_R`` its relative degree, ``MODE_ETA`` the state indices of eta, ``MODE_SOLVED`` those
-    of the states ``solve`` writes first (then the free inputs), padded with -1."""
+    of the states ``solve`` writes first (then the free inputs), padded with -1, and their
+    numbers ``MODE_N_ETA``, ``MODE_N_SOLVED``."""
     names = analysis_param_names(model)
     analyses = [_analysis(model, mode) for mode in model.modes]
     held = _held_layout(model, analyses)
@@ -417,10 +418,13 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
     parts += [f"M_{m} = {i}\n" for i, m in enumerate(modes)]
     parts += [f"MODE_R = np.array({[a.relative_degree[0] for a in analyses]!r}, dtype=np.int64)\n",
               f"MODE_ETA = {_index_table([[index[n] for n in a.eta] for a in analyses], len(model.states))}\n",
-              f"MODE_SOLVED = {_index_table([[index[n] for n in (a.solved or ())] for a in analyses], len(model.states))}\n"]
+              f"MODE_SOLVED = {_index_table([[index[n] for n in (a.solved or ())] for a in analyses], len(model.states))}\n",
+              f"MODE_N_ETA = np.array({[len(a.eta) for a in analyses]!r}, dtype=np.int64)\n",
+              f"MODE_N_SOLVED = np.array({[len(a.solved or ()) for a in analyses]!r}, dtype=np.int64)\n"]
     derived, derived_at = _Derived(names), len(parts)
     params = set(names)
     args = ("_x", "_Y", "_h", "_P")
+    emitted = set()                     # the functions printed, "<mode>_<kind>"
     for mode, a in zip(model.modes, analyses):
         m = mode.name
 
@@ -434,6 +438,7 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
             return f"_P[P_{s}]" if s in params else None
 
         def emit(name, doc, exprs, returns=False):
+            emitted.add(f"{m}_{name}")
             parts.append("\n\n" + _scalar_function(f"{m}_{name}", doc, exprs, model, args if returns else args + ("_out",),
                                                   returns, resolve, derived=derived))
         if a.solved is not None:
@@ -456,10 +461,8 @@ def generate_inverse_compiled_source(model: ModelDefinition) -> str:
                 "held": tuple(dict.fromkeys((*a.held_inputs, *mode.held_states, *model.disturbances, *a.disturbance_rates))),
                 "solved": tuple(a.solved) if a.solved is not None else None}
         parts.append(f"\n\nMODES[{m!r}] = {meta!r}\n")
-    has = {kind: (lambda name, kind=kind: f"\ndef {name}_{kind}(" in "".join(parts)) for kind in
-           ("solve", "inputs", "eta_rate", "xi", "zd_jacobian")}
     for kind in ("solve", "inputs", "eta_rate", "xi", "zd_jacobian"):
-        parts.append("\n\n" + _by_mode(kind, modes, has[kind]))
+        parts.append("\n\n" + _by_mode(kind, modes, lambda name, kind=kind: f"{name}_{kind}" in emitted))
     parts.insert(derived_at, derived.source(names))
     return "".join(parts)
 
@@ -515,8 +518,7 @@ def generate_engine_source(model: ModelDefinition) -> str:
                  + inspect.getsource(_sp.shift_rule))
     parts.append("\n\n# the hybrid inverse of invdyn.engine, verbatim\n")
     for fn in engine.ENGINE:
-        flags = "cache=True, parallel=True" if fn is engine.run_cases else "cache=True"
-        parts.append(f"\n\n@numba.njit({flags})\n" + inspect.getsource(fn))
+        parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
     return "".join(parts)
 
 

@@ -101,26 +101,18 @@ class InverseGrid:
         self.ST = smooth_table(order)
 
 
-def _case_table(gen, rules_list, params):
-    """The engine's per-case arrays (one row per parameter set)."""
-    n = len(params)
-    pp = np.array([param_vector(P, gen.inv) for P in params]).reshape(n, -1)
-    pf = np.array([param_vector(P, gen.fwd) for P in params]).reshape(n, -1)
-    ng = np.array([P.n_gears for P in params], dtype=np.int64)
-    width = int(ng.max())
-    ratios = np.zeros((n, width))
-    ups = np.full((n, max(width - 1, 1)), np.inf)
-    downs = np.full((n, max(width - 1, 1)), -np.inf)
-    idle = np.zeros((n, 3))
-    x0 = np.zeros((n, gen.N_STATES))
-    for i, (P, rules) in enumerate(zip(params, rules_list)):
-        ratios[i, : P.n_gears] = np.asarray(P.gear_ratios) * P.final_drive_ratio
-        ups[i, : P.n_gears - 1] = P.upshift_speeds
-        downs[i, : P.n_gears - 1] = P.downshift_speeds
-        idle[i] = (rules.omega_idle, rules.p_idle, rules.A_idle)
-        start = rules.initial_state()
-        x0[i] = [start[name] for name in gen.inv.STATES]
-    return pp, pf, ratios, ups, downs, ng, idle, x0
+def _case_arrays(gen, rules, P):
+    """The engine's arrays of one parameter set: the parameter rows of the inverse and forward
+    modules, the total drive ratio and shift speeds [km/h] per gear, the idle point and the
+    state at rest."""
+    ratios = np.asarray(P.gear_ratios, dtype=float) * P.final_drive_ratio
+    # one gear has no shift speeds; the compiled selector still takes an array
+    ups = np.asarray(P.upshift_speeds, dtype=float) if P.n_gears > 1 else np.full(1, np.inf)
+    downs = np.asarray(P.downshift_speeds, dtype=float) if P.n_gears > 1 else np.full(1, -np.inf)
+    start = rules.initial_state()
+    return (param_vector(P, gen.inv), param_vector(P, gen.fwd), ratios, ups, downs,
+            np.array([rules.omega_idle, rules.p_idle, rules.A_idle]),
+            np.array([start[name] for name in gen.inv.STATES], dtype=float))
 
 
 def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0.1,
@@ -156,22 +148,27 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     elif grid.cycle is not cycle or grid.a != a or grid.dt != dt or grid.ST.shape[0] < gen.R + 2:
         raise ValueError("grid was prepared for another cycle, a, dt or model")
     sp.check_prescribed_gears(grid.lead_cycle, params)
-    pp, pf, ratios, ups, downs, ng, idle, x0 = _case_table(gen, [rules], [params])
+    pp, pf, ratios, ups, downs, idle, x0 = _case_arrays(gen, rules, params)
     n = len(grid.t)
+    # the driver's wish from v_d, not a blend (a blend is the vehicle's way back onto v_d), and
+    # whether he brakes to a stop; stopped, the brake holds the vehicle on any grade
+    vd, vd1 = grid.VD[0], grid.VD[1]
+    wants = rules.hybrid.wheel_force(vd, vd1, np.where(vd > sp.STOP_SPEED, grid.G[0], 0.0), params) > 0.0
+    stopping = sp.brakes_to_a_stop(wants, vd, dt)
     trace = np.zeros((len(TRACE_ROWS), n))
     X = np.zeros((gen.N_STATES, n))
     integ = np.zeros((2, n))
     events = np.zeros((MAX_EVENTS, 2))
     counts = np.zeros(len(COUNTS), dtype=np.int64)
     flag = gen.run_case(
-        pp[0], pf[0], ratios[0], ups[0], downs[0], ng[0], idle[0], x0[0], dt, grid.VD, grid.G, grid.ST,
-        grid.prescribed, rejoin_time, int(substeps), MAX_REJOIN_DEPARTURE, trace, X, integ, events, counts)[0]
+        pp, pf, ratios, ups, downs, int(params.n_gears), idle, x0, dt, grid.VD, grid.G, grid.ST, grid.prescribed,
+        wants, stopping, rejoin_time, int(substeps), MAX_REJOIN_DEPARTURE, trace, X, integ, events, counts)[0]
     if flag != OK:
         raise RuntimeError(f"inverse simulation of {model.name} on {cycle.name} made no progress or reached a "
                            f"non-finite state")
     phase, gear = trace[0].astype(int), trace[1].astype(int)
     x = {name: X[i] for i, name in enumerate(gen.inv.STATES)}
-    ratio = np.where(gear > 0, ratios[0][np.maximum(gear, 1) - 1], 0.0)
+    ratio = np.where(gear > 0, ratios[np.maximum(gear, 1) - 1], 0.0)
     t = grid.t
     v, A_eff, brake_force, accel, fuel_rate = x["v"], trace[3], trace[4], trace[5], trace[6]
     omega_e = np.asarray(rules.engine_speed(x, ratio), dtype=float)

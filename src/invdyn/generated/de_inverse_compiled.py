@@ -47,6 +47,8 @@ M_gas_flow = 0
 MODE_R = np.array([1], dtype=np.int64)
 MODE_ETA = np.array([[0, 1, -1, -1]], dtype=np.int64)
 MODE_SOLVED = np.array([[-1, -1, -1, -1]], dtype=np.int64)
+MODE_N_ETA = np.array([2], dtype=np.int64)
+MODE_N_SOLVED = np.array([0], dtype=np.int64)
 N_PARAMS = 23
 N_DERIVED = 28
 D_0 = 23

@@ -71,6 +71,8 @@ M_coast = 3
 MODE_R = np.array([3, 1, 2, 1], dtype=np.int64)
 MODE_ETA = np.array([[1, -1, -1, -1], [1, 2, 3, -1], [2, -1, -1, -1], [2, 3, -1, -1]], dtype=np.int64)
 MODE_SOLVED = np.array([[0, 2, 3, -1], [0, -1, -1, -1], [0, 3, -1, -1], [0, -1, -1, -1]], dtype=np.int64)
+MODE_N_ETA = np.array([1, 3, 1, 2], dtype=np.int64)
+MODE_N_SOLVED = np.array([3, 1, 2, 1], dtype=np.int64)
 N_PARAMS = 40
 N_DERIVED = 80
 D_0 = 40

@@ -186,6 +186,16 @@ def _hermite5(s, h, f0, d0, c0, f1, d1, c1):
 
 
 @numba.njit(cache=True)
+def _hermite3(s, h, f0, d0, f1, d1):
+    """Cubic Hermite at fraction s of an interval of length h from the values and first
+    derivatives at both ends."""
+    s2 = s * s
+    s3 = s2 * s
+    return (2.0 * s3 - 3.0 * s2 + 1.0) * f0 + (s3 - 2.0 * s2 + s) * h * d0 + (-2.0 * s3 + 3.0 * s2) * f1 \
+        + (s3 - s2) * h * d1
+
+
+@numba.njit(cache=True)
 def _signal(t, dt, A, order, out):
     """out[j] = the j-th derivative at time t (j <= order) of a signal given on the grid with
     its derivatives (A[j, k] at t_k = k dt); exact at grid points, between them quintic
@@ -205,10 +215,7 @@ def _signal(t, dt, A, order, out):
         if j + 2 < rows:
             out[j] = _hermite5(s, dt, A[j, k], A[j + 1, k], A[j + 2, k], A[j, k + 1], A[j + 1, k + 1], A[j + 2, k + 1])
         else:
-            s2 = s * s
-            s3 = s2 * s
-            out[j] = ((2.0 * s3 - 3.0 * s2 + 1.0) * A[j, k] + (s3 - 2.0 * s2 + s) * dt * A[j + 1, k]
-                      + (-2.0 * s3 + 3.0 * s2) * A[j, k + 1] + (s3 - s2) * dt * A[j + 1, k + 1])
+            out[j] = _hermite3(s, dt, A[j, k], A[j + 1, k], A[j, k + 1], A[j + 1, k + 1])
 
 
 @numba.njit(cache=True)
@@ -222,12 +229,7 @@ def _smooth(x, order, ST):
     m = ST.shape[1] - 1
     u = x * m
     j = min(int(u), m - 1)
-    s = u - j
-    h = 1.0 / m
-    s2 = s * s
-    s3 = s2 * s
-    return ((2.0 * s3 - 3.0 * s2 + 1.0) * ST[order, j] + (s3 - 2.0 * s2 + s) * h * ST[order + 1, j]
-            + (-2.0 * s3 + 3.0 * s2) * ST[order, j + 1] + (s3 - s2) * h * ST[order + 1, j + 1])
+    return _hermite3(u - j, 1.0 / m, ST[order, j], ST[order + 1, j], ST[order, j + 1], ST[order + 1, j + 1])
 
 
 @numba.njit(cache=True)
@@ -258,24 +260,6 @@ def _add_blend(t, B, ST, order, y):
             e += binom * p * _smooth(x, kk, ST) / T**kk
             binom = binom * (o - kk) / (kk + 1)
         y[o] += e
-
-
-@numba.njit(cache=True)
-def _n_solved(m):
-    c = 0
-    for i in range(inv.MODE_SOLVED.shape[1]):
-        if inv.MODE_SOLVED[m, i] >= 0:
-            c += 1
-    return c
-
-
-@numba.njit(cache=True)
-def _n_eta(m):
-    c = 0
-    for i in range(inv.MODE_ETA.shape[1]):
-        if inv.MODE_ETA[m, i] >= 0:
-            c += 1
-    return c
 
 
 @numba.njit(cache=True)
@@ -322,7 +306,7 @@ def _solve_on(m, t, x, ratio, area, dt, P, VD, G, ST, K):
     _hold(area, 0.0, ratio, t, dt, G, K)
     O = K[2]
     inv.solve(m, x, K[0:1], K[1], P, O)
-    ns = _n_solved(m)
+    ns = inv.MODE_N_SOLVED[m]
     for i in range(ns):
         x[inv.MODE_SOLVED[m, i]] = O[i]
     return O[ns]
@@ -400,8 +384,7 @@ def _blend_to(c, ev, t0, match, nc):
         B[0] = 0.0
         return
     B[0], B[1], B[2], B[3] = 1.0, t0, T, nc
-    events, counts = ev
-    counts[0] += 1
+    ev[1][0] += 1
     _note(ev, 3, t0)
 
 
@@ -470,13 +453,24 @@ def _closed_area(clutch, a_min, A_idle):
 
 
 @numba.njit(cache=True)
+def _above_wide_open(x, A, lim):
+    """More than the wide-open throttle can give: A above its maximum, or a manifold pressure
+    at or above ambient (no throttle reaches it; the formula's A turns negative)."""
+    return A > lim[1] * (1.0 + 1e-9) or x[X_P_I] >= lim[2]
+
+
+@numba.njit(cache=True)
+def _below_closed(clutch, A, lim):
+    return A < _closed_area(clutch, lim[0], lim[3]) * (1.0 - AT_CLOSED)
+
+
+@numba.njit(cache=True)
 def _throttle_bad(c, clutch, x, A, ratio, lim, t, U):
     """Why the throttle phase cannot go on at the state x with throttle A: 0 it can, 1 below
     closed, 2 above wide open (or the manifold at ambient), 3 the clutch switches."""
-    a_min, a_max, p_amb, A_idle = lim[0], lim[1], lim[2], lim[3]
-    if A > a_max * (1.0 + 1e-9) or x[X_P_I] >= p_amb:
+    if _above_wide_open(x, A, lim):
         return 2
-    if A < _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED):
+    if _below_closed(clutch, A, lim):
         return 1
     if SWITCH_STATE[clutch] >= 0 and _margin(c, clutch, x, ratio, 0.0, t, U) >= 0.0:
         return 3
@@ -592,7 +586,6 @@ def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, c
 def _copy(src, dst):
     for i in range(src.shape[0]):
         dst[i] = src[i]
-    return True
 
 
 @numba.njit(cache=True)
@@ -603,7 +596,7 @@ def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
     linear in eta and in t, second order for any stiffness (the driveshaft's modes)."""
     dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
     J, f, g, M, T, E, f1 = S
-    ne = _n_eta(m)
+    ne = inv.MODE_N_ETA[m]
     O = K[2]
     _solve_on(m, t0 + hs, x, ratio, area, dt, P, VD, G, ST, K)
     inv.eta_rate(m, x, K[0:1], K[1], P, O)
@@ -672,6 +665,12 @@ def _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, 
 
 
 @numba.njit(cache=True)
+def _even_substeps(substeps, span, dt):
+    """Sub-steps over ``span`` [s] at ``substeps`` per grid step, even (Simpson) and at least 2."""
+    return 2 * max(1, int(math.ceil(0.5 * substeps * span / dt - 1e-9)))
+
+
+@numba.njit(cache=True)
 def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0, xs, xt, U, S, counts):
     """The brake phase from the state x at t0 towards t1, the throttle closed (the idle area
     where the idle controller holds the engine), ``substeps`` sub-steps per grid step. Returns
@@ -682,7 +681,7 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     area = _closed_area(clutch, lim[0], lim[3])
     hold = lim[4]
     neutral = gear == 0
-    nsub = 2 * max(1, int(math.ceil(0.5 * substeps * (t1 - t0) / dt - 1e-9)))
+    nsub = _even_substeps(substeps, t1 - t0, dt)
     _copy(x, xs)                        # the state at t0
     i, why = _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, True)
     if why == 0:
@@ -705,7 +704,7 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     t_end = ta + hi * hs
     # the part to its end again, in even sub-steps, for the force's integral and the end state
     _copy(xs, x)
-    n_end = 2 * max(1, int(math.ceil(0.5 * substeps * (t_end - t0) / dt - 1e-9)))
+    n_end = _even_substeps(substeps, t_end - t0, dt)
     _brake_run(c, m, t0, t_end, n_end, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, False)
     integ[0, k0] += area * (t_end - t0)
     return t_end, why
@@ -760,7 +759,7 @@ def _output_rate(c, m, x, ratio, area, t, xi, out):
 
 
 @numba.njit(cache=True)
-def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure):
+def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt):
     """The test of a rejoin at grid point k (the blend set): the throttle path from x
     along the reference over the rejoin time, at the grid points and the step midpoints.
     Returns (the first time above wide open or -1, the first below closed or -1 (only ``low``),
@@ -771,23 +770,21 @@ def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure
     k_end = min(n - 1, int(math.ceil((t0 + T) / dt - 1e-9)))
     _copy(x, xs)
     t_above, t_below, depart = -1.0, -1.0, abs(B[4]) if B[0] != 0.0 else 0.0
-    a_min, a_max, p_amb, A_idle = lim[0], lim[1], lim[2], lim[3]
-    floor = _closed_area(clutch, a_min, A_idle) * (1.0 - AT_CLOSED)
     A, b = _throttle_start(c, m, t0, xs, ratio, xt)
     for j in range(k, k_end + 1):
         if j > k:                       # the step to grid point j: its midpoint, then its end
             A, Am, b = _throttle_step(m, (j - 1) * dt, b, j * dt, xs, xt, ratio, dt, c[1], c[3], c[4], c[5], c[6])
             for tt, xx, AA in ((j * dt - 0.5 * dt, xt, Am), (j * dt, xs, A)):
-                if t_above < 0.0 and (AA > a_max * (1.0 + 1e-9) or xx[X_P_I] >= p_amb):
+                if t_above < 0.0 and _above_wide_open(xx, AA, lim):
                     t_above = tt
-                if low and AA < floor and t_below < 0.0:
+                if low and t_below < 0.0 and _below_closed(clutch, AA, lim):
                     t_below = tt
                 if B[0] != 0.0:
                     depart = max(depart, abs(_blend_value(c, tt)))
         else:
-            if A > a_max * (1.0 + 1e-9) or xs[X_P_I] >= p_amb:
+            if _above_wide_open(xs, A, lim):
                 t_above = t0
-            if low and A < floor:
+            if low and _below_closed(clutch, A, lim):
                 t_below = t0
         if t_above >= 0.0 and (not low or t_below >= 0.0):
             break
@@ -804,7 +801,7 @@ def _blend_value(c, t):
 
 
 @numba.njit(cache=True)
-def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max_departure):
+def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, Bold, match, max_departure):
     """Whether the throttle can take over at grid point k from a clamped phase: 0 it rejoins
     (the blend from the achieved state kept), 1 its path goes above wide open first, 2 below
     closed first. The blend matches the output derivatives x implies;
@@ -825,7 +822,7 @@ def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max
         else:
             _output_rate(c, m, x, ratio, area, tk, match, match[r + 1:])
             _blend_to(c, ev, tk, match[r + 1:], r + 1)
-        t_above, t_below, depart = _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt, U, max_departure)
+        t_above, t_below, depart = _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt)
         first_interval = t_below >= 0.0 and t_below <= (k + 1) * dt + 1e-9 * dt and k + 1 < n
         B = c[6][4]
         departs = low and B[0] != 0.0 and depart > max(max_departure, abs(B[4]) * (1.0 + 1e-9))
@@ -847,8 +844,14 @@ def _coasts(c, k, x, clutch, lim, prescribed, wants):
 
 
 @numba.njit(cache=True)
-def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, rejoin_time, substeps,
-             max_departure, trace, X_out, integ, events, counts):
+def _ratio(ratios, gear):
+    """The total drive ratio of a gear; 0 in neutral."""
+    return ratios[gear - 1] if gear > 0 else 0.0
+
+
+@numba.njit(cache=True)
+def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, wants, stopping, rejoin_time,
+             substeps, max_departure, trace, X_out, integ, events, counts):
     """The hybrid inverse of one parameter set on the grid t_k = k dt.
 
     ``P``, ``Pf``: the inverse and forward modules' parameter rows; ``ratios``: the total drive
@@ -856,12 +859,13 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     (omega_idle [rad/s], p_idle [Pa], A_idle [m2]); ``x0``: the state at rest; ``VD``, ``G``:
     the smoothed cycle [m/s] and road grade [rad] on the grid with their time derivatives (rows
     0 .. R + 2); ``ST``: the smooth step's table (:func:`_smooth`); ``prescribed``: the cycle's
-    gear at each grid point, or empty for the selector; ``rejoin_time`` [s]; ``substeps``: brake
+    gear at each grid point, or empty for the selector; ``wants``, ``stopping``: the driver wants
+    drive, and brakes to a stop, at each grid point (:func:`invdyn.sp.select_gear`'s
+    ``wants_drive`` and ``stopping``); ``rejoin_time`` [s]; ``substeps``: brake
     sub-steps per grid step; ``max_departure`` [m/s]: the farthest a blend from closed throttle
     may take the reference from v_d (invdyn.inverse.MAX_REJOIN_DEPARTURE).
 
-    Writes, where they have columns, ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid)
-    and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
+    Writes ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid) and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
     point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: :data:`COUNTS` (blends,
     exponential steps: throttle parts and brake sub-steps, two rate evaluations each; the forward
     step's RK4 sub-steps; closed-throttle entries; events; the forward step's rate evaluations).
@@ -874,7 +878,6 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     lim = np.array([a_min, a_max, P[inv.P_ambient_pressure], idle[2], P[inv.P_brake_hold_force]])
     declutch = P[inv.P_declutch_speed]
     omega_idle, A_idle = idle[0], idle[2]
-    want_trace = trace.shape[1] > 0
     x = x0.copy()
     xs = np.empty(ns)
     xt = np.empty(ns)
@@ -888,22 +891,6 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     match = np.zeros(2 * R + 4)
     c = (dt, P, Pf, VD, G, ST, K, rejoin_time)
     ev = (events, counts)
-    scratch = integ if integ.shape[1] else np.zeros((2, n))
-    # the driver's wish from v_d (not a blend) and whether he brakes to a stop
-    # (sp.brakes_to_a_stop); stopped, the brake holds the vehicle on any grade
-    wants = np.empty(n, dtype=np.bool_)
-    stopping = np.empty(n, dtype=np.bool_)
-    ahead = False
-    k_want = n + n
-    for k in range(n - 1, -1, -1):
-        grade = G[0, k] if VD[0, k] > STOP_SPEED else 0.0
-        wants[k] = fwd.wheel_force(VD[0, k], VD[1, k], grade, Pf) > 0.0
-        if wants[k]:
-            ahead = False
-            k_want = k
-        elif VD[0, k] <= STOP_SPEED:
-            ahead = True
-        stopping[k] = ahead and (k_want - k) * dt >= SHORTEST_NEUTRAL - 1e-9
     phase, gear, clutch = BRAKE, 0, OPEN
     engaged_at, left_gear, shifted_at = -1e300, -1, -1e300
     released_at = -1e300            # where the last brake phase handed over to the throttle
@@ -927,11 +914,11 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 if parts > 16:
                     flag = FAILED
                     break
-                ratio = ratios[gear - 1] if gear > 0 else 0.0
+                ratio = _ratio(ratios, gear)
                 if phase == THROTTLE:
                     if not cur_ok:
                         A_cur, b_cur = _throttle_start(c, THROTTLE_MODE[clutch], t, x, ratio, xt)
-                    t, why, A_cur, b_cur = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, scratch, k - 1, xs, xt,
+                    t, why, A_cur, b_cur = _throttle_part(c, ev, t, tk, x, clutch, ratio, lim, integ, k - 1, xs, xt,
                                                           U, counts, A_cur, b_cur)
                     cur_ok = why == 0
                     if why == 1:        # below closed: the brake (CLOSED right after a release)
@@ -947,7 +934,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                         _start_blend(c, ev, t, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
                         throttle_from = t
                 elif phase == BRAKE:
-                    t, why = _brake_part(c, ev, t, tk, x, clutch, gear, ratio, lim, substeps, scratch, k - 1, xs, xt,
+                    t, why = _brake_part(c, ev, t, tk, x, clutch, gear, ratio, lim, substeps, integ, k - 1, xs, xt,
                                          U, S, counts)
                     if why == 2:
                         clutch = _switch_clutch(c, ev, clutch, x, t, xt)
@@ -964,7 +951,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                             released_at = throttle_from = t
                 else:
                     area = a_max if phase == SATURATED else _closed_area(clutch, a_min, A_idle)
-                    t, new_clutch = _clamped_part(c, t, tk, x, clutch, area, ratio, omega_idle, scratch, k - 1, U, Z,
+                    t, new_clutch = _clamped_part(c, t, tk, x, clutch, area, ratio, omega_idle, integ, k - 1, U, Z,
                                                   counts)
                     if new_clutch != clutch:
                         _note(ev, 1 if new_clutch == LOCKED else 2, t)
@@ -980,8 +967,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                                          match)
             if flag != OK:
                 break
-            if want_trace:
-                trace[7, k - 1] = parts
+            trace[7, k - 1] = parts
         # (b) the decisions at t_k: the gear, neutral's coasting, the phase's own at a grid point
         A_k = F_k = acc_k = 0.0
         visits = 0
@@ -1004,8 +990,8 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                     engaged_at = tk
                 left_gear, shifted_at = gear, tk
                 old, gear = gear, new
-                r_old = ratios[old - 1] if old > 0 else 0.0
-                ratio = ratios[gear - 1] if gear > 0 else 0.0
+                r_old = _ratio(ratios, old)
+                ratio = _ratio(ratios, gear)
                 before = clutch
                 clutch = fwd.change_gear_rule(clutch, x, r_old, ratio, Pf, xt)
                 _copy(xt, x)
@@ -1023,7 +1009,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                     phase = THROTTLE
                     _start_blend(c, ev, tk, THROTTLE_MODE[clutch], x, ratio, 0.0, match)
                     throttle_from = tk
-            ratio = ratios[gear - 1] if gear > 0 else 0.0
+            ratio = _ratio(ratios, gear)
             if gear == 0 and (phase == BRAKE or phase == CLOSED):
                 phase = CLOSED if _coasts(c, k, x, clutch, lim, prescribed, wants) else BRAKE
             if gear == 0 and phase == CLOSED:
@@ -1057,7 +1043,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                 break
             # SATURATED, or CLOSED in gear: the throttle's return, else (CLOSED) the brake's
             low = phase == CLOSED
-            verdict = _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, U, Bold, match, max_departure)
+            verdict = _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, Bold, match, max_departure)
             if verdict == 0:
                 phase = THROTTLE
                 throttle_from = tk
@@ -1098,36 +1084,13 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
         if phase == BRAKE:
             n_brake += 1
         dev = max(dev, abs(v - VD[0, k]))
-        if want_trace:
-            trace[0, k] = phase
-            trace[1, k] = gear
-            trace[2, k] = clutch
-            trace[3, k] = A_k
-            trace[4, k] = F_k
-            trace[5, k] = acc_k
-            trace[6, k] = f
-            for i in range(ns):
-                X_out[i, k] = x[i]
+        trace[0, k] = phase
+        trace[1, k] = gear
+        trace[2, k] = clutch
+        trace[3, k] = A_k
+        trace[4, k] = F_k
+        trace[5, k] = acc_k
+        trace[6, k] = f
+        for i in range(ns):
+            X_out[i, k] = x[i]
     return flag, fuel, dist, dev, n_clamped, n_brake
-
-
-@numba.njit(cache=True, parallel=True)
-def run_cases(pp, pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, rejoin_time, substeps,
-              max_departure, out, flags):
-    """:func:`run_case` for every row of the case tables (in parallel), no trace: out[i] =
-    (fuel [kg], distance [m], largest |v - v_d| [m/s], clamped grid points, brake grid points)."""
-    n_case = pp.shape[0]
-    for i in numba.prange(n_case):
-        events = np.zeros((1, 2))
-        counts = np.zeros(N_COUNTS, dtype=np.int64)
-        empty = np.zeros((0, 0))
-        flag, fuel, dist, dev, nc, nb = run_case(pp[i], pf[i], ratios[i], ups[i], downs[i], ng[i], idle[i], x0[i], dt,
-                                                 VD, G, ST, prescribed, rejoin_time, substeps, max_departure,
-                                                 np.zeros((N_TRACE, 0)), empty, np.zeros((2, 0)), events,
-                                                 counts)
-        flags[i] = flag
-        out[i, 0] = fuel
-        out[i, 1] = dist
-        out[i, 2] = dev
-        out[i, 3] = nc
-        out[i, 4] = nb

@@ -63,6 +63,8 @@ M_braking = 1
 MODE_R = np.array([2, 1], dtype=np.int64)
 MODE_ETA = np.array([[-1, -1], [1, -1]], dtype=np.int64)
 MODE_SOLVED = np.array([[0, 1], [0, -1]], dtype=np.int64)
+MODE_N_ETA = np.array([0, 1], dtype=np.int64)
+MODE_N_SOLVED = np.array([2, 1], dtype=np.int64)
 N_PARAMS = 37
 N_DERIVED = 49
 D_0 = 37
