@@ -40,6 +40,12 @@ from .ops import SYMBOLIC
 from .registry import REGISTRY
 
 GENERATED_DIR = Path(__file__).resolve().parent / "generated"
+#: numba flags of a compiled function that allocates nothing: without the runtime's reference
+#: counting. numba counts references to every array a call passes, atomically, at every call;
+#: that was half of the hybrid inverse's time (SP on NEDC 19.4 -> 8.6 ms, FP 39.4 -> 23.6 ms)
+NO_RUNTIME = "cache=True, _nrt=False"
+#: the flags of one that allocates, explicit: a compiled callee inherits the caller's unless it sets them
+RUNTIME = "cache=True, _nrt=True"
 
 
 class _Printer(NumPyPrinter):
@@ -245,7 +251,7 @@ def _scalar_function(name: str, doc: str, exprs: list, model: ModelDefinition, a
         exprs = [derived.hoist(sp.sympify(e)) for e in exprs]
     replacements, reduced, used = _cse(exprs)
     resolve = resolve or _forward_symbol(model, args)
-    flags = "cache=True" + (f", error_model={error_model!r}" if error_model else "")
+    flags = NO_RUNTIME + (f", error_model={error_model!r}" if error_model else "")
     lines = [f"@numba.njit({flags})", f"def {name}({', '.join(args)}):", f'    """{doc}"""']
     for s in used:
         where = f"_P[D_{s[2:]}]" if derived is not None and derived.is_derived(s) else resolve(s)
@@ -265,7 +271,7 @@ def _scalar_function(name: str, doc: str, exprs: list, model: ModelDefinition, a
 
 def _by_state(kind: str, args: str, states: list[str], returns: bool) -> str:
     """``kind(state, args)``: the driveline state's own ``kind_<name>`` by its index."""
-    lines = ["@numba.njit(cache=True)", f"def {kind}(state, {args}):",
+    lines = [f"@numba.njit({NO_RUNTIME})", f"def {kind}(state, {args}):",
              f'    """{kind}_<name> of the driveline state with index ``state``."""']
     for i, name in enumerate(states):
         call = f"{kind}_{name}({args})"
@@ -343,12 +349,12 @@ def generate_compiled_source(model: ModelDefinition) -> str:
     parts.insert(derived_at, derived.source(names))
     parts.append("\n\n# the kernel of invdyn.forward_kernel, verbatim\n")
     for fn in forward_kernel.KERNEL:
-        parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
+        parts.append(f"\n\n@numba.njit({RUNTIME})\n" + inspect.getsource(fn))
     if model.hybrid is not None and model.hybrid.compiled_rules:
         parts.append(f"\n\n# the gear-change rule of {model.hybrid.compiled_rules[-1].__module__} "
                      f"(HybridRules.compiled_rules), verbatim\n")
         for fn in model.hybrid.compiled_rules:
-            parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
+            parts.append(f"\n\n@numba.njit({RUNTIME})\n" + inspect.getsource(fn))
     return "".join(parts)
 
 
@@ -371,7 +377,7 @@ def _by_mode(kind: str, modes: list, has, returns: bool = False) -> str:
     """``kind(m, _x, _Y, _h, _P[, _out])``: mode ``m``'s own ``<mode>_kind`` by its index in
     ``MODE_NAMES`` (a mode without one does nothing)."""
     args = "_x, _Y, _h, _P" + ("" if returns else ", _out")
-    lines = ["@numba.njit(cache=True)", f"def {kind}(m, {args}):",
+    lines = [f"@numba.njit({NO_RUNTIME})", f"def {kind}(m, {args}):",
              f'    """{kind} of the mode with index ``m`` (``MODE_NAMES``)."""']
     first = True
     for i, name in enumerate(modes):
@@ -514,11 +520,12 @@ def generate_engine_source(model: ModelDefinition) -> str:
     for name in ("THROTTLE", "BRAKE", "SATURATED", "CLOSED", "RELEASE", "TINY", "AT_CLOSED", "AT_REST",
                  "CLAMPED_SUBSTEP", "BISECTIONS", "MAX_VISITS", "OK", "FAILED", "INV_FACTORIAL", "N_TRACE", "N_COUNTS"):
         parts.append(f"{name} = {getattr(engine, name)!r}\n")
-    parts.append("\n\n# the gear selector's rule, invdyn.sp.shift_rule, verbatim\n\n@numba.njit(cache=True)\n"
+    parts.append(f"\n\n# the gear selector's rule, invdyn.sp.shift_rule, verbatim\n\n@numba.njit({NO_RUNTIME})\n"
                  + inspect.getsource(_sp.shift_rule))
     parts.append("\n\n# the hybrid inverse of invdyn.engine, verbatim\n")
     for fn in engine.ENGINE:
-        parts.append("\n\n@numba.njit(cache=True)\n" + inspect.getsource(fn))
+        flags = RUNTIME if fn is engine.run_case else NO_RUNTIME      # run_case allocates the scratch
+        parts.append(f"\n\n@numba.njit({flags})\n" + inspect.getsource(fn))
     return "".join(parts)
 
 

@@ -272,7 +272,8 @@ def _ref(t, order, dt, VD, ST, K):
     """The reference y = v_d + blend and its derivatives up to ``order`` at t, into K[0]."""
     y = K[0]
     _signal(t, dt, VD, order, y)
-    _add_blend(t, K[4], ST, order, y)
+    if K[4, 0] != 0.0:                  # a blend is on (tested here: a call costs its array views)
+        _add_blend(t, K[4], ST, order, y)
 
 
 def _hold(area, brake, ratio, t, dt, G, K):
@@ -284,6 +285,10 @@ def _hold(area, brake, ratio, t, dt, G, K):
     h[inv.H_brake_force] = brake
     h[inv.H_drive_ratio] = ratio
     ng = GRADE_AT.shape[0]
+    if G.shape[1] == 1:                 # a constant grade (a level road): one column
+        for j in range(ng):
+            h[GRADE_AT[j]] = G[j, 0]
+        return
     _signal(t, dt, G, ng - 1, W)
     for j in range(ng):
         h[GRADE_AT[j]] = W[j]
@@ -291,6 +296,8 @@ def _hold(area, brake, ratio, t, dt, G, K):
 
 def _grade(t, dt, G, K):
     """The road grade at t. [rad]"""
+    if G.shape[1] == 1:
+        return G[0, 0]
     W = K[3]
     _signal(t, dt, G, 0, W)
     return W[0]
@@ -568,31 +575,35 @@ def _copy(src, dst):
 
 
 # ----------------------------------------------------------------------------- BRAKE
-def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
+def _rosenbrock(c, m, t0, hs, x, ratio, area, S, solved):
     """One exponential Rosenbrock step of brake mode m's zero dynamics eta' = s(t, eta) from
     the state x at t0 over hs: eta + hs phi_1(hs J) s + hs^2 phi_2(hs J) s_t, with J = ds/deta
     and s_t = ds/dt (a difference over the step at eta(t0)) at the start: exact for dynamics
-    linear in eta and in t, second order for any stiffness (the driveshaft's modes)."""
+    linear in eta and in t, second order for any stiffness (the driveshaft's modes).
+    ``solved``: x is psi^-1's at t0 and the workspace holds t0's reference and held values
+    (_brake_state there was the last to solve), so that solve is not repeated."""
     dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
     J, f, g, M, T, E, f1 = S
     ne = inv.MODE_N_ETA[m]
     O = K[2]
-    _solve_on(m, t0 + hs, x, ratio, area, dt, P, VD, G, ST, K)
-    inv.eta_rate(m, x, K[0:1], K[1], P, O)
-    for i in range(ne):
-        f1[i] = O[i]
-    _solve_on(m, t0, x, ratio, area, dt, P, VD, G, ST, K)
+    if not solved:
+        _solve_on(m, t0, x, ratio, area, dt, P, VD, G, ST, K)
     inv.eta_rate(m, x, K[0:1], K[1], P, O)
     for i in range(ne):
         f[i] = O[i]
     inv.zd_jacobian(m, x, K[0:1], K[1], P, O)
-    if ne == 1:
-        p1, p2, _ = _phi123(O[0] * hs)
-        x[inv.MODE_ETA[m, 0]] += hs * p1 * f[0] + hs * p2 * (f1[0] - f[0])
-        return
     for i in range(ne):
         for j in range(ne):
             J[i, j] = O[i * ne + j] * hs
+    _solve_on(m, t0 + hs, x, ratio, area, dt, P, VD, G, ST, K)
+    inv.eta_rate(m, x, K[0:1], K[1], P, O)
+    for i in range(ne):
+        f1[i] = O[i]
+    if ne == 1:
+        p1, p2, _ = _phi123(J[0, 0])
+        x[inv.MODE_ETA[m, 0]] += hs * p1 * f[0] + hs * p2 * (f1[0] - f[0])
+        return
+    for i in range(ne):
         f1[i] = hs * (f1[i] - f[i])     # hs^2 s_t
         f[i] *= hs
     _phi12_times(J, f, f1, ne, g, M, T, E)
@@ -631,7 +642,7 @@ def _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, 
     total = F0
     for i in range(nsub):
         ta = t0 + i * hs
-        _rosenbrock(c, m, ta, hs, x, ratio, area, S)
+        _rosenbrock(c, m, ta, hs, x, ratio, area, S, True)    # _brake_state solved at ta
         counts[1] += 1
         F, why = _brake_state(c, m, ta + hs, x, ratio, area, neutral, hold, clutch, U)
         if stop and why != 0:
@@ -666,12 +677,12 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     ta = t0 + i * hs
     _copy(xs, xt)                       # the state at the start of sub-step i
     for j in range(i):
-        _rosenbrock(c, m, t0 + j * hs, hs, xt, ratio, area, S)
+        _rosenbrock(c, m, t0 + j * hs, hs, xt, ratio, area, S, False)
     lo, hi = 0.0, 1.0
     for _ in range(BISECTIONS):
         mid = 0.5 * (lo + hi)
         _copy(xt, x)
-        _rosenbrock(c, m, ta, mid * hs, x, ratio, area, S)
+        _rosenbrock(c, m, ta, mid * hs, x, ratio, area, S, False)
         if _brake_state(c, m, ta + mid * hs, x, ratio, area, neutral, hold, clutch, U)[1] != 0:
             hi = mid
         else:
@@ -841,25 +852,32 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
     Returns (flag, fuel [kg], distance [m], largest |v - v_d| [m/s], clamped grid points, brake
     grid points).
     """
-    n = VD.shape[1]
     ns = N_STATES
-    a_min, a_max = P[inv.P_throttle_area_min], P[inv.P_throttle_area_max]
-    lim = np.array([a_min, a_max, P[inv.P_ambient_pressure], idle[2], P[inv.P_brake_hold_force]])
-    declutch = P[inv.P_declutch_speed]
-    omega_idle, A_idle = idle[0], idle[2]
-    x = x0.copy()
-    xs = np.empty(ns)
-    xt = np.empty(ns)
+    lim = np.array([P[inv.P_throttle_area_min], P[inv.P_throttle_area_max], P[inv.P_ambient_pressure], idle[2],
+                    P[inv.P_brake_hold_force]])
     K = np.zeros((5, max(ns * ns + 2 * ns + 4, len(inv.HELD), 4 + R + 2)))
-    U = np.zeros(len(fwd.INPUTS))
-    Z = np.zeros(ns + 2)
     S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 2, ns + 2)), np.zeros((ns + 2, ns + 2)),
          np.zeros((ns + 2, ns + 2)), np.zeros(ns))
+    scratch = (x0.copy(), np.empty(ns), np.empty(ns), np.zeros(len(fwd.INPUTS)), np.zeros(ns + 2), S,
+               np.zeros(K.shape[1] + 2), np.zeros(2 * R + 4))
+    return _march((dt, P, Pf, VD, G, ST, K, rejoin_time), (events, counts), ratios, ups, downs, ng, idle, lim,
+                  prescribed, wants, stopping, substeps, max_departure, trace, X_out, integ, scratch)
+
+
+def _march(c, ev, ratios, ups, downs, ng, idle, lim, prescribed, wants, stopping, substeps, max_departure, trace,
+           X_out, integ, scratch):
+    """run_case's march along the grid, on its scratch (x: the state, starting at rest; xs,
+    xt: states; U: the forward inputs; Z: the forward step's state; S: the Rosenbrock step's;
+    Bold: a saved blend; match: output derivatives)."""
+    dt, P, Pf, VD, G, K = c[0], c[1], c[2], c[3], c[4], c[6]
+    events, counts = ev
+    x, xs, xt, U, Z, S, Bold, match = scratch
+    n = VD.shape[1]
+    ns = N_STATES
+    a_min, a_max = lim[0], lim[1]
+    declutch = P[inv.P_declutch_speed]
+    omega_idle, A_idle = idle[0], idle[2]
     B = K[4]
-    Bold = np.zeros(B.shape[0] + 2)
-    match = np.zeros(2 * R + 4)
-    c = (dt, P, Pf, VD, G, ST, K, rejoin_time)
-    ev = (events, counts)
     phase, gear, clutch = BRAKE, 0, OPEN
     engaged_at, left_gear, shifted_at = -1e300, -1, -1e300
     released_at = -1e300            # where the last brake phase handed over to the throttle
@@ -1042,7 +1060,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
         U[fwd.U_A_eff] = A_k
         U[fwd.U_brake_force] = F_k
         U[fwd.U_drive_ratio] = ratio
-        U[fwd.U_road_grade] = G[0, k]
+        U[fwd.U_road_grade] = _grade(tk, dt, G, K)
         f = fwd.fuel_rate(DRIVELINE_OF[clutch], x, U, Pf)
         if k > 0:
             fuel += 0.5 * (f + prev_f) * dt
@@ -1071,4 +1089,4 @@ ENGINE = (_phi123, _phi12_times, _hermite5, _hermite3, _signal, _smooth, _add_bl
           _save_blend, _restore_blend, _hold_idle, _switch_clutch, _closed_area, _above_wide_open, _below_closed, _throttle_bad, _affine_on, _affine,
           _throttle_step, _exponential, _throttle_start, _throttle_part, _copy, _rosenbrock, _brake_state,
           _brake_run, _even_substeps, _brake_part, _clamped_part, _output_rate, _path_in_range, _blend_value, _rejoin, _coasts, _ratio,
-          run_case)
+          _march, run_case)

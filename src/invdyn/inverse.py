@@ -93,8 +93,10 @@ class InverseGrid:
         rows = min(order + 2, MAX_ORDER)        # the driver's derivatives go to MAX_ORDER
         self.VD = np.ascontiguousarray(ImplicitDriver(cyc.time, cyc.speed, a).derivatives(self.t, rows))
         self.grade = smoothed_grade(cyc, a)
+        # a level road is one column (the engine reads a constant grade without interpolating)
         self.G = (np.ascontiguousarray(self.grade.derivatives(self.t, rows)) if self.grade is not None
-                  else np.zeros((rows + 1, n)))
+                  else np.zeros((rows + 1, 1)))
+        self.road_grade = np.broadcast_to(self.G[0], self.t.shape)
         gears = cyc.gear_at(self.t)
         self.prescribed = np.zeros(0, dtype=np.int64) if gears is None else np.asarray(gears, dtype=np.int64)
         self.lower, self.upper = tolerance_band(cyc, self.t)
@@ -153,7 +155,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     # the driver's wish from v_d, not a blend (a blend is the vehicle's way back onto v_d), and
     # whether he brakes to a stop; stopped, the brake holds the vehicle on any grade
     vd, vd1 = grid.VD[0], grid.VD[1]
-    wants = rules.hybrid.wheel_force(vd, vd1, np.where(vd > sp.STOP_SPEED, grid.G[0], 0.0), params) > 0.0
+    wants = rules.hybrid.wheel_force(vd, vd1, np.where(vd > sp.STOP_SPEED, grid.road_grade, 0.0), params) > 0.0
     stopping = sp.brakes_to_a_stop(wants, vd, dt)
     trace = np.zeros((len(TRACE_ROWS), n))
     X = np.zeros((gen.N_STATES, n))
@@ -172,7 +174,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     t = grid.t
     v, A_eff, brake_force, accel, fuel_rate = x["v"], trace[3], trace[4], trace[5], trace[6]
     omega_e = np.asarray(rules.engine_speed(x, ratio), dtype=float)
-    F_wheel = np.where(gear > 0, rules.hybrid.wheel_force(v, accel, grid.G[0], params) + brake_force, 0.0)
+    F_wheel = np.where(gear > 0, rules.hybrid.wheel_force(v, accel, grid.road_grade, params) + brake_force, 0.0)
     fuel_mass = np.concatenate([[0.0], np.cumsum(0.5 * (fuel_rate[1:] + fuel_rate[:-1]) * dt)])
     distance = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
     hold = {name: np.concatenate([integ[j, :-1] / dt, values[-1:]]) for j, (name, values) in
@@ -209,7 +211,7 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
                               gear=gear, omega_e=omega_e, p_i=x["p_i"], F_wheel=F_wheel, fuel_rate=fuel_rate,
                               fuel_mass=fuel_mass, distance=distance, theta_d=x.get("theta_d"),
                               A_eff_hold=hold["A_eff"], brake_force_hold=hold["brake_force"],
-                              road_grade=grid.G[0].copy(),
+                              road_grade=grid.road_grade.copy(),
                               road_grade_hold=grid.grade.step_means(t) if grid.grade is not None else np.zeros(n),
                               saturations=saturations, notes=notes, stats=stats)
     stats["wall_time"] = _time.perf_counter() - started

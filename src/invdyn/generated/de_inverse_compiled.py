@@ -81,7 +81,7 @@ D_26 = 49
 D_27 = 50
 
 
-@numba.njit(cache=True, error_model='numpy')
+@numba.njit(cache=True, _nrt=False, error_model='numpy')
 def derive(_P):
     """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_heat_capacity_ratio = _P[P_air_heat_capacity_ratio]
@@ -166,7 +166,7 @@ def derive(_P):
     _P[D_27] = _c17*_c19*_c22*_c29*_c31
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def gas_flow_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('u_egr', 'A_vgt') of mode gas_flow (eq. 14)."""
     A_egr = _x[X_A_egr]
@@ -255,7 +255,7 @@ def gas_flow_inputs(_x, _Y, _h, _P, _out):
     _out[1] = -_c0*_c44/math.sqrt(1.0 - _c42**turbine_flow_exponent)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def gas_flow_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('p_i', 'p_e') in mode gas_flow (eq. 16)."""
     A_egr = _x[X_A_egr]
@@ -297,7 +297,7 @@ def gas_flow_eta_rate(_x, _Y, _h, _P, _out):
     _out[1] = -_d15*(A_egr*_c6*_d10*p_e - _c0 - _d25*omega_t*(_d21*((_d17*p_i)**_d18 - 1.0) + y0_1)/((_c1*ambient_pressure)**_d20 - 1.0) - fuel_flow)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def gas_flow_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode gas_flow."""
     A_egr = _x[X_A_egr]
@@ -327,7 +327,7 @@ def gas_flow_xi(_x, _Y, _h, _P, _out):
     _out[1] = _c4/(_c4 + compressor_flow_coefficient*omega_t)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def gas_flow_beta_det(_x, _Y, _h, _P):
     """det beta of mode gas_flow."""
     A_egr = _x[X_A_egr]
@@ -369,34 +369,34 @@ def gas_flow_beta_det(_x, _Y, _h, _P):
 MODES['gas_flow'] = {'relative_degree': (1, 1), 'eta': ('p_i', 'p_e'), 'free': ('u_egr', 'A_vgt'), 'held': (), 'solved': None}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def solve(m, _x, _Y, _h, _P, _out):
     """solve of the mode with index ``m`` (``MODE_NAMES``)."""
     pass
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def inputs(m, _x, _Y, _h, _P, _out):
     """inputs of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
         gas_flow_inputs(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def eta_rate(m, _x, _Y, _h, _P, _out):
     """eta_rate of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
         gas_flow_eta_rate(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def xi(m, _x, _Y, _h, _P, _out):
     """xi of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
         gas_flow_xi(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def zd_jacobian(m, _x, _Y, _h, _P, _out):
     """zd_jacobian of the mode with index ``m`` (``MODE_NAMES``)."""
     pass

@@ -106,7 +106,7 @@ D_31 = 71
 D_32 = 72
 
 
-@numba.njit(cache=True, error_model='numpy')
+@numba.njit(cache=True, _nrt=False, error_model='numpy')
 def derive(_P):
     """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_density = _P[P_air_density]
@@ -191,7 +191,7 @@ def derive(_P):
     _P[D_32] = _c5
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def rates_open(_x, _u, _P, _out):
     """dx/dt while moving, then the fuel flow, in open."""
     A_eff = _u[U_A_eff]
@@ -241,7 +241,7 @@ def rates_open(_x, _u, _P, _out):
     _out[4] = ((_c5) if (_c5 > idle_fuel_rate) else (idle_fuel_rate))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def fuel_rate_open(_x, _u, _P):
     """The fuel flow alone in open. [kg/s]"""
     _d22 = _P[D_22]
@@ -251,7 +251,7 @@ def fuel_rate_open(_x, _u, _P):
     return float(((_c0) if (_c0 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def drive_force_open(_x, _u, _P):
     """Drive force from rest net of the road load in open. [N]"""
     _d0 = _P[D_0]
@@ -264,13 +264,13 @@ def drive_force_open(_x, _u, _P):
     return float(-_d0*math.sin(road_grade) + _d3*drive_ratio*(0.25*_d1*p_i/math.pi + _d2))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def switch_margin_open(_x, _u, _P):
     """open never switches by itself (-1)."""
     return float(-1.00000000000000)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def on_switch_open(_x, _P, _out):
     """The state as open switches (unchanged)."""
     omega_e = _x[X_omega_e]
@@ -283,7 +283,7 @@ def on_switch_open(_x, _P, _out):
     _out[3] = p_i
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def rates_slipping(_x, _u, _P, _out):
     """dx/dt while moving, then the fuel flow, in slipping."""
     A_eff = _u[U_A_eff]
@@ -333,7 +333,7 @@ def rates_slipping(_x, _u, _P, _out):
     _out[4] = ((_c5) if (_c5 > idle_fuel_rate) else (idle_fuel_rate))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def fuel_rate_slipping(_x, _u, _P):
     """The fuel flow alone in slipping. [kg/s]"""
     _d22 = _P[D_22]
@@ -343,7 +343,7 @@ def fuel_rate_slipping(_x, _u, _P):
     return float(((_c0) if (_c0 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def drive_force_slipping(_x, _u, _P):
     """Drive force from rest net of the road load in slipping. [N]"""
     _d0 = _P[D_0]
@@ -356,7 +356,7 @@ def drive_force_slipping(_x, _u, _P):
     return float(-_d0*math.sin(road_grade) + _d3*drive_ratio*(0.25*_d1*p_i/math.pi + _d2))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def switch_margin_slipping(_x, _u, _P):
     """slipping switches to locked where this rises through 0."""
     _d1 = _P[D_1]
@@ -381,7 +381,7 @@ def switch_margin_slipping(_x, _u, _P):
     return float(((-_c0 + _c2*drive_ratio + _d24) if (_c3 - _d25 > -_c0 + _c2*drive_ratio - idle_speed) else (_c3 + _d26)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def on_switch_slipping(_x, _P, _out):
     """The state as slipping switches to locked."""
     idle_speed = _P[P_idle_speed]
@@ -394,7 +394,7 @@ def on_switch_slipping(_x, _P, _out):
     _out[3] = p_i
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def rates_locked(_x, _u, _P, _out):
     """dx/dt while moving, then the fuel flow, in locked."""
     A_eff = _u[U_A_eff]
@@ -453,7 +453,7 @@ def rates_locked(_x, _u, _P, _out):
     _out[4] = ((_c9) if (_c9 > idle_fuel_rate) else (idle_fuel_rate))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def fuel_rate_locked(_x, _u, _P):
     """The fuel flow alone in locked. [kg/s]"""
     _d31 = _P[D_31]
@@ -464,7 +464,7 @@ def fuel_rate_locked(_x, _u, _P):
     return float(((_c0) if (_c0 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def drive_force_locked(_x, _u, _P):
     """Drive force from rest net of the road load in locked. [N]"""
     _d0 = _P[D_0]
@@ -478,7 +478,7 @@ def drive_force_locked(_x, _u, _P):
     return float(-_d0*math.sin(road_grade) + _d23*(driveshaft_stiffness*theta_d + driveshaft_damping*omega_e/drive_ratio))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def switch_margin_locked(_x, _u, _P):
     """locked switches to slipping where this rises through 0."""
     _d23 = _P[D_23]
@@ -488,7 +488,7 @@ def switch_margin_locked(_x, _u, _P):
     return float(-_d23*drive_ratio*v + _d25)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def on_switch_locked(_x, _P, _out):
     """The state as locked switches to slipping."""
     idle_speed = _P[P_idle_speed]
@@ -501,7 +501,7 @@ def on_switch_locked(_x, _P, _out):
     _out[3] = p_i
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def wheel_force(_v, _a, _grade, _P):
     """The force at the wheels for acceleration _a at speed _v on grade _grade (HybridRules.wheel_force). [N]"""
     _d0 = _P[D_0]
@@ -515,7 +515,7 @@ def wheel_force(_v, _a, _grade, _P):
     return float(_d0*math.sin(road_grade) + _d32*accel + _d5*math.cos(road_grade)*math.tanh(_d4*v) + 0.5*_d6*v*abs(v))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def rates(state, _x, _u, _P, _out):
     """rates_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -526,7 +526,7 @@ def rates(state, _x, _u, _P, _out):
         rates_locked(_x, _u, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def fuel_rate(state, _x, _u, _P):
     """fuel_rate_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -538,7 +538,7 @@ def fuel_rate(state, _x, _u, _P):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def drive_force(state, _x, _u, _P):
     """drive_force_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -550,7 +550,7 @@ def drive_force(state, _x, _u, _P):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def switch_margin(state, _x, _u, _P):
     """switch_margin_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -562,7 +562,7 @@ def switch_margin(state, _x, _u, _P):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def on_switch(state, _x, _P, _out):
     """on_switch_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -576,7 +576,7 @@ def on_switch(state, _x, _P, _out):
 # the kernel of invdyn.forward_kernel, verbatim
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _rk4(state, z, u, P, h, at_rest, k, out):
     """One RK4 step of z over h into out; k: (4, N_STATES + 2) scratch. At rest the speed
     and its rate stay 0."""
@@ -599,7 +599,7 @@ def _rk4(state, z, u, P, h, at_rest, k, out):
         out[i] = z[i] + h / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _spectral_radius(state, z, u, P):
     """An upper bound of the largest |eigenvalue| of d(rates)/dx at z [1/s]: the Jacobian by
     forward differences, balanced (Osborne's diagonal scaling, three sweeps, which removes the
@@ -640,7 +640,7 @@ def _spectral_radius(state, z, u, P):
     return bound
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _held(state, z, u, P, brake_force):
     """Whether the brake holds the vehicle at rest in this state."""
     x = z[:N_STATES].copy()
@@ -648,7 +648,7 @@ def _held(state, z, u, P, brake_force):
     return drive_force(state, x, u, P) <= brake_force + RELEASE_MARGIN
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     """Whether an event has happened at z: a stop while moving, a release at rest, or the
     driveline's switch."""
@@ -660,7 +660,7 @@ def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     return can_switch and switch_margin(state, z[:N_STATES], u, P) >= 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
     ``state``; ``brake_force`` [N]: the brake input (the standstill hold); ``stop_at_switch``:
@@ -739,7 +739,7 @@ def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     return state, stops, evals, substeps, t_switch
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def pid_controls(state, z, u, P, t, integral, neutral, cyc_t, cyc_v, driver, i_brake):
     """The PID driver's reading at time t [s] in the state z: (demand, A_eff, brake_force, speed
     error). ``integral`` [m]: the error's integral; ``neutral``: no gear engaged (the idle
@@ -772,7 +772,7 @@ def pid_controls(state, z, u, P, t, integral, neutral, cyc_t, cyc_v, driver, i_b
     return demand, area, brake, err
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_brake, neutral, max_substep):
     """Advance z (in place) over h [s] under the PID driver sampled every ``driver``'s control
     period: at each sample it reads the state (:func:`pid_controls`) and sets u[i_area] (A_eff)
@@ -805,7 +805,7 @@ def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_
 # the gear-change rule of invdyn.fp (HybridRules.compiled_rules), verbatim
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _rule_inputs(ratio):
     """The input vector of the rule's rates at the drive ratio [1]."""
     u = np.zeros(N_INPUTS)
@@ -813,7 +813,7 @@ def _rule_inputs(ratio):
     return u
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _clutch_output_speed(x, ratio_twist, ratio, P):
     """Speed of the clutch's gearbox side, i (theta_d' + v / r) [rad/s], at the ratio i = ``ratio``
     with the slipping clutch's twist rate theta_d' (rates_slipping) at ``ratio_twist``: the shaft's
@@ -823,7 +823,7 @@ def _clutch_output_speed(x, ratio_twist, ratio, P):
     return ratio * (w[X_theta_d] + x[X_v] / P[P_wheel_radius])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _shaft_torque_and_rate(x, ratio, P):
     """Shaft torque T_s = k theta_d + c theta_d' [N m] with the clutch locked at the ratio, and its
     rate dT_s/dt = k theta_d' + c theta_d'' [N m/s], theta_d'' = omega_e' / i - v' / r, from the
@@ -835,7 +835,7 @@ def _shaft_torque_and_rate(x, ratio, P):
             k * w[X_theta_d] + c * (w[X_omega_e] / ratio - w[X_v] / P[P_wheel_radius]))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _with_shaft_torque(x, omega_e, ratio, T_s, P, out):
     """x with the engine at omega_e [rad/s] and theta_d such that the locked shaft torque at the
     ratio is T_s [N m]: theta_d = (T_s - c theta_d') / k, theta_d' from rates_locked (it does not
@@ -847,7 +847,7 @@ def _with_shaft_torque(x, omega_e, ratio, T_s, P, out):
     out[X_theta_d] = (T_s - P[P_driveshaft_damping] * w[X_theta_d]) / P[P_driveshaft_stiffness]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _shift_residual(x, omega_e, ratio_new, T_s, dT_s, P, trial):
     """dT_s/dt after a locked shift to ``ratio_new`` with the engine at omega_e [rad/s] and the
     shaft torque kept at T_s [N m], less dT_s [N m/s] before it (``trial``: scratch state)."""
@@ -855,7 +855,7 @@ def _shift_residual(x, omega_e, ratio_new, T_s, dT_s, P, trial):
     return _shaft_torque_and_rate(trial, ratio_new, P)[1] - dT_s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _locked_shift(x, ratio_old, ratio_new, P, out):
     """State after a locked shift i -> i' that keeps T_s and dT_s/dt: v, v' and v'' go on (into out).
 
@@ -882,7 +882,7 @@ def _locked_shift(x, ratio_old, ratio_new, P, out):
     _with_shaft_torque(x, w, ratio_new, T_s, P, out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def change_gear_rule(clutch, x, ratio_old, ratio_new, P, out):
     """The gear change of :func:`change_gear` on arrays: ``clutch`` the clutch state's index in
     :data:`CLUTCH_STATES`, ``x`` the state (``X_<name>`` order), ratios [1] (0 = neutral, checked

@@ -157,7 +157,7 @@ D_78 = 118
 D_79 = 119
 
 
-@numba.njit(cache=True, error_model='numpy')
+@numba.njit(cache=True, _nrt=False, error_model='numpy')
 def derive(_P):
     """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_density = _P[P_air_density]
@@ -342,7 +342,7 @@ def derive(_P):
     _P[D_79] = _c62*idle_speed
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_state(_x, _Y, _h, _P, _out):
     """psi^-1 of mode traction: states ('v', 'theta_d', 'p_i') from eta and Y."""
     _d0 = _P[D_0]
@@ -391,7 +391,7 @@ def traction_state(_x, _Y, _h, _P, _out):
     _out[2] = -4.0*math.pi*_d16*drive_ratio*(-_c0*_d15*(_c0*_c11*_d13 + 0.25*engine_displacement*(_d14 + friction_mep_1*omega_e + friction_mep_2*omega_e**2)/math.pi) - _c1*_d12 + _d11*(-_c11*_d0 + _c9)*(_c4*_d8*(1 - _c5**2) + _c7*y0_0*(0.0 if y0_0 == 0 else math.copysign(1, y0_0)) + _c8 - _d9) - _d6*road_grade_d1*(-_c3*_c6 + _c4*_d2) - y0_2)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('A_eff',) of mode traction (eq. 14)."""
     _d0 = _P[D_0]
@@ -471,7 +471,7 @@ def traction_inputs(_x, _Y, _h, _P, _out):
     _out[0] = -4.0*math.pi*_d39*drive_ratio*(-_c20*_d6*(_c10*_d25 + _c15**2*_d11 + _c20*_d11*(1.0*_c13*_d5 + 2*_c14*_c4*_c6*_d24) - _c21*_d26*road_grade_d1 + _d27) - _c3*_d23*(-_c15*_d21 + _d12 - _d15*(_c10*_d22 + _c17*(friction_mep_1 + 2*friction_mep_2*omega_e)))*(-_c16*_d20*p_i + _c17*(_d14 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) + _c18*_c3*_d13) - 0.0625*_c3*_d28*omega_e*p_i/math.pi**2 - _c8*_d6*road_grade_d2 + _c9*(_c10*_d19 + _c15*_d18) + road_grade_d1*(_c15*_c8*_d11 + _c19*_d6*road_grade_d1 + _c20*_c21*_d17) - y0_3)*((-0.707106781186547*_d30/(_c0 - 1.0)) if _c1 else (0.707106781186547/math.sqrt(-_d38*(((_d31) if _c2 else (_d33) if _c1 else (_c0**_d34)) - ((_d35) if _c2 else (_d36) if _c1 else (_c0**_d37))))))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_solve(_x, _Y, _h, _P, _out):
     """psi^-1 and the required inputs of mode traction at once: states ('v', 'theta_d', 'p_i'), then inputs ('A_eff',), from eta and Y."""
     _d0 = _P[D_0]
@@ -567,7 +567,7 @@ def traction_solve(_x, _Y, _h, _P, _out):
     _out[3] = -_c23*_d39*(-_c0*_d23*(_c17 + 1.0*_c27*_d40*drive_ratio)*(-_c21*_d21 + _d12 - _d15*(_c15*(friction_mep_1 + 2*friction_mep_2*omega_e) + _c25*_d22)) + _c1*(_c21*_d18 + _c25*_d19) - _c12*_d6*road_grade_d2 + 0.25*_c14*_c27*_d41*omega_e - _c22*_d6*(_c21**2*_d11 + _c22*_d11*(1.0*_c19*_d5 + 2*_c20*_c6*_c7*_d24) + _c25*_d25 - _c26*_d26*road_grade_d1 + _d27) + road_grade_d1*(_c12*_c21*_d11 + _c13*_c9 + _c22*_c26*_d17) - y0_3)*((0.707106781186547*_d30/(_c28 + 1.0)) if (psi_linear_ratio < -_c24*_d42) else (0.707106781186547/math.sqrt(-_d38*(((_d31) if _c30 else (_d33) if _c31 else (_c29**_d34)) - ((_d35) if _c30 else (_d36) if _c31 else (_c29**_d37))))))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('omega_e',) in mode traction (eq. 16)."""
     _d0 = _P[D_0]
@@ -590,7 +590,7 @@ def traction_eta_rate(_x, _Y, _h, _P, _out):
     _out[0] = -_d23*(-_c0*_d20*p_i + _c0*engine_displacement*(_d14 + friction_mep_1*omega_e + friction_mep_2*omega_e**2) + _c1*_d13*(-driveshaft_damping*(-_c1*omega_e + _d0*v) + driveshaft_stiffness*theta_d))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode traction."""
     _d0 = _P[D_0]
@@ -636,7 +636,7 @@ def traction_xi(_x, _Y, _h, _P, _out):
     _out[2] = -_c0*_d15*(_c0*_c10*_d13 - _c9*_d20*p_i + _c9*engine_displacement*(_d14 + friction_mep_1*omega_e + friction_mep_2*omega_e**2)) - _c1*_d12 + _d11*(-_c10*_d0 + _c8)*(_c3*_d8*(1 - _c4**2) + _c6*v*(0.0 if v == 0 else math.copysign(1, v)) + _c7 - _d9) - _d6*road_grade_d1*(-_c2*_c5 + _c3*_d2)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_beta_det(_x, _Y, _h, _P):
     """det beta of mode traction."""
     _d29 = _P[D_29]
@@ -659,7 +659,7 @@ def traction_beta_det(_x, _Y, _h, _P):
     return float(0.25*_d44*((-1.4142135623731*_d43*(_c0 - 1.0)) if _c1 else (1.4142135623731*math.sqrt(-_d38*(((_d31) if _c2 else (_d33) if _c1 else (_c0**_d34)) - ((_d35) if _c2 else (_d36) if _c1 else (_c0**_d37))))))/(math.pi*drive_ratio))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode traction, row by row."""
     _d45 = _P[D_45]
@@ -669,14 +669,14 @@ def traction_zd_jacobian(_x, _Y, _h, _P, _out):
 MODES['traction'] = {'relative_degree': (3,), 'eta': ('omega_e',), 'free': ('A_eff',), 'held': ('brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1', 'road_grade_d2'), 'solved': ('v', 'theta_d', 'p_i')}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_state(_x, _Y, _h, _P, _out):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
     y0_0 = _Y[0, 0]
     _out[0] = y0_0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('brake_force',) of mode braking (eq. 14)."""
     _d0 = _P[D_0]
@@ -697,7 +697,7 @@ def braking_inputs(_x, _Y, _h, _P, _out):
     _out[0] = _d46*(_d6*(-_d0*(driveshaft_damping*(-_d0*v + omega_e/drive_ratio) + driveshaft_stiffness*theta_d) + _d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*v) + 0.5*_d5*v*abs(v)) + y0_1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_solve(_x, _Y, _h, _P, _out):
     """psi^-1 and the required inputs of mode braking at once: states ('v',), then inputs ('brake_force',), from eta and Y."""
     _d0 = _P[D_0]
@@ -719,7 +719,7 @@ def braking_solve(_x, _Y, _h, _P, _out):
     _out[1] = _d46*(_d6*(-_d0*(driveshaft_damping*(-_d0*y0_0 + omega_e/drive_ratio) + driveshaft_stiffness*theta_d) + _d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*y0_0) + 0.5*_d5*y0_0*abs(y0_0)) + y0_1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('omega_e', 'theta_d', 'p_i') in mode braking (eq. 16)."""
     A_eff = _h[H_A_eff]
@@ -764,21 +764,21 @@ def braking_eta_rate(_x, _Y, _h, _P, _out):
     _out[2] = _d49*(A_eff*_d47*((-1.4142135623731*_d43*(_c4 - 1.0)) if _c5 else (1.4142135623731*math.sqrt(-_d38*(((_d31) if _c6 else (_d33) if _c5 else (_c4**_d34)) - ((_d35) if _c6 else (_d36) if _c5 else (_c4**_d37)))))) - _c1*_d48*omega_e)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode braking."""
     v = _x[X_v]
     _out[0] = v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_beta_det(_x, _Y, _h, _P):
     """det beta of mode braking."""
     _d50 = _P[D_50]
     return float(_d50)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode braking, row by row."""
     A_eff = _h[H_A_eff]
@@ -831,7 +831,7 @@ def braking_zd_jacobian(_x, _Y, _h, _P, _out):
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('omega_e', 'theta_d', 'p_i'), 'free': ('brake_force',), 'held': ('A_eff', 'drive_ratio', 'road_grade'), 'solved': ('v',)}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_state(_x, _Y, _h, _P, _out):
     """psi^-1 of mode launch: states ('v', 'p_i') from eta and Y."""
     _d2 = _P[D_2]
@@ -850,7 +850,7 @@ def launch_state(_x, _Y, _h, _P, _out):
     _out[1] = 4.0*math.pi*_d64*(_d6*(_d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*y0_0) + 0.5*_d5*y0_0*abs(y0_0) + 0.25*_d63*drive_ratio/math.pi + brake_force) + y0_1)/drive_ratio
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('A_eff',) of mode launch (eq. 14)."""
     _d11 = _P[D_11]
@@ -895,7 +895,7 @@ def launch_inputs(_x, _Y, _h, _P, _out):
     _out[0] = -4.0*math.pi*_d68*(_d11*(_c3*_d8*(1 - _c5**2) + _c7*v*(0.0 if v == 0 else math.copysign(1, v)) + _c8)*(_c3*_c6 + _c4*_d2 + _c8*v - _d66*drive_ratio*(0.25*_d20*p_i/math.pi + _d65) + brake_force) - _d6*road_grade_d1*(_c3*_d2 - _c4*_c6) - 0.0625*_d67*drive_ratio*p_i/math.pi**2 - y0_2)*((-0.707106781186547*_d30/(_c0 - 1.0)) if _c1 else (0.707106781186547/math.sqrt(-_d38*(((_d31) if _c2 else (_d33) if _c1 else (_c0**_d34)) - ((_d35) if _c2 else (_d36) if _c1 else (_c0**_d37))))))/drive_ratio
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_solve(_x, _Y, _h, _P, _out):
     """psi^-1 and the required inputs of mode launch at once: states ('v', 'p_i'), then inputs ('A_eff',), from eta and Y."""
     _d11 = _P[D_11]
@@ -951,7 +951,7 @@ def launch_solve(_x, _Y, _h, _P, _out):
     _out[2] = -_c0*_c11*_d68*(-_c1*_c9*_d70 + _d11*(_c8 - _d66*drive_ratio*(1.0*_c10*_d69 + _d65))*(_c3*_d8*(1 - _c4**2) + _c6*y0_0*(0.0 if y0_0 == 0 else math.copysign(1, y0_0)) + _c7) - _d6*road_grade_d1*(-_c2*_c5 + _c3*_d2) - y0_2)*((-0.707106781186547*_d30/(_c13 - 1.0)) if _c14 else (0.707106781186547/math.sqrt(-_d38*(((_d31) if _c15 else (_d33) if _c14 else (_c13**_d34)) - ((_d35) if _c15 else (_d36) if _c14 else (_c13**_d37))))))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('theta_d',) in mode launch (eq. 16)."""
     _d20 = _P[D_20]
@@ -965,7 +965,7 @@ def launch_eta_rate(_x, _Y, _h, _P, _out):
     _out[0] = _d72*(drive_ratio*driveline_efficiency*(0.25*_d20*p_i/math.pi + _d65) - driveshaft_stiffness*theta_d)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode launch."""
     _d2 = _P[D_2]
@@ -985,7 +985,7 @@ def launch_xi(_x, _Y, _h, _P, _out):
     _out[1] = -_d6*(_d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*v) + 0.5*_d5*v*abs(v) - _d66*drive_ratio*(0.25*_d20*p_i/math.pi + _d65) + brake_force)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_beta_det(_x, _Y, _h, _P):
     """det beta of mode launch."""
     _d29 = _P[D_29]
@@ -1008,7 +1008,7 @@ def launch_beta_det(_x, _Y, _h, _P):
     return float(0.25*_d73*drive_ratio*((-1.4142135623731*_d43*(_c0 - 1.0)) if _c1 else (1.4142135623731*math.sqrt(-_d38*(((_d31) if _c2 else (_d33) if _c1 else (_c0**_d34)) - ((_d35) if _c2 else (_d36) if _c1 else (_c0**_d37))))))/math.pi)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def launch_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode launch, row by row."""
     _d74 = _P[D_74]
@@ -1018,14 +1018,14 @@ def launch_zd_jacobian(_x, _Y, _h, _P, _out):
 MODES['launch'] = {'relative_degree': (2,), 'eta': ('theta_d',), 'free': ('A_eff',), 'held': ('brake_force', 'drive_ratio', 'omega_e', 'road_grade', 'road_grade_d1'), 'solved': ('v', 'p_i')}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_state(_x, _Y, _h, _P, _out):
     """psi^-1 of mode coast: states ('v',) from eta and Y."""
     y0_0 = _Y[0, 0]
     _out[0] = y0_0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('brake_force',) of mode coast (eq. 14)."""
     _d2 = _P[D_2]
@@ -1045,7 +1045,7 @@ def coast_inputs(_x, _Y, _h, _P, _out):
     _out[0] = _d46*(_d6*(_d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*v) + 0.5*_d5*v*abs(v) - _d66*drive_ratio*(0.25*_d20*p_i/math.pi + _d65)) + y0_1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_solve(_x, _Y, _h, _P, _out):
     """psi^-1 and the required inputs of mode coast at once: states ('v',), then inputs ('brake_force',), from eta and Y."""
     _d2 = _P[D_2]
@@ -1066,7 +1066,7 @@ def coast_solve(_x, _Y, _h, _P, _out):
     _out[1] = _d46*(_d6*(_d2*math.sin(road_grade) + _d4*math.cos(road_grade)*math.tanh(_d3*y0_0) + 0.5*_d5*y0_0*abs(y0_0) - _d66*drive_ratio*(0.25*_d20*p_i/math.pi + _d65)) + y0_1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('theta_d', 'p_i') in mode coast (eq. 16)."""
     A_eff = _h[H_A_eff]
@@ -1100,21 +1100,21 @@ def coast_eta_rate(_x, _Y, _h, _P, _out):
     _out[1] = _d49*(A_eff*_d47*((-1.4142135623731*_d43*(_c1 - 1.0)) if _c2 else (1.4142135623731*math.sqrt(-_d38*(((_d31) if _c3 else (_d33) if _c2 else (_c1**_d34)) - ((_d35) if _c3 else (_d36) if _c2 else (_c1**_d37)))))) - _c0*_d75)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode coast."""
     v = _x[X_v]
     _out[0] = v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_beta_det(_x, _Y, _h, _P):
     """det beta of mode coast."""
     _d50 = _P[D_50]
     return float(_d50)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def coast_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode coast, row by row."""
     A_eff = _h[H_A_eff]
@@ -1152,7 +1152,7 @@ def coast_zd_jacobian(_x, _Y, _h, _P, _out):
 MODES['coast'] = {'relative_degree': (1,), 'eta': ('theta_d', 'p_i'), 'free': ('brake_force',), 'held': ('A_eff', 'drive_ratio', 'omega_e', 'road_grade'), 'solved': ('v',)}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def solve(m, _x, _Y, _h, _P, _out):
     """solve of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -1165,7 +1165,7 @@ def solve(m, _x, _Y, _h, _P, _out):
         coast_solve(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def inputs(m, _x, _Y, _h, _P, _out):
     """inputs of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -1178,7 +1178,7 @@ def inputs(m, _x, _Y, _h, _P, _out):
         coast_inputs(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def eta_rate(m, _x, _Y, _h, _P, _out):
     """eta_rate of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -1191,7 +1191,7 @@ def eta_rate(m, _x, _Y, _h, _P, _out):
         coast_eta_rate(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def xi(m, _x, _Y, _h, _P, _out):
     """xi of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -1204,7 +1204,7 @@ def xi(m, _x, _Y, _h, _P, _out):
         coast_xi(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def zd_jacobian(m, _x, _Y, _h, _P, _out):
     """zd_jacobian of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:

@@ -96,7 +96,7 @@ D_26 = 63
 D_27 = 64
 
 
-@numba.njit(cache=True, error_model='numpy')
+@numba.njit(cache=True, _nrt=False, error_model='numpy')
 def derive(_P):
     """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_density = _P[P_air_density]
@@ -175,7 +175,7 @@ def derive(_P):
     _P[D_27] = -0.25*engine_displacement*(0.25*_c16**2*friction_mep_2 + 0.5*_c16*friction_mep_1 + _c4)/math.pi
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def rates_engaged(_x, _u, _P, _out):
     """dx/dt while moving, then the fuel flow, in engaged."""
     A_eff = _u[U_A_eff]
@@ -231,7 +231,7 @@ def rates_engaged(_x, _u, _P, _out):
     _out[2] = ((_c9) if (_c9 > idle_fuel_rate) else (idle_fuel_rate))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def fuel_rate_engaged(_x, _u, _P):
     """The fuel flow alone in engaged. [kg/s]"""
     _d0 = _P[D_0]
@@ -248,7 +248,7 @@ def fuel_rate_engaged(_x, _u, _P):
     return float(((_c1) if (_c1 > idle_fuel_rate) else (idle_fuel_rate)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def drive_force_engaged(_x, _u, _P):
     """Drive force from rest net of the road load in engaged. [N]"""
     _d27 = _P[D_27]
@@ -261,13 +261,13 @@ def drive_force_engaged(_x, _u, _P):
     return float(-_d5*math.sin(road_grade) + _d9*drive_ratio*(_d27 + 0.25*_d8*p_i/math.pi))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def switch_margin_engaged(_x, _u, _P):
     """engaged never switches by itself (-1)."""
     return float(-1.00000000000000)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def on_switch_engaged(_x, _P, _out):
     """The state as engaged switches (unchanged)."""
     p_i = _x[X_p_i]
@@ -276,7 +276,7 @@ def on_switch_engaged(_x, _P, _out):
     _out[1] = p_i
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def wheel_force(_v, _a, _grade, _P):
     """The force at the wheels for acceleration _a at speed _v on grade _grade (HybridRules.wheel_force). [N]"""
     _d10 = _P[D_10]
@@ -290,14 +290,14 @@ def wheel_force(_v, _a, _grade, _P):
     return float(_d11*math.cos(road_grade)*math.tanh(_d10*v) + 0.5*_d12*v*abs(v) + _d4*accel + _d5*math.sin(road_grade))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def rates(state, _x, _u, _P, _out):
     """rates_<name> of the driveline state with index ``state``."""
     if state == 0:
         rates_engaged(_x, _u, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def fuel_rate(state, _x, _u, _P):
     """fuel_rate_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -305,7 +305,7 @@ def fuel_rate(state, _x, _u, _P):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def drive_force(state, _x, _u, _P):
     """drive_force_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -313,7 +313,7 @@ def drive_force(state, _x, _u, _P):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def switch_margin(state, _x, _u, _P):
     """switch_margin_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -321,7 +321,7 @@ def switch_margin(state, _x, _u, _P):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def on_switch(state, _x, _P, _out):
     """on_switch_<name> of the driveline state with index ``state``."""
     if state == 0:
@@ -331,7 +331,7 @@ def on_switch(state, _x, _P, _out):
 # the kernel of invdyn.forward_kernel, verbatim
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _rk4(state, z, u, P, h, at_rest, k, out):
     """One RK4 step of z over h into out; k: (4, N_STATES + 2) scratch. At rest the speed
     and its rate stay 0."""
@@ -354,7 +354,7 @@ def _rk4(state, z, u, P, h, at_rest, k, out):
         out[i] = z[i] + h / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _spectral_radius(state, z, u, P):
     """An upper bound of the largest |eigenvalue| of d(rates)/dx at z [1/s]: the Jacobian by
     forward differences, balanced (Osborne's diagonal scaling, three sweeps, which removes the
@@ -395,7 +395,7 @@ def _spectral_radius(state, z, u, P):
     return bound
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _held(state, z, u, P, brake_force):
     """Whether the brake holds the vehicle at rest in this state."""
     x = z[:N_STATES].copy()
@@ -403,7 +403,7 @@ def _held(state, z, u, P, brake_force):
     return drive_force(state, x, u, P) <= brake_force + RELEASE_MARGIN
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     """Whether an event has happened at z: a stop while moving, a release at rest, or the
     driveline's switch."""
@@ -415,7 +415,7 @@ def _fires(state, z, u, P, at_rest, can_switch, brake_force):
     return can_switch and switch_margin(state, z[:N_STATES], u, P) >= 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     """Advance z (in place) over h [s] with the inputs u held, from driveline state index
     ``state``; ``brake_force`` [N]: the brake input (the standstill hold); ``stop_at_switch``:
@@ -494,7 +494,7 @@ def advance(state, z, u, P, h, brake_force, max_substep, stop_at_switch):
     return state, stops, evals, substeps, t_switch
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def pid_controls(state, z, u, P, t, integral, neutral, cyc_t, cyc_v, driver, i_brake):
     """The PID driver's reading at time t [s] in the state z: (demand, A_eff, brake_force, speed
     error). ``integral`` [m]: the error's integral; ``neutral``: no gear engaged (the idle
@@ -527,7 +527,7 @@ def pid_controls(state, z, u, P, t, integral, neutral, cyc_t, cyc_v, driver, i_b
     return demand, area, brake, err
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_brake, neutral, max_substep):
     """Advance z (in place) over h [s] under the PID driver sampled every ``driver``'s control
     period: at each sample it reads the state (:func:`pid_controls`) and sets u[i_area] (A_eff)
@@ -560,7 +560,7 @@ def pid_advance(state, z, control, u, P, t0, h, cyc_t, cyc_v, driver, i_area, i_
 # the gear-change rule of invdyn.sp (HybridRules.compiled_rules), verbatim
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=True)
 def change_gear_rule(clutch, x, ratio_old, ratio_new, P, out):
     """The gear change of :func:`_change_gear` on arrays: ``clutch`` an index of
     :data:`~invdyn.modeldef.CLUTCH_STATES`, ``x`` the state, ratios [1] (0 = neutral), ``P`` the

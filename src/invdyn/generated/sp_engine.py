@@ -48,7 +48,7 @@ N_COUNTS = 6
 
 # the gear selector's rule, invdyn.sp.shift_rule, verbatim
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def shift_rule(gear, kmh, braking, wants_drive, stopping, n_gears, upshift, downshift, declutch, blocked):
     """The rule of :func:`select_gear` on plain numbers, written once: Python calls it through
     :func:`select_gear`, the compiled batch kernel (:mod:`invdyn.batch`) compiles it with numba.
@@ -78,7 +78,7 @@ def shift_rule(gear, kmh, braking, wants_drive, stopping, n_gears, upshift, down
 # the hybrid inverse of invdyn.engine, verbatim
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _phi123(z):
     """phi_1, phi_2, phi_3 of the exponential integrator: (e^z - 1) / z and the next two;
     their series sum_j z^j / (j + k)! to z^7 for |z| < 0.05 (truncation below 1e-15)."""
@@ -95,7 +95,7 @@ def _phi123(z):
     return em1 / z, (em1 - z) / (z * z), (em1 - z - 0.5 * z * z) / (z * z * z)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _phi12_times(A, w, u, n, out, M, T, E):
     """out = phi_1(A) w + phi_2(A) u for the n x n matrix A: the last column of the exponential
     of [[A, u, w], [0, 0, 1], [0, 0, 0]] by scaling and squaring with Taylor to degree 10
@@ -172,7 +172,7 @@ def _phi12_times(A, w, u, n, out, M, T, E):
         out[i] = E[i, n + 1] * out[i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _hermite5(s, h, f0, d0, c0, f1, d1, c1):
     """Quintic Hermite at fraction s of an interval of length h from the values, first and
     second derivatives at both ends."""
@@ -185,7 +185,7 @@ def _hermite5(s, h, f0, d0, c0, f1, d1, c1):
             + (-4.0 * s3 + 7.0 * s4 - 3.0 * s5) * h * d1 + (10.0 * s3 - 15.0 * s4 + 6.0 * s5) * f1)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _hermite3(s, h, f0, d0, f1, d1):
     """Cubic Hermite at fraction s of an interval of length h from the values and first
     derivatives at both ends."""
@@ -195,7 +195,7 @@ def _hermite3(s, h, f0, d0, f1, d1):
         + (s3 - s2) * h * d1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _signal(t, dt, A, order, out):
     """out[j] = the j-th derivative at time t (j <= order) of a signal given on the grid with
     its derivatives (A[j, k] at t_k = k dt); exact at grid points, between them quintic
@@ -218,7 +218,7 @@ def _signal(t, dt, A, order, out):
             out[j] = _hermite3(s, dt, A[j, k], A[j + 1, k], A[j, k + 1], A[j + 1, k + 1])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _smooth(x, order, ST):
     """The order-th derivative of the driver's smooth step S from 1 at x = 0 to 0 at x = 1
     (invdyn.driver.smooth_step_down), from its table ST[order, j] at x = j / (columns - 1)."""
@@ -232,7 +232,7 @@ def _smooth(x, order, ST):
     return _hermite3(u - j, 1.0 / m, ST[order, j], ST[order + 1, j], ST[order, j + 1], ST[order + 1, j + 1])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _add_blend(t, B, ST, order, y):
     """Add the blend B (on, t0, T, number of coefficients, coefficients) and its derivatives up
     to ``order`` at time t to y: e(t) = p(s) S(s / T), s = t - t0, p(s) = sum_j c_j s^j / j!."""
@@ -262,15 +262,16 @@ def _add_blend(t, B, ST, order, y):
         y[o] += e
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _ref(t, order, dt, VD, ST, K):
     """The reference y = v_d + blend and its derivatives up to ``order`` at t, into K[0]."""
     y = K[0]
     _signal(t, dt, VD, order, y)
-    _add_blend(t, K[4], ST, order, y)
+    if K[4, 0] != 0.0:                  # a blend is on (tested here: a call costs its array views)
+        _add_blend(t, K[4], ST, order, y)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _hold(area, brake, ratio, t, dt, G, K):
     """The held values at t into K[1]: throttle area [m2], brake force [N], drive ratio, the
     road grade [rad] and its time derivatives."""
@@ -280,25 +281,31 @@ def _hold(area, brake, ratio, t, dt, G, K):
     h[inv.H_brake_force] = brake
     h[inv.H_drive_ratio] = ratio
     ng = GRADE_AT.shape[0]
+    if G.shape[1] == 1:                 # a constant grade (a level road): one column
+        for j in range(ng):
+            h[GRADE_AT[j]] = G[j, 0]
+        return
     _signal(t, dt, G, ng - 1, W)
     for j in range(ng):
         h[GRADE_AT[j]] = W[j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _grade(t, dt, G, K):
     """The road grade at t. [rad]"""
+    if G.shape[1] == 1:
+        return G[0, 0]
     W = K[3]
     _signal(t, dt, G, 0, W)
     return W[0]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _reference(c, t, order):
     _ref(t, order, c[0], c[3], c[5], c[6])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _solve_on(m, t, x, ratio, area, dt, P, VD, G, ST, K):
     """Mode m at t on the reference, its eta taken from x: psi^-1 into x, the free input
     returned. A throttle mode holds the brake released, a brake mode the throttle at ``area``."""
@@ -312,12 +319,12 @@ def _solve_on(m, t, x, ratio, area, dt, P, VD, G, ST, K):
     return O[ns]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _solve(c, m, t, x, ratio, area):
     return _solve_on(m, t, x, ratio, area, c[0], c[1], c[3], c[4], c[5], c[6])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _brake_force(c, m, t, x, ratio, area):
     """The brake force that brake mode m requires of the state x at t on the reference, the
     vehicle held at rest both ways: the dry-friction brake holds it against a force either way. [N]"""
@@ -329,7 +336,7 @@ def _brake_force(c, m, t, x, ratio, area):
     return abs(O[0]) if K[0, 0] <= 0.0 else O[0]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _xi(c, m, x, ratio, area, t, out):
     """The output derivatives that the state x implies in mode m, into out[:r] (r: the mode's
     relative degree); a vehicle at rest that its equations would roll back stays at rest."""
@@ -347,7 +354,7 @@ def _xi(c, m, x, ratio, area, t, out):
             out[j] = 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _margin_on(clutch, x, ratio, brake, t, dt, Pf, G, K, U):
     """The switch margin of the clutch state (a lock-up or a slip where it rises through 0);
     -1 where it never switches by itself."""
@@ -361,12 +368,12 @@ def _margin_on(clutch, x, ratio, brake, t, dt, Pf, G, K, U):
     return fwd.switch_margin(d, x, U, Pf)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _margin(c, clutch, x, ratio, brake, t, U):
     return _margin_on(clutch, x, ratio, brake, t, c[0], c[2], c[4], c[6], U)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _blend_to(c, ev, t0, match, nc):
     """Make the reference pass through the output derivatives match[:nc] at t0, then return
     onto v_d over the rejoin time (no blend where they are v_d's to TINY)."""
@@ -388,14 +395,14 @@ def _blend_to(c, ev, t0, match, nc):
     _note(ev, 3, t0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _start_blend(c, ev, t0, m, x, ratio, area, match):
     """Blend from the output derivatives that x implies in mode m at t0 (match: scratch)."""
     _xi(c, m, x, ratio, area, t0, match)
     _blend_to(c, ev, t0, match, inv.MODE_R[m])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _note(ev, kind, t):
     """Record an event: 1 a lock-up, 2 a slip, 3 a blend's start (a rejoin)."""
     events, counts = ev
@@ -405,7 +412,7 @@ def _note(ev, kind, t):
         counts[4] += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _save_blend(c, ev, Bold):
     B = c[6][4]
     for i in range(B.shape[0]):
@@ -414,7 +421,7 @@ def _save_blend(c, ev, Bold):
     Bold[B.shape[0] + 1] = ev[1][4]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _restore_blend(c, ev, Bold):
     """Undo a blend started for a rejoin that was refused (and its records)."""
     B = c[6][4]
@@ -424,7 +431,7 @@ def _restore_blend(c, ev, Bold):
     ev[1][4] = int(Bold[B.shape[0] + 1])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _hold_idle(x, clutch, omega_idle):
     """The states the idle controller holds in this clutch state, at idle."""
     for i in range(N_STATES):
@@ -432,7 +439,7 @@ def _hold_idle(x, clutch, omega_idle):
             x[i] = omega_idle
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _switch_clutch(c, ev, clutch, x, t, xt):
     """The driveline's own switch at t (a lock-up, or the clutch starting to slip): the state
     reset by its ``on_switch``; returns the new clutch state."""
@@ -445,26 +452,26 @@ def _switch_clutch(c, ev, clutch, x, t, xt):
     return new
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _closed_area(clutch, a_min, A_idle):
     """The closed throttle: its minimum with the clutch locked, the idle area where the idle
     controller holds the engine (slipping, open)."""
     return a_min if clutch == LOCKED else A_idle
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _above_wide_open(x, A, lim):
     """More than the wide-open throttle can give: A above its maximum, or a manifold pressure
     at or above ambient (no throttle reaches it; the formula's A turns negative)."""
     return A > lim[1] * (1.0 + 1e-9) or x[X_P_I] >= lim[2]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _below_closed(clutch, A, lim):
     return A < _closed_area(clutch, lim[0], lim[3]) * (1.0 - AT_CLOSED)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _throttle_bad(c, clutch, x, A, ratio, lim, t, U):
     """Why the throttle phase cannot go on at the state x with throttle A: 0 it can, 1 below
     closed, 2 above wide open (or the manifold at ambient), 3 the clutch switches."""
@@ -477,7 +484,7 @@ def _throttle_bad(c, clutch, x, A, ratio, lim, t, U):
     return 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _affine_on(m, t, x, ratio, eta0, dt, P, VD, G, ST, K):
     """(J, b) of the throttle mode's affine zero dynamics eta' = J eta + b along the reference
     at t (x: scratch; its eta is set to eta0)."""
@@ -491,12 +498,12 @@ def _affine_on(m, t, x, ratio, eta0, dt, P, VD, G, ST, K):
     return O[0], s - O[0] * eta0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _affine(c, m, t, x, ratio, eta0):
     return _affine_on(m, t, x, ratio, eta0, c[0], c[1], c[3], c[4], c[5], c[6])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _throttle_step(m, t0, b0, t1, x, xm, ratio, dt, P, VD, G, ST, K):
     """The throttle path over one part [t0, t1] from the state x at t0 (b0: the zero dynamics'
     forcing there): the states at t1 into x and at the midpoint into xm. Exponential steps
@@ -525,14 +532,14 @@ def _throttle_step(m, t0, b0, t1, x, xm, ratio, dt, P, VD, G, ST, K):
     return A1, Am, b1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _exponential(z, tau, eta0, b0, c1, c2):
     """eta(tau) of eta' = J eta + b0 + c1 s + c2 s^2 from eta0, z = J tau."""
     p1, p2, p3 = _phi123(z)
     return math.exp(z) * eta0 + tau * p1 * b0 + tau * tau * p2 * c1 + 2.0 * tau**3 * p3 * c2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _throttle_start(c, m, t, x, ratio, xt):
     """The throttle mode at t from x's eta: psi^-1 into x; returns (the throttle, the zero
     dynamics' forcing there)."""
@@ -544,7 +551,7 @@ def _throttle_start(c, m, t, x, ratio, xt):
     return A, b
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, counts, A0, b0):
     """The throttle phase from the state x at t0 (psi^-1 there, throttle A0, forcing b0)
     towards t1. Returns (the time it ends, why: 0 at t1, else as _throttle_bad; the throttle
@@ -582,38 +589,42 @@ def _throttle_part(c, ev, t0, t1, x, clutch, ratio, lim, integ, k0, xt, xs, U, c
     return hi, why, A1, b1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _copy(src, dst):
     for i in range(src.shape[0]):
         dst[i] = src[i]
 
 
-@numba.njit(cache=True)
-def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
+@numba.njit(cache=True, _nrt=False)
+def _rosenbrock(c, m, t0, hs, x, ratio, area, S, solved):
     """One exponential Rosenbrock step of brake mode m's zero dynamics eta' = s(t, eta) from
     the state x at t0 over hs: eta + hs phi_1(hs J) s + hs^2 phi_2(hs J) s_t, with J = ds/deta
     and s_t = ds/dt (a difference over the step at eta(t0)) at the start: exact for dynamics
-    linear in eta and in t, second order for any stiffness (the driveshaft's modes)."""
+    linear in eta and in t, second order for any stiffness (the driveshaft's modes).
+    ``solved``: x is psi^-1's at t0 and the workspace holds t0's reference and held values
+    (_brake_state there was the last to solve), so that solve is not repeated."""
     dt, P, VD, G, ST, K = c[0], c[1], c[3], c[4], c[5], c[6]
     J, f, g, M, T, E, f1 = S
     ne = inv.MODE_N_ETA[m]
     O = K[2]
-    _solve_on(m, t0 + hs, x, ratio, area, dt, P, VD, G, ST, K)
-    inv.eta_rate(m, x, K[0:1], K[1], P, O)
-    for i in range(ne):
-        f1[i] = O[i]
-    _solve_on(m, t0, x, ratio, area, dt, P, VD, G, ST, K)
+    if not solved:
+        _solve_on(m, t0, x, ratio, area, dt, P, VD, G, ST, K)
     inv.eta_rate(m, x, K[0:1], K[1], P, O)
     for i in range(ne):
         f[i] = O[i]
     inv.zd_jacobian(m, x, K[0:1], K[1], P, O)
-    if ne == 1:
-        p1, p2, _ = _phi123(O[0] * hs)
-        x[inv.MODE_ETA[m, 0]] += hs * p1 * f[0] + hs * p2 * (f1[0] - f[0])
-        return
     for i in range(ne):
         for j in range(ne):
             J[i, j] = O[i * ne + j] * hs
+    _solve_on(m, t0 + hs, x, ratio, area, dt, P, VD, G, ST, K)
+    inv.eta_rate(m, x, K[0:1], K[1], P, O)
+    for i in range(ne):
+        f1[i] = O[i]
+    if ne == 1:
+        p1, p2, _ = _phi123(J[0, 0])
+        x[inv.MODE_ETA[m, 0]] += hs * p1 * f[0] + hs * p2 * (f1[0] - f[0])
+        return
+    for i in range(ne):
         f1[i] = hs * (f1[i] - f[i])     # hs^2 s_t
         f[i] *= hs
     _phi12_times(J, f, f1, ne, g, M, T, E)
@@ -621,7 +632,7 @@ def _rosenbrock(c, m, t0, hs, x, ratio, area, S):
         x[inv.MODE_ETA[m, i]] += g[i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _brake_state(c, m, t, x, ratio, area, neutral, hold, clutch, U):
     """psi^-1 of brake mode m at t into x; returns (the brake force it reports [N]: held at
     rest both ways, in neutral at rest at least the holding force, never negative; whether
@@ -644,7 +655,7 @@ def _brake_state(c, m, t, x, ratio, area, neutral, hold, clutch, U):
     return reported, 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, counts, integ, k0, stop):
     """Brake mode m from x at t0 to t1 in nsub (even) sub-steps; the force's Simpson sum over
     them added to integ[1, k0]. With ``stop`` it ends at the first sub-step whose end no longer
@@ -654,7 +665,7 @@ def _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, 
     total = F0
     for i in range(nsub):
         ta = t0 + i * hs
-        _rosenbrock(c, m, ta, hs, x, ratio, area, S)
+        _rosenbrock(c, m, ta, hs, x, ratio, area, S, True)    # _brake_state solved at ta
         counts[1] += 1
         F, why = _brake_state(c, m, ta + hs, x, ratio, area, neutral, hold, clutch, U)
         if stop and why != 0:
@@ -664,13 +675,13 @@ def _brake_run(c, m, t0, t1, nsub, x, ratio, area, neutral, hold, clutch, U, S, 
     return -1, 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _even_substeps(substeps, span, dt):
     """Sub-steps over ``span`` [s] at ``substeps`` per grid step, even (Simpson) and at least 2."""
     return 2 * max(1, int(math.ceil(0.5 * substeps * span / dt - 1e-9)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0, xs, xt, U, S, counts):
     """The brake phase from the state x at t0 towards t1, the throttle closed (the idle area
     where the idle controller holds the engine), ``substeps`` sub-steps per grid step. Returns
@@ -691,12 +702,12 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     ta = t0 + i * hs
     _copy(xs, xt)                       # the state at the start of sub-step i
     for j in range(i):
-        _rosenbrock(c, m, t0 + j * hs, hs, xt, ratio, area, S)
+        _rosenbrock(c, m, t0 + j * hs, hs, xt, ratio, area, S, False)
     lo, hi = 0.0, 1.0
     for _ in range(BISECTIONS):
         mid = 0.5 * (lo + hi)
         _copy(xt, x)
-        _rosenbrock(c, m, ta, mid * hs, x, ratio, area, S)
+        _rosenbrock(c, m, ta, mid * hs, x, ratio, area, S, False)
         if _brake_state(c, m, ta + mid * hs, x, ratio, area, neutral, hold, clutch, U)[1] != 0:
             hi = mid
         else:
@@ -710,7 +721,7 @@ def _brake_part(c, ev, t0, t1, x, clutch, gear, ratio, lim, substeps, integ, k0,
     return t_end, why
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _clamped_part(c, t0, t1, x, clutch, area, ratio, omega_idle, integ, k0, U, Z, counts):
     """The model run forward from x at t0 to t1 with the throttle clamped at ``area`` and the
     brake off (fwd.advance, the forward FMU's step), up to the driveline's own switch if one
@@ -737,7 +748,7 @@ def _clamped_part(c, t0, t1, x, clutch, area, ratio, omega_idle, integ, k0, U, Z
     return t0 + t_switch, CLUTCH_OF[end]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _output_rate(c, m, x, ratio, area, t, xi, out):
     """out[:r + 1] = xi and the y^(r) that the throttle ``area`` gives from x (the inverse is
     affine in it)."""
@@ -758,7 +769,7 @@ def _output_rate(c, m, x, ratio, area, t, xi, out):
     out[r] = (area - a0) / (a1 - a0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt):
     """The test of a rejoin at grid point k (the blend set): the throttle path from x
     along the reference over the rejoin time, at the grid points and the step midpoints.
@@ -791,7 +802,7 @@ def _path_in_range(c, k, n, x, clutch, ratio, low, lim, xs, xt):
     return t_above, t_below, depart
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _blend_value(c, t):
     """The blend's value at t [m/s]."""
     W = c[6][3]
@@ -800,7 +811,7 @@ def _blend_value(c, t):
     return W[0]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, Bold, match, max_departure):
     """Whether the throttle can take over at grid point k from a clamped phase: 0 it rejoins
     (the blend from the achieved state kept), 1 its path goes above wide open first, 2 below
@@ -833,7 +844,7 @@ def _rejoin(c, ev, k, n, x, clutch, ratio, low, lim, xs, xt, Bold, match, max_de
     return verdict
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _coasts(c, k, x, clutch, lim, prescribed, wants):
     """In neutral at grid point k: whether the vehicle must coast with the brake off: the cycle
     prescribes neutral where the driver wants drive, or the brake would have to push."""
@@ -843,54 +854,27 @@ def _coasts(c, k, x, clutch, lim, prescribed, wants):
     return _brake_force(c, BRAKE_MODE[clutch], k * c[0], x, 0.0, area) < -RELEASE
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def _ratio(ratios, gear):
     """The total drive ratio of a gear; 0 in neutral."""
     return ratios[gear - 1] if gear > 0 else 0.0
 
 
-@numba.njit(cache=True)
-def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, wants, stopping, rejoin_time,
-             substeps, max_departure, trace, X_out, integ, events, counts):
-    """The hybrid inverse of one parameter set on the grid t_k = k dt.
-
-    ``P``, ``Pf``: the inverse and forward modules' parameter rows; ``ratios``: the total drive
-    ratio of each gear; ``ups``, ``downs``: the shift speeds [km/h]; ``ng``: gears; ``idle``:
-    (omega_idle [rad/s], p_idle [Pa], A_idle [m2]); ``x0``: the state at rest; ``VD``, ``G``:
-    the smoothed cycle [m/s] and road grade [rad] on the grid with their time derivatives (rows
-    0 .. R + 2); ``ST``: the smooth step's table (:func:`_smooth`); ``prescribed``: the cycle's
-    gear at each grid point, or empty for the selector; ``wants``, ``stopping``: the driver wants
-    drive, and brakes to a stop, at each grid point (:func:`invdyn.sp.select_gear`'s
-    ``wants_drive`` and ``stopping``); ``rejoin_time`` [s]; ``substeps``: brake
-    sub-steps per grid step; ``max_departure`` [m/s]: the farthest a blend from closed throttle
-    may take the reference from v_d (invdyn.inverse.MAX_REJOIN_DEPARTURE).
-
-    Writes ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid) and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
-    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: :data:`COUNTS` (blends,
-    exponential steps: throttle parts and brake sub-steps, two rate evaluations each; the forward
-    step's RK4 sub-steps; closed-throttle entries; events; the forward step's rate evaluations).
-    Returns (flag, fuel [kg], distance [m], largest |v - v_d| [m/s], clamped grid points, brake
-    grid points).
-    """
+@numba.njit(cache=True, _nrt=False)
+def _march(c, ev, ratios, ups, downs, ng, idle, lim, prescribed, wants, stopping, substeps, max_departure, trace,
+           X_out, integ, scratch):
+    """run_case's march along the grid, on its scratch (x: the state, starting at rest; xs,
+    xt: states; U: the forward inputs; Z: the forward step's state; S: the Rosenbrock step's;
+    Bold: a saved blend; match: output derivatives)."""
+    dt, P, Pf, VD, G, K = c[0], c[1], c[2], c[3], c[4], c[6]
+    events, counts = ev
+    x, xs, xt, U, Z, S, Bold, match = scratch
     n = VD.shape[1]
     ns = N_STATES
-    a_min, a_max = P[inv.P_throttle_area_min], P[inv.P_throttle_area_max]
-    lim = np.array([a_min, a_max, P[inv.P_ambient_pressure], idle[2], P[inv.P_brake_hold_force]])
+    a_min, a_max = lim[0], lim[1]
     declutch = P[inv.P_declutch_speed]
     omega_idle, A_idle = idle[0], idle[2]
-    x = x0.copy()
-    xs = np.empty(ns)
-    xt = np.empty(ns)
-    K = np.zeros((5, max(ns * ns + 2 * ns + 4, len(inv.HELD), 4 + R + 2)))
-    U = np.zeros(len(fwd.INPUTS))
-    Z = np.zeros(ns + 2)
-    S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 2, ns + 2)), np.zeros((ns + 2, ns + 2)),
-         np.zeros((ns + 2, ns + 2)), np.zeros(ns))
     B = K[4]
-    Bold = np.zeros(B.shape[0] + 2)
-    match = np.zeros(2 * R + 4)
-    c = (dt, P, Pf, VD, G, ST, K, rejoin_time)
-    ev = (events, counts)
     phase, gear, clutch = BRAKE, 0, OPEN
     engaged_at, left_gear, shifted_at = -1e300, -1, -1e300
     released_at = -1e300            # where the last brake phase handed over to the throttle
@@ -1073,7 +1057,7 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
         U[fwd.U_A_eff] = A_k
         U[fwd.U_brake_force] = F_k
         U[fwd.U_drive_ratio] = ratio
-        U[fwd.U_road_grade] = G[0, k]
+        U[fwd.U_road_grade] = _grade(tk, dt, G, K)
         f = fwd.fuel_rate(DRIVELINE_OF[clutch], x, U, Pf)
         if k > 0:
             fuel += 0.5 * (f + prev_f) * dt
@@ -1094,3 +1078,38 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
         for i in range(ns):
             X_out[i, k] = x[i]
     return flag, fuel, dist, dev, n_clamped, n_brake
+
+
+@numba.njit(cache=True, _nrt=True)
+def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed, wants, stopping, rejoin_time,
+             substeps, max_departure, trace, X_out, integ, events, counts):
+    """The hybrid inverse of one parameter set on the grid t_k = k dt.
+
+    ``P``, ``Pf``: the inverse and forward modules' parameter rows; ``ratios``: the total drive
+    ratio of each gear; ``ups``, ``downs``: the shift speeds [km/h]; ``ng``: gears; ``idle``:
+    (omega_idle [rad/s], p_idle [Pa], A_idle [m2]); ``x0``: the state at rest; ``VD``, ``G``:
+    the smoothed cycle [m/s] and road grade [rad] on the grid with their time derivatives (rows
+    0 .. R + 2); ``ST``: the smooth step's table (:func:`_smooth`); ``prescribed``: the cycle's
+    gear at each grid point, or empty for the selector; ``wants``, ``stopping``: the driver wants
+    drive, and brakes to a stop, at each grid point (:func:`invdyn.sp.select_gear`'s
+    ``wants_drive`` and ``stopping``); ``rejoin_time`` [s]; ``substeps``: brake
+    sub-steps per grid step; ``max_departure`` [m/s]: the farthest a blend from closed throttle
+    may take the reference from v_d (invdyn.inverse.MAX_REJOIN_DEPARTURE).
+
+    Writes ``trace`` (TRACE_ROWS x grid), ``X_out`` (states x grid) and ``integ`` (the integrals of A_eff and the brake force over the step from each grid
+    point); ``events`` (kind, time) rows (:func:`_note`); ``counts``: :data:`COUNTS` (blends,
+    exponential steps: throttle parts and brake sub-steps, two rate evaluations each; the forward
+    step's RK4 sub-steps; closed-throttle entries; events; the forward step's rate evaluations).
+    Returns (flag, fuel [kg], distance [m], largest |v - v_d| [m/s], clamped grid points, brake
+    grid points).
+    """
+    ns = N_STATES
+    lim = np.array([P[inv.P_throttle_area_min], P[inv.P_throttle_area_max], P[inv.P_ambient_pressure], idle[2],
+                    P[inv.P_brake_hold_force]])
+    K = np.zeros((5, max(ns * ns + 2 * ns + 4, len(inv.HELD), 4 + R + 2)))
+    S = (np.zeros((ns, ns)), np.zeros(ns), np.zeros(ns), np.zeros((ns + 2, ns + 2)), np.zeros((ns + 2, ns + 2)),
+         np.zeros((ns + 2, ns + 2)), np.zeros(ns))
+    scratch = (x0.copy(), np.empty(ns), np.empty(ns), np.zeros(len(fwd.INPUTS)), np.zeros(ns + 2), S,
+               np.zeros(K.shape[1] + 2), np.zeros(2 * R + 4))
+    return _march((dt, P, Pf, VD, G, ST, K, rejoin_time), (events, counts), ratios, ups, downs, ng, idle, lim,
+                  prescribed, wants, stopping, substeps, max_departure, trace, X_out, integ, scratch)

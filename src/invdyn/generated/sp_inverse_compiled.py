@@ -118,7 +118,7 @@ D_47 = 84
 D_48 = 85
 
 
-@numba.njit(cache=True, error_model='numpy')
+@numba.njit(cache=True, _nrt=False, error_model='numpy')
 def derive(_P):
     """Fill the derived parameters ``_P[D_<k>]`` from the parameters."""
     air_density = _P[P_air_density]
@@ -240,7 +240,7 @@ def derive(_P):
     _P[D_48] = _c17*_c40
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_state(_x, _Y, _h, _P, _out):
     """psi^-1 of mode traction: states ('v', 'p_i') from eta and Y."""
     _d0 = _P[D_0]
@@ -272,7 +272,7 @@ def traction_state(_x, _Y, _h, _P, _out):
     _out[1] = 4.0*math.pi*_c3*_d12*(y0_1 + (0.25*_d11*drive_ratio*(_c4**2*friction_mep_2 + _c4*friction_mep_1 + _d10)/math.pi + _d5*math.sin(road_grade) + _d7*math.cos(road_grade)*math.tanh(_d6*y0_0) + 0.5*_d8*y0_0*abs(y0_0) + brake_force)/_c3)/drive_ratio
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('A_eff',) of mode traction (eq. 14)."""
     _d0 = _P[D_0]
@@ -338,7 +338,7 @@ def traction_inputs(_x, _Y, _h, _P, _out):
     _out[0] = 4.0*math.pi*_c8*_d27*(0.0625*_c16*_c17*_d16*drive_ratio*p_i/math.pi**2 + _c16*road_grade_d1*(_c12*_d5 - _c13*_c15) - _c21*(_c12*_d13*(1 - _c14**2) - _c16*_c21*_c5*_c7*_d0*drive_ratio**3*(-_c2/_c3 + 1) + _c18*v*(0.0 if v == 0 else math.copysign(1, v)) + _c19 + _c20*_c6*_d0*_d11*(1.0*_c17*friction_mep_2 + 0.5*friction_mep_1))/_c8**2 + y0_2)*((-0.707106781186547*_d18/(_c9 - 1.0)) if _c10 else (0.707106781186547/math.sqrt(-_d26*(((_d19) if _c11 else (_d21) if _c10 else (_c9**_d22)) - ((_d23) if _c11 else (_d24) if _c10 else (_c9**_d25))))))/drive_ratio
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_solve(_x, _Y, _h, _P, _out):
     """psi^-1 and the required inputs of mode traction at once: states ('v', 'p_i'), then inputs ('A_eff',), from eta and Y."""
     _d0 = _P[D_0]
@@ -414,7 +414,7 @@ def traction_solve(_x, _Y, _h, _P, _out):
     _out[2] = _c21*_c23*_d27*(_c10*_c11*_c20*_d29 - _c25*(_c11*_c6*_d0*_d11*(1.0*_c10*friction_mep_2 + 0.5*friction_mep_1) + _c14*_d13*(1 - _c15**2) + _c17*y0_0*(0.0 if y0_0 == 0 else math.copysign(1, y0_0)) + _c18 - _c25*_c5*_c7*_c9*_d0*drive_ratio**3*(-_c2/_c3 + 1))/_c8**2 + _c9*road_grade_d1*(-_c13*_c16 + _c14*_d5) + y0_2)*((-0.707106781186547*_d18/(_c26 - 1.0)) if _c27 else (0.707106781186547/math.sqrt(-_d26*(((_d19) if _c28 else (_d21) if _c27 else (_c26**_d22)) - ((_d23) if _c28 else (_d24) if _c27 else (_c26**_d25))))))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode traction."""
     _d0 = _P[D_0]
@@ -446,7 +446,7 @@ def traction_xi(_x, _Y, _h, _P, _out):
     _out[1] = -(-0.25*_d15*drive_ratio*(_d14*p_i - engine_displacement*(_c3**2*friction_mep_2 + _c3*friction_mep_1 + _d10))/math.pi + _d5*math.sin(road_grade) + _d7*math.cos(road_grade)*math.tanh(_d6*v) + 0.5*_d8*v*abs(v) + brake_force)/(0.5*_d3*drive_ratio**2*(_c1/_c2 + 1) + _d4)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def traction_beta_det(_x, _Y, _h, _P):
     """det beta of mode traction."""
     _d0 = _P[D_0]
@@ -479,14 +479,14 @@ def traction_beta_det(_x, _Y, _h, _P):
 MODES['traction'] = {'relative_degree': (2,), 'eta': (), 'free': ('A_eff',), 'held': ('brake_force', 'drive_ratio', 'road_grade', 'road_grade_d1'), 'solved': ('v', 'p_i')}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_state(_x, _Y, _h, _P, _out):
     """psi^-1 of mode braking: states ('v',) from eta and Y."""
     y0_0 = _Y[0, 0]
     _out[0] = y0_0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_inputs(_x, _Y, _h, _P, _out):
     """Required inputs ('brake_force',) of mode braking (eq. 14)."""
     _d0 = _P[D_0]
@@ -519,7 +519,7 @@ def braking_inputs(_x, _Y, _h, _P, _out):
     _out[0] = -(_c3 - _d33)*(y0_1 + (-0.25*_d15*drive_ratio*(_d14*p_i - engine_displacement*(_c4**2*friction_mep_2 + _c4*friction_mep_1 + _d10))/math.pi + _d5*math.sin(road_grade) + _d7*math.cos(road_grade)*math.tanh(_d6*v) + 0.5*_d8*v*abs(v))/(_c3 + _d4))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_solve(_x, _Y, _h, _P, _out):
     """psi^-1 and the required inputs of mode braking at once: states ('v',), then inputs ('brake_force',), from eta and Y."""
     _d0 = _P[D_0]
@@ -553,7 +553,7 @@ def braking_solve(_x, _Y, _h, _P, _out):
     _out[1] = -(_c3 - _d33)*(y0_1 + (-0.25*_d15*drive_ratio*(_d14*p_i - engine_displacement*(_c4**2*friction_mep_2 + _c4*friction_mep_1 + _d10))/math.pi + _d5*math.sin(road_grade) + _d7*math.cos(road_grade)*math.tanh(_d6*y0_0) + 0.5*_d8*y0_0*abs(y0_0))/(_c3 + _d4))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_eta_rate(_x, _Y, _h, _P, _out):
     """Rates of eta = ('p_i',) in mode braking (eq. 16)."""
     A_eff = _h[H_A_eff]
@@ -585,14 +585,14 @@ def braking_eta_rate(_x, _Y, _h, _P, _out):
     _out[0] = _d36*(A_eff*_d34*((-1.4142135623731*_d31*(_c1 - 1.0)) if _c2 else (1.4142135623731*math.sqrt(-_d26*(((_d19) if _c3 else (_d21) if _c2 else (_c1**_d22)) - ((_d23) if _c3 else (_d24) if _c2 else (_c1**_d25)))))) - 0.25*_d35*p_i*(0.5*_c0 + _d9 + 0.5*math.sqrt(_d2 + (_c0 + _d1)**2))/math.pi)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_xi(_x, _Y, _h, _P, _out):
     """Output derivatives xi that a state implies in mode braking."""
     v = _x[X_v]
     _out[0] = v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_beta_det(_x, _Y, _h, _P):
     """det beta of mode braking."""
     _d0 = _P[D_0]
@@ -606,7 +606,7 @@ def braking_beta_det(_x, _Y, _h, _P):
     return float(-1/(0.5*_d3*drive_ratio**2*(_c0/math.sqrt(_c0**2 + _d2) + 1) + _d4))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def braking_zd_jacobian(_x, _Y, _h, _P, _out):
     """ds/deta of mode braking, row by row."""
     A_eff = _h[H_A_eff]
@@ -647,7 +647,7 @@ def braking_zd_jacobian(_x, _Y, _h, _P, _out):
 MODES['braking'] = {'relative_degree': (1,), 'eta': ('p_i',), 'free': ('brake_force',), 'held': ('A_eff', 'drive_ratio', 'road_grade'), 'solved': ('v',)}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def solve(m, _x, _Y, _h, _P, _out):
     """solve of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -656,7 +656,7 @@ def solve(m, _x, _Y, _h, _P, _out):
         braking_solve(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def inputs(m, _x, _Y, _h, _P, _out):
     """inputs of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -665,14 +665,14 @@ def inputs(m, _x, _Y, _h, _P, _out):
         braking_inputs(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def eta_rate(m, _x, _Y, _h, _P, _out):
     """eta_rate of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 1:
         braking_eta_rate(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def xi(m, _x, _Y, _h, _P, _out):
     """xi of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 0:
@@ -681,7 +681,7 @@ def xi(m, _x, _Y, _h, _P, _out):
         braking_xi(_x, _Y, _h, _P, _out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)
 def zd_jacobian(m, _x, _Y, _h, _P, _out):
     """zd_jacobian of the mode with index ``m`` (``MODE_NAMES``)."""
     if m == 1:
