@@ -518,13 +518,15 @@ def generate_engine_source(model: ModelDefinition) -> str:
               f"STOP_SPEED = {_sp.STOP_SPEED!r}\n", f"SHORTEST_NEUTRAL = {_sp.SHORTEST_NEUTRAL!r}\n",
               f"SHORTEST_GEAR_HOLD = {_sp.SHORTEST_GEAR_HOLD!r}\n"]
     for name in ("THROTTLE", "BRAKE", "SATURATED", "CLOSED", "RELEASE", "TINY", "AT_CLOSED", "AT_REST",
-                 "CLAMPED_SUBSTEP", "BISECTIONS", "MAX_VISITS", "OK", "FAILED", "INV_FACTORIAL", "N_TRACE", "N_COUNTS"):
+                 "CLAMPED_SUBSTEP", "BISECTIONS", "MAX_VISITS", "MAX_EVENTS", "OK", "FAILED", "INV_FACTORIAL", "N_TRACE",
+                 "N_COUNTS"):
         parts.append(f"{name} = {getattr(engine, name)!r}\n")
     parts.append(f"\n\n# the gear selector's rule, invdyn.sp.shift_rule, verbatim\n\n@numba.njit({NO_RUNTIME})\n"
                  + inspect.getsource(_sp.shift_rule))
     parts.append("\n\n# the hybrid inverse of invdyn.engine, verbatim\n")
     for fn in engine.ENGINE:
-        flags = RUNTIME if fn is engine.run_case else NO_RUNTIME      # run_case allocates the scratch
+        # run_case allocates the scratch, run_cases each case's traces
+        flags = {engine.run_case: RUNTIME, engine.run_cases: RUNTIME + ", parallel=True"}.get(fn, NO_RUNTIME)
         parts.append(f"\n\n@numba.njit({flags})\n" + inspect.getsource(fn))
     return "".join(parts)
 

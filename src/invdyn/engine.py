@@ -1083,10 +1083,49 @@ def _march(c, ev, ratios, ups, downs, ng, idle, lim, prescribed, wants, stopping
     return flag, fuel, dist, dev, n_clamped, n_brake
 
 
+#: columns of run_cases' per-case figures
+CASE_FIGURES = ("flag", "fuel", "distance", "deviation", "cycle_deviation", "band_excess", "clamped_points",
+                "brake_points")
+
+
+def run_cases(PP, PF, RATIOS, UPS, DOWNS, NG, IDLE, X0, dt, VD, G, ST, prescribed, WANTS, STOPPING, rejoin_time,
+              substeps, max_departure, vc, lower, upper, figures):
+    """run_case for a batch of parameter sets on one grid, in parallel: case i from row i of
+    every capitalised array (the gear arrays padded to the most gears), its figures into
+    figures[i] (CASE_FIGURES: the flag, fuel [kg], distance [m], the largest |v - v_d| and
+    |v - vc| (vc: the cycle's speed on the grid) [m/s], the largest distance beyond the
+    tolerance band [lower, upper] [m/s], the clamped and the brake grid points). Each case's
+    traces live only while it runs."""
+    n = VD.shape[1]
+    for i in numba.prange(PP.shape[0]):
+        trace = np.zeros((N_TRACE, n))
+        X = np.zeros((N_STATES, n))
+        integ = np.zeros((2, n))
+        events = np.zeros((MAX_EVENTS, 2))
+        counts = np.zeros(N_COUNTS, dtype=np.int64)
+        flag, fuel, dist, dev, n_clamped, n_brake = run_case(
+            PP[i], PF[i], RATIOS[i], UPS[i], DOWNS[i], NG[i], IDLE[i], X0[i], dt, VD, G, ST, prescribed, WANTS[i],
+            STOPPING[i], rejoin_time, substeps, max_departure, trace, X, integ, events, counts)
+        dev_c = 0.0
+        excess = 0.0
+        for k in range(n):
+            v = X[X_V, k]
+            dev_c = max(dev_c, abs(v - vc[k]))
+            excess = max(excess, lower[k] - v, v - upper[k])
+        figures[i, 0] = flag
+        figures[i, 1] = fuel
+        figures[i, 2] = dist
+        figures[i, 3] = dev
+        figures[i, 4] = dev_c
+        figures[i, 5] = excess
+        figures[i, 6] = n_clamped
+        figures[i, 7] = n_brake
+
+
 #: the engine's functions, in the order codegen writes them
 ENGINE = (_phi123, _phi12_times, _hermite5, _hermite3, _signal, _smooth, _add_blend, _ref, _hold, _grade,
           _reference, _solve_on, _solve, _brake_force, _xi, _margin_on, _margin, _blend_to, _start_blend, _note,
           _save_blend, _restore_blend, _hold_idle, _switch_clutch, _closed_area, _above_wide_open, _below_closed, _throttle_bad, _affine_on, _affine,
           _throttle_step, _exponential, _throttle_start, _throttle_part, _copy, _rosenbrock, _brake_state,
           _brake_run, _even_substeps, _brake_part, _clamped_part, _output_rate, _path_in_range, _blend_value, _rejoin, _coasts, _ratio,
-          _march, run_case)
+          _march, run_case, run_cases)

@@ -41,19 +41,21 @@ from __future__ import annotations
 
 import importlib
 import time as _time
+from dataclasses import dataclass
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 from . import sp
 from .cycles import Cycle, rest_notes, with_rest_at_ends
 from .driver import MAX_ORDER, ImplicitDriver, smooth_step_down, smoothed_grade
-from .engine import CLOSED, COUNTS, MAX_EVENTS, OK, SATURATED, TRACE_ROWS
+from .engine import CASE_FIGURES, CLOSED, COUNTS, MAX_EVENTS, OK, SATURATED, TRACE_ROWS
 from .forward_kernel import param_vector
 from .hybrid import rules_for
 from .modeldef import CLUTCH_STATES
-from .results import Interval, SimulationResult
-from .tracking import band_report, tolerance_band
+from .results import Interval, SimulationResult, fuel_per_100km
+from .tracking import EXCESS_EPS, band_report, tolerance_band
 
 #: columns of the smooth step's table (engine._smooth: cubic Hermite between them; error about
 #: h^4 |S^(k+4)| / 384: at 4001 columns measured up to 1.6e-9 of the third derivative's range,
@@ -103,6 +105,32 @@ class InverseGrid:
         self.ST = smooth_table(order)
 
 
+def _checked(rules, rejoin_time, substeps) -> float:
+    """The rejoin time [s] (default: the model's), after checking it and the sub-steps."""
+    rejoin_time = rules.rejoin_time if rejoin_time is None else float(rejoin_time)
+    if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
+        raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
+    if not (int(substeps) == substeps and substeps >= 2 and substeps % 2 == 0):
+        raise ValueError(f"substeps must be an even integer >= 2, got {substeps}")
+    return rejoin_time
+
+
+def _grid_for(cycle, a, dt, gen, grid):
+    if grid is None:
+        return InverseGrid(cycle, a, dt, gen.R)
+    if grid.cycle is not cycle or grid.a != a or grid.dt != dt or grid.ST.shape[0] < gen.R + 2:
+        raise ValueError("grid was prepared for another cycle, a, dt or model")
+    return grid
+
+
+def _driver_wish(rules, grid, params):
+    """Where the driver wants drive (from v_d, not a blend: a blend is the vehicle's way back
+    onto v_d), and where he brakes to a stop; stopped, the brake holds the vehicle on any grade."""
+    vd, vd1 = grid.VD[0], grid.VD[1]
+    wants = rules.hybrid.wheel_force(vd, vd1, np.where(vd > sp.STOP_SPEED, grid.road_grade, 0.0), params) > 0.0
+    return wants, sp.brakes_to_a_stop(wants, vd, grid.dt)
+
+
 def _case_arrays(gen, rules, P):
     """The engine's arrays of one parameter set: the parameter rows of the inverse and forward
     modules, the total drive ratio and shift speeds [km/h] per gear, the idle point and the
@@ -140,23 +168,12 @@ def simulate_inverse(cycle: Cycle, params=None, *, a: float = 5.0, dt: float = 0
     rules = rules_for(params)
     model = rules.model
     gen = importlib.import_module(model.engine)
-    rejoin_time = rules.rejoin_time if rejoin_time is None else float(rejoin_time)
-    if not (np.isfinite(rejoin_time) and rejoin_time > 0.0):
-        raise ValueError(f"rejoin_time must be positive, got {rejoin_time}")
-    if not (int(substeps) == substeps and substeps >= 2 and substeps % 2 == 0):
-        raise ValueError(f"substeps must be an even integer >= 2, got {substeps}")
-    if grid is None:
-        grid = InverseGrid(cycle, a, dt, gen.R)
-    elif grid.cycle is not cycle or grid.a != a or grid.dt != dt or grid.ST.shape[0] < gen.R + 2:
-        raise ValueError("grid was prepared for another cycle, a, dt or model")
+    rejoin_time = _checked(rules, rejoin_time, substeps)
+    grid = _grid_for(cycle, a, dt, gen, grid)
     sp.check_prescribed_gears(grid.lead_cycle, params)
     pp, pf, ratios, ups, downs, idle, x0 = _case_arrays(gen, rules, params)
     n = len(grid.t)
-    # the driver's wish from v_d, not a blend (a blend is the vehicle's way back onto v_d), and
-    # whether he brakes to a stop; stopped, the brake holds the vehicle on any grade
-    vd, vd1 = grid.VD[0], grid.VD[1]
-    wants = rules.hybrid.wheel_force(vd, vd1, np.where(vd > sp.STOP_SPEED, grid.road_grade, 0.0), params) > 0.0
-    stopping = sp.brakes_to_a_stop(wants, vd, dt)
+    wants, stopping = _driver_wish(rules, grid, params)
     trace = np.zeros((len(TRACE_ROWS), n))
     X = np.zeros((gen.N_STATES, n))
     integ = np.zeros((2, n))
@@ -226,3 +243,103 @@ def saturation_intervals(t, deviation, clamped) -> list:
         return []
     runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
     return [Interval(float(t[r[0]]), float(t[r[-1]]), float(deviation[r].max())) for r in runs]
+
+
+@dataclass
+class BatchResult:
+    """Per-case figures of :func:`simulate_inverse_batch` (arrays over the cases; NaN where a
+    case has none, with its reason in ``errors``).
+
+    Attributes
+    ----------
+    fuel_mass : fuel burnt over the cycle [kg]
+    distance : distance travelled [m]
+    fuel_l_per_100km : fuel consumption [L/100 km]
+    max_deviation : largest |v - v_cycle| on the grid [m/s]
+    band_excess : largest distance beyond the cycle's tolerance band, 0 inside [m/s]
+    saturation_time : time with the throttle clamped (wide open, or closed with the brake off) [s]
+    brake_points : grid points in brake phases
+    errors : per case, None or the one-line reason it has no result
+    wall_time : seconds for the whole batch [s]
+    case_time : the batch's time shared out over its cases [s]
+    """
+
+    fuel_mass: np.ndarray
+    distance: np.ndarray
+    fuel_l_per_100km: np.ndarray
+    max_deviation: np.ndarray
+    band_excess: np.ndarray
+    saturation_time: np.ndarray
+    brake_points: np.ndarray
+    errors: list
+    wall_time: float
+    case_time: np.ndarray
+
+
+def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: float = 0.1,
+                           rejoin_time: float | None = None, substeps: int = 2,
+                           grid: InverseGrid | None = None) -> BatchResult:
+    """The inverse of many parameter sets of one power train over ``cycle``, the cases in
+    parallel on numba's threads (:func:`set_threads`): the figures of :func:`simulate_inverse`
+    without its traces, from the same compiled hybrid inverse (``run_cases``).
+
+    Parameters are those of :func:`simulate_inverse`; ``params`` is a list of one model's
+    parameter sets (``rejoin_time`` default: the model's). A set that cannot run (an invalid
+    idle point, gears the cycle's prescribed ones do not fit) gets its reason in ``errors``.
+    """
+    started = _time.perf_counter()
+    n = len(params)
+    kinds = {type(P) for P in params}
+    if len(kinds) > 1:
+        raise TypeError(f"a batch takes one model's parameters, got {', '.join(sorted(k.__name__ for k in kinds))}")
+    nan = np.full(n, np.nan)
+    result = BatchResult(nan.copy(), nan.copy(), nan.copy(), nan.copy(), nan.copy(), nan.copy(),
+                         np.zeros(n, dtype=np.int64), [None] * n, 0.0, np.zeros(n))
+    if not n:
+        return result
+    rules0 = rules_for(params[0])
+    gen = importlib.import_module(rules0.model.engine)
+    rejoin_time = _checked(rules0, rejoin_time, substeps)
+    grid = _grid_for(cycle, a, dt, gen, grid)
+    rows, good = [], []
+    for i, P in enumerate(params):
+        try:
+            rules = rules_for(P)
+            sp.check_prescribed_gears(grid.lead_cycle, P)
+            rows.append(_case_arrays(gen, rules, P) + _driver_wish(rules, grid, P) + (P.n_gears,))
+            good.append(i)
+        except ValueError as exc:
+            result.errors[i] = str(exc).splitlines()[0]
+    if good:
+        width = max(r[-1] for r in rows)
+        pp, pf, idle, x0, wants, stops = (np.array([r[j] for r in rows]) for j in (0, 1, 5, 6, 7, 8))
+        gears = [np.full((len(rows), width), fill) for fill in (0.0, np.inf, -np.inf)]
+        for j, r in enumerate(rows):
+            for table, values in zip(gears, r[2:5]):
+                table[j, : len(values)] = values
+        figures = np.zeros((len(rows), len(CASE_FIGURES)))
+        vc = grid.lead_cycle.speed_at(grid.t)
+        gen.run_cases(pp, pf, *gears, np.array([r[-1] for r in rows], dtype=np.int64), idle, x0, dt, grid.VD,
+                      grid.G, grid.ST, grid.prescribed, wants, stops, rejoin_time, int(substeps),
+                      MAX_REJOIN_DEPARTURE, vc, grid.lower, grid.upper, figures)
+        col = {name: figures[:, j] for j, name in enumerate(CASE_FIGURES)}
+        for j, i in enumerate(good):
+            if col["flag"][j] != OK:
+                result.errors[i] = "the inverse made no progress or reached a non-finite state"
+                continue
+            result.fuel_mass[i], result.distance[i] = col["fuel"][j], col["distance"][j]
+            result.fuel_l_per_100km[i] = fuel_per_100km(col["fuel"][j], col["distance"][j], params[i].fuel_density)
+            result.max_deviation[i] = col["cycle_deviation"][j]
+            excess = col["band_excess"][j]
+            result.band_excess[i] = excess if excess > EXCESS_EPS else 0.0
+            result.saturation_time[i] = col["clamped_points"][j] * dt
+            result.brake_points[i] = int(col["brake_points"][j])
+    result.wall_time = _time.perf_counter() - started
+    result.case_time[:] = result.wall_time / n
+    return result
+
+
+def set_threads(n: int | None):
+    """Threads of :func:`simulate_inverse_batch` (numba's thread pool; None: all it has)."""
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None
+                          else max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))

@@ -39,6 +39,7 @@ AT_REST = 1e-06
 CLAMPED_SUBSTEP = 0.001
 BISECTIONS = 36
 MAX_VISITS = 12
+MAX_EVENTS = 4096
 OK = 0
 FAILED = 1
 INV_FACTORIAL = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333, 0.001388888888888889, 0.0001984126984126984, 2.48015873015873e-05, 2.7557319223985893e-06, 2.755731922398589e-07)
@@ -1113,3 +1114,38 @@ def run_case(P, Pf, ratios, ups, downs, ng, idle, x0, dt, VD, G, ST, prescribed,
                np.zeros(K.shape[1] + 2), np.zeros(2 * R + 4))
     return _march((dt, P, Pf, VD, G, ST, K, rejoin_time), (events, counts), ratios, ups, downs, ng, idle, lim,
                   prescribed, wants, stopping, substeps, max_departure, trace, X_out, integ, scratch)
+
+
+@numba.njit(cache=True, _nrt=True, parallel=True)
+def run_cases(PP, PF, RATIOS, UPS, DOWNS, NG, IDLE, X0, dt, VD, G, ST, prescribed, WANTS, STOPPING, rejoin_time,
+              substeps, max_departure, vc, lower, upper, figures):
+    """run_case for a batch of parameter sets on one grid, in parallel: case i from row i of
+    every capitalised array (the gear arrays padded to the most gears), its figures into
+    figures[i] (CASE_FIGURES: the flag, fuel [kg], distance [m], the largest |v - v_d| and
+    |v - vc| (vc: the cycle's speed on the grid) [m/s], the largest distance beyond the
+    tolerance band [lower, upper] [m/s], the clamped and the brake grid points). Each case's
+    traces live only while it runs."""
+    n = VD.shape[1]
+    for i in numba.prange(PP.shape[0]):
+        trace = np.zeros((N_TRACE, n))
+        X = np.zeros((N_STATES, n))
+        integ = np.zeros((2, n))
+        events = np.zeros((MAX_EVENTS, 2))
+        counts = np.zeros(N_COUNTS, dtype=np.int64)
+        flag, fuel, dist, dev, n_clamped, n_brake = run_case(
+            PP[i], PF[i], RATIOS[i], UPS[i], DOWNS[i], NG[i], IDLE[i], X0[i], dt, VD, G, ST, prescribed, WANTS[i],
+            STOPPING[i], rejoin_time, substeps, max_departure, trace, X, integ, events, counts)
+        dev_c = 0.0
+        excess = 0.0
+        for k in range(n):
+            v = X[X_V, k]
+            dev_c = max(dev_c, abs(v - vc[k]))
+            excess = max(excess, lower[k] - v, v - upper[k])
+        figures[i, 0] = flag
+        figures[i, 1] = fuel
+        figures[i, 2] = dist
+        figures[i, 3] = dev
+        figures[i, 4] = dev_c
+        figures[i, 5] = excess
+        figures[i, 6] = n_clamped
+        figures[i, 7] = n_brake
