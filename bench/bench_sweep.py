@@ -2,32 +2,32 @@
 
 Everything is measured in one run, on one machine, so that the ratios are meaningful (never
 compare with numbers from another run: the machines here are shared and noisy; the load
-average is printed with the figures). The baseline is the solo walker
+average is printed with the figures). The baseline is the solo run
 (:func:`invdyn.inverse.simulate_inverse`), one case after another in this process.
 
 Usage (from the project root)::
 
-    .venv/bin/python bench/bench_sweep.py [--cases 4000] [--solo 6] [--fp-cases 8] [--dask-cases 4000] [--workers 2]
+    .venv/bin/python bench/bench_sweep.py [--cases 4000] [--solo 6] [--fp-cases 400] [--dask-cases 4000] [--workers 2]
                                           [--json PATH]  (default bench/results/sweep.json)
 
 Measured:
 
-* ``solo``: ``--solo`` cases through the solo walker.
-* ``batch kernel``: ``--cases`` cases through :func:`invdyn.batch.simulate_inverse_batch`
-  (the compiled kernel, all cores), after a warm-up call that compiles or loads the cache;
-  also its CPU time per case (process time of all threads), the figure an idle machine shows.
+* ``solo``: ``--solo`` cases through the solo run.
+* ``batch``: ``--cases`` cases through :func:`invdyn.inverse.simulate_inverse_batch` (the
+  compiled hybrid inverse's ``run_cases``, all cores), after a warm-up call that compiles or
+  loads the cache; also its CPU time per case (process time of all threads), the figure an
+  idle machine shows.
 * ``sweep, this process``: the same cases through :func:`invdyn.sweep.run_sweep` (parameter
   sets built and validated, rows written to CSV): what ``invdyn sweep`` costs per case.
 * ``sweep, Dask``: ``--dask-cases`` cases on a LocalCluster of ``--workers`` processes
   (1 thread each), cluster start-up timed apart.
 * ``FP sweep, this process``: ``--fp-cases`` FP cases through :func:`invdyn.sweep.run_sweep`
-  (FP has no batch kernel: they run solo on ``--workers`` local processes).
+  (the same batch path).
 
 The JSON's ``throughput_per_min`` holds what ``invdyn sweep`` achieves per model (the
 ``sweep, this process`` rows): ``bench/benchmark.py`` reads it for the targets table.
 
-The cases are a grid over vehicle mass, wheel radius and final drive ratio that never
-saturates (saturating cases rerun solo and would measure the solo walker again).
+The cases are a grid over vehicle mass, wheel radius and final drive ratio.
 """
 from __future__ import annotations
 
@@ -45,9 +45,9 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-from invdyn import batch, sweep  # noqa: E402
+from invdyn import sweep  # noqa: E402
 from invdyn.cycles import load_cycle  # noqa: E402
-from invdyn.inverse import simulate_inverse  # noqa: E402
+from invdyn.inverse import InverseGrid, simulate_inverse, simulate_inverse_batch  # noqa: E402
 
 
 def grid(n: int, model: str = "SP") -> list:
@@ -61,10 +61,10 @@ def grid(n: int, model: str = "SP") -> list:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=4000, help="batch and serial sweep cases (default 4000)")
-    ap.add_argument("--solo", type=int, default=6, help="solo walker runs (default 6)")
+    ap.add_argument("--solo", type=int, default=6, help="solo runs (default 6)")
     ap.add_argument("--dask-cases", type=int, default=4000, help="Dask sweep cases (default 4000; 0 skips)")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default 2)")
-    ap.add_argument("--fp-cases", type=int, default=8, help="FP sweep cases (default 8; 0 skips)")
+    ap.add_argument("--fp-cases", type=int, default=400, help="FP sweep cases (default 400; 0 skips)")
     ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "sweep.json"),
                     help="write the figures to this JSON file (default bench/results/sweep.json)")
     args = ap.parse_args(argv)
@@ -82,15 +82,15 @@ def main(argv=None) -> int:
     started, cpu0 = time.perf_counter(), time.process_time()
     for P in params[: args.solo]:
         simulate_inverse(cycle, P)
-    record("solo walker", args.solo, time.perf_counter() - started, time.process_time() - cpu0)
+    record("solo", args.solo, time.perf_counter() - started, time.process_time() - cpu0)
 
-    # batch kernel
-    grid_ = batch.BatchGrid(cycle)
-    batch.simulate_inverse_batch(cycle, params[:8], grid=grid_)            # compile / load the cache
+    # the batch
+    grid_ = InverseGrid(cycle, 5.0, 0.1, 3)
+    simulate_inverse_batch(cycle, params[:8], grid=grid_)            # compile / load the cache
     started, cpu0 = time.perf_counter(), time.process_time()
-    res = batch.simulate_inverse_batch(cycle, params, grid=grid_)
-    record("batch kernel", len(params), time.perf_counter() - started, time.process_time() - cpu0,
-           f"{res.engine.count('solo')} solo fallbacks")
+    res = simulate_inverse_batch(cycle, params, grid=grid_)
+    record("batch", len(params), time.perf_counter() - started, time.process_time() - cpu0,
+           f"{sum(e is not None for e in res.errors)} errors")
 
     with tempfile.TemporaryDirectory() as tmp:
         started, cpu0 = time.perf_counter(), time.process_time()
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
             started = time.perf_counter()
             f = sweep.run_sweep(fcases, Path(tmp) / "fp.csv", progress=False, workers=args.workers)
             record("FP sweep, this process", f.computed, time.perf_counter() - started,
-                   note=f"solo walker on {args.workers} local processes (FP has no batch kernel)")
+                   note="the batch path, incl. parameter validation and CSV")
             throughput["FP"] = rows[-1]["cases_per_min"]
         if args.dask_cases:
             from distributed import LocalCluster

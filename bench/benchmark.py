@@ -102,11 +102,10 @@ def _row(case: dict, method: str, times: list, steps: int, rhs: int, solver: str
 
 
 def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, repeats: int, rtol: float) -> list:
-    """The inverse (walker and, for SP, the compiled path) and forward PID runs of one combination."""
-    from invdyn.batch import BatchGrid, simulate_inverse_compiled
+    """The inverse (the compiled hybrid inverse) and forward PID runs of one combination."""
     from invdyn.cycles import load_cycle
     from invdyn.forward_pid import PIDDriver, simulate_forward_pid
-    from invdyn.inverse import simulate_inverse
+    from invdyn.inverse import InverseGrid, simulate_inverse
 
     cycle = load_cycle(cycle_name)
     case = {"combination": f"{label} / {tuning.name} / {cycle_name}", "model": model, "vehicle": label,
@@ -114,26 +113,19 @@ def run_powertrain(label: str, model: str, P, tuning: Tuning, cycle_name: str, r
     rows = []
 
     simulate_inverse(cycle, P, a=tuning.a)           # compile or load the numba cache
-    times, r = timed(lambda: simulate_inverse(cycle, P, a=tuning.a), repeats)
+    # timed with the grid (smoothed cycle, band) built in every call, as on a first run; a sweep
+    # keeps it per (cycle, a, dt): grid_kept_wall_s
+    times, r = timed(lambda: simulate_inverse(cycle, P, a=tuning.a), max(repeats, 7))
+    grid = InverseGrid(cycle, tuning.a, 0.1, 3)
+    kept, _ = timed(lambda: simulate_inverse(cycle, P, a=tuning.a, grid=grid), max(repeats, 7))
     st = r.stats
     rows.append(_row(case, "inverse", times, st["ode_steps"], st["ode_rhs_evaluations"],
                      "compiled hybrid inverse: exponential steps of the zero dynamics on the grid (throttle), "
                      "2 Rosenbrock sub-steps per grid step (brake); compiled forward step, RK4 on 1 ms sub-steps "
                      "(wide open, closed)",
                      {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
-                      "grid_points": st["grid_points"], **_tracking(r, cycle)}))
-    if model == "SP":
-        simulate_inverse_compiled(cycle, P, a=tuning.a)           # compile or load the numba cache
-        # timed with the grid (smoothed cycle, band, blend tables) built in every call, as on a
-        # first run; a sweep keeps it per (cycle, a, dt): grid_kept_wall_s
-        times, r = timed(lambda: simulate_inverse_compiled(cycle, P, a=tuning.a, grid=BatchGrid(cycle, tuning.a)),
-                         max(repeats, 7))
-        kept, _ = timed(lambda: simulate_inverse_compiled(cycle, P, a=tuning.a), max(repeats, 7))
-        st = r.stats
-        rows.append(_row(case, "inverse compiled", times, st["ode_steps"], st["ode_rhs_evaluations"], st["solver"],
-                         {"driver": f"a = {tuning.a:g} s", "fuel_l_per_100km": r.fuel_l_per_100km(P.fuel_density),
-                          "grid_points": st["grid_points"], "engine": st["engine"],
-                          "grid_kept_wall_s": statistics.median(kept), **_tracking(r, cycle)}))
+                      "grid_points": st["grid_points"], "grid_kept_wall_s": statistics.median(kept),
+                      **_tracking(r, cycle)}))
     driver = PIDDriver(kp=tuning.kp, ki=tuning.ki, kd=0.0)
     simulate_forward_pid(cycle, P, driver)          # compile or load the numba cache
     times, r = timed(lambda: simulate_forward_pid(cycle, P, driver), repeats)
@@ -188,18 +180,15 @@ def combinations(rows: list) -> list:
     for c in out.values():
         fwd = c.get("forward PID") or c.get("forward replay")
         entry = {"combination": c["combination"], "model": c["model"]}
-        for method in ("inverse", "inverse compiled"):
-            if method in c and fwd:
-                inv = c[method]
-                key = method.replace(" ", "_")
-                entry[f"{key}_wall_s"] = inv["wall_s"]
-                entry[f"forward_over_{key}_wall"] = fwd["wall_s"] / inv["wall_s"]
-                entry[f"forward_over_{key}_steps"] = fwd["steps"] / max(inv["steps"], 1)
+        if "inverse" in c and fwd:
+            inv = c["inverse"]
+            entry["inverse_wall_s"] = inv["wall_s"]
+            entry["forward_over_inverse_wall"] = fwd["wall_s"] / inv["wall_s"]
+            entry["forward_over_inverse_steps"] = fwd["steps"] / max(inv["steps"], 1)
         entry["forward_wall_s"] = fwd["wall_s"]
-        if "forward PID, LSODA" in c and "inverse compiled" in c:      # the secondary, Python-forward ratio
+        if "forward PID, LSODA" in c and "inverse" in c:      # the secondary, Python-forward ratio
             entry["lsoda_forward_wall_s"] = c["forward PID, LSODA"]["wall_s"]
-            entry["lsoda_forward_over_inverse_compiled_wall"] = (c["forward PID, LSODA"]["wall_s"]
-                                                                 / c["inverse compiled"]["wall_s"])
+            entry["lsoda_forward_over_inverse_wall"] = c["forward PID, LSODA"]["wall_s"] / c["inverse"]["wall_s"]
         table.append(entry)
     return table
 
@@ -324,7 +313,7 @@ def targets(rows: list, combos: list, fmus: dict) -> list:
     def add(target, measured, ok, how):
         out.append({"target": target, "measured": measured, "met": ok, "how": how})
 
-    for vehicle, method, limit in (("SP sedan", "inverse compiled", 0.002), ("FP sedan", "inverse", 0.010)):
+    for vehicle, method, limit in (("SP sedan", "inverse", 0.002), ("FP sedan", "inverse", 0.010)):
         r = row(vehicle, "NEDC", method)
         if r:
             add(f"{vehicle.split()[0]} inverse, NEDC at 10 Hz, one call with the grid <= {limit * 1e3:g} ms",
@@ -384,21 +373,19 @@ def markdown(data: dict) -> str:
         lines.append(f"| {r['combination']} | {r['method']} | {r['driver']} | {_ms(r['wall_s'])} | {r['steps']} | "
                      f"{r['rhs_evaluations']} | {r['solver']} | {fuel} | {band} |")
     lines += ["", "### Forward / inverse, per combination (same run)", "",
-              "| combination | forward [ms] | inverse [ms] | wall ratio | steps ratio | compiled [ms] | wall ratio |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+              "| combination | forward [ms] | inverse [ms] | wall ratio | steps ratio |",
+              "|---|---:|---:|---:|---:|"]
     for c in data["combinations"]:
-        comp = (f"{_ms(c['inverse_compiled_wall_s'])} | {c['forward_over_inverse_compiled_wall']:.0f}x"
-                if "inverse_compiled_wall_s" in c else "– | –")
         lines.append(f"| {c['combination']} | {_ms(c['forward_wall_s'])} | {_ms(c['inverse_wall_s'])} | "
-                     f"{c['forward_over_inverse_wall']:.1f}x | {c['forward_over_inverse_steps']:.1f}x | {comp} |")
+                     f"{c['forward_over_inverse_wall']:.1f}x | {c['forward_over_inverse_steps']:.1f}x |")
     lines += ["", "Forward is the PID on the compiled forward step (RK4, 10 ms sub-steps, the driver sampled every "
-              "10 ms); inverse is the compiled hybrid inverse (invdyn.inverse); compiled is the SP batch kernel with the grid built in the call. "
-              "Forward and compiled are the like-for-like pair: both compiled, same model, same cycle."]
+              "10 ms); inverse is the compiled hybrid inverse (invdyn.inverse) with the grid built in the call: "
+              "the like-for-like pair, both compiled, same model, same cycle."]
     for c in data["combinations"]:
         if "lsoda_forward_wall_s" in c:
             lines.append(f"Secondary row, {c['combination']}: the continuous PID integrated by LSODA in Python "
                          f"(the former forward path, now the tests' oracle) takes {_ms(c['lsoda_forward_wall_s'])} ms, "
-                         f"{c['lsoda_forward_over_inverse_compiled_wall']:.0f}x the compiled inverse.")
+                         f"{c['lsoda_forward_over_inverse_wall']:.0f}x the compiled inverse.")
     fmus = data["fmus"]
     lines += ["", "### Through the FMUs (fmpy FMU2Slave, fresh process)", ""]
     if "skipped" in fmus:

@@ -21,15 +21,15 @@ What is timed (wall clock, ``time.perf_counter``; medians, plus minima in the JS
 * Ours: ``invdyn.inverse.simulate_inverse(cycle)`` on the built-in UDDS, 0.1 s output grid
   (default) and 1.0 s (FASTSim's step); ``load_cycle("UDDS")`` is done once outside the timer,
   its time is reported separately.
-* Ours compiled: ``invdyn.batch.simulate_inverse_compiled(cycle)`` after one warm-up call
-  (numba), with the grid (smoothed cycle, tolerance band) built in every call, as FASTSim builds
-  its ``SimDrive`` (the like-for-like row the verdict uses), and kept per cycle, as in a sweep.
+* Ours, more repeats: the same at 0.1 s after one warm-up call (numba), with the grid (smoothed
+  cycle, tolerance band) built in every call, as FASTSim builds its ``SimDrive`` (the
+  like-for-like row the verdict uses), and kept per cycle, as in a sweep.
 
 The repeats of all rows are interleaved round by round so that the machine's load (noisy, shared)
 hits every row alike. Per-simulated-second figures divide by the cycle's duration (UDDS 1369 s)
 for both tools, whatever idle the inverse prepends.
 
-``--quick``: 1 repeat of ours, 5 of FASTSim, 3 of the compiled path. If fastsim is not
+``--quick``: 1 repeat of ours, 5 of FASTSim, 3 of the grid rows. If fastsim is not
 importable the script says how to install it, still times ours, writes the JSON with
 ``"fastsim": null`` and exits 0.
 """
@@ -49,9 +49,8 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
 from _bench_common import machine  # noqa: E402
-from invdyn import batch as _batch  # noqa: E402
 from invdyn.cycles import load_cycle  # noqa: E402
-from invdyn.inverse import simulate_inverse  # noqa: E402
+from invdyn.inverse import InverseGrid, simulate_inverse  # noqa: E402
 from invdyn.sp import SPParams  # noqa: E402
 
 FASTSIM_VEHICLE = "2012_Ford_Fusion.yaml"
@@ -128,17 +127,18 @@ class OursRun:
 
 
 class CompiledRun:
-    """The compiled SP inverse; with ``fresh_grid`` the grid (smoothed cycle, tolerance band)
+    """The SP inverse at 0.1 s; with ``fresh_grid`` the grid (smoothed cycle, tolerance band)
     is built in every call, as FASTSim builds its SimDrive; else it is kept per cycle, as in
     a sweep."""
 
-    def __init__(self, cycle, fn, fresh_grid: bool):
-        self.cycle, self.fn, self.fresh_grid, self.res = cycle, fn, fresh_grid, None
+    def __init__(self, cycle, fresh_grid: bool):
+        self.cycle, self.fresh_grid, self.res = cycle, fresh_grid, None
+        self.grid = InverseGrid(cycle, 5.0, 0.1, 3)
 
     def __call__(self) -> float:
         start = time.perf_counter()
-        grid = _batch.BatchGrid(self.cycle) if self.fresh_grid else None
-        self.res = self.fn(self.cycle, grid=grid)
+        grid = InverseGrid(self.cycle, 5.0, 0.1, 3) if self.fresh_grid else self.grid
+        self.res = simulate_inverse(self.cycle, grid=grid)
         return time.perf_counter() - start
 
 
@@ -203,7 +203,7 @@ def markdown(out: dict) -> str:
             f"engine; the real car's base engine is a 2.5 L I4); ours is the built-in 1500 kg, 2 L petrol "
             f"sedan (`SPParams()`) on the built-in UDDS. FASTSim's timed region is `SimDrive(veh, cyc)` + "
             f"`run()` (file loading excluded; history kept every step, its default); ours is "
-            f"`simulate_inverse(cycle)` or `simulate_inverse_compiled(cycle)` (cycle loading, {out['load_cycle_s'] * 1e3:.2f} ms, excluded). "
+            f"`simulate_inverse(cycle)` (cycle loading, {out['load_cycle_s'] * 1e3:.2f} ms, excluded). "
             f"FASTSim's fuel is its fuel energy in gasoline gallon equivalents ({f['mpgge']:.1f} mpgge), ours "
             f"is burnt fuel mass / 0.745 kg/L.")
         lines.append("")
@@ -250,8 +250,8 @@ def main(argv=None) -> int:
     ours01, ours10 = OursRun(cycle, 0.1), OursRun(cycle, 1.0)
     tasks["sp_dt0.1"], counts["sp_dt0.1"] = ours01, args.repeats
     tasks["sp_dt1.0"], counts["sp_dt1.0"] = ours10, args.repeats
-    compiled = CompiledRun(cycle, _batch.simulate_inverse_compiled, fresh_grid=True)
-    compiled_kept = CompiledRun(cycle, _batch.simulate_inverse_compiled, fresh_grid=False)
+    compiled = CompiledRun(cycle, fresh_grid=True)
+    compiled_kept = CompiledRun(cycle, fresh_grid=False)
     compiled_info = {"warmup_s": compiled()}  # numba: compile or load the cache
     tasks["compiled"], counts["compiled"] = compiled, args.compiled_repeats
     tasks["compiled_kept"], counts["compiled_kept"] = compiled_kept, args.compiled_repeats
@@ -287,8 +287,8 @@ def main(argv=None) -> int:
                      "fuel_l_per_100km": facts["fuel_l_per_100km"], **fs_only})
     for key, runner, label in (("sp_dt0.1", ours01, "ours: SP inverse, dt 0.1 s"),
                                ("sp_dt1.0", ours10, "ours: SP inverse, dt 1.0 s"),
-                               ("compiled", compiled, "ours: SP inverse compiled, grid built per call"),
-                               ("compiled_kept", compiled_kept, "ours: SP inverse compiled, grid kept (a sweep)")):
+                               ("compiled", compiled, "ours: SP inverse, grid built per call"),
+                               ("compiled_kept", compiled_kept, "ours: SP inverse, grid kept (a sweep)")):
         if key not in raw or runner is None:
             continue
         facts = result_facts(runner.res, P)
@@ -313,7 +313,7 @@ def main(argv=None) -> int:
     if fs_out is not None:
         # the like-for-like timed region: FASTSim builds its SimDrive from vehicle and cycle
         # in every run, ours builds its grid from the cycle in every call
-        fair = next(r for r in rows if r["label"] == "ours: SP inverse compiled, grid built per call")
+        fair = next(r for r in rows if r["label"] == "ours: SP inverse, grid built per call")
         met = fair["ratio_vs_fastsim"] <= 1.0
         out["target_met"] = met
         out["verdict"] = (f"Target (ours per simulated second no slower than FASTSim): "

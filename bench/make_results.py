@@ -85,9 +85,6 @@ def benchmark_summary() -> str:
         steps = [c["forward_over_inverse_steps"] for c in combos]
         text = (f"- {model}: {len(combos)} combination(s); forward/inverse wall time {min(walls):.1f}x to "
                 f"{max(walls):.1f}x, steps {min(steps):.1f}x to {max(steps):.1f}x")
-        compiled = [c["forward_over_inverse_compiled_wall"] for c in combos if "forward_over_inverse_compiled_wall" in c]
-        if compiled:
-            text += f"; with the compiled SP inverse {min(compiled):.0f}x to {max(compiled):.0f}x"
         lines.append(text + ".")
     quick = " (a `--quick` run: fewer combinations, one repeat)" if data.get("quick") else ""
     return (f"{len(data['combinations'])} combinations{quick}, "
@@ -108,13 +105,13 @@ def page() -> str:
         "",
         "Each combination is a vehicle model, a driver tuning and a cycle; inverse and forward run in the same "
         "process, one after the other. The forward PID runs on the compiled forward step (the forward FMUs' "
-        "RK4 kernel, sub-steps of at most 10 ms, the driver sampled every 10 ms), so against the compiled SP "
+        "RK4 kernel, sub-steps of at most 10 ms, the driver sampled every 10 ms), so against the compiled "
         "inverse it is like for like; the former forward path, a continuous PID integrated by LSODA in "
         "Python, is a secondary row (SP sedan, D1, NEDC). Driver tunings: D1 is the paper's "
         "(a = 5 s; Kp = 8e-5, Ki = 1e-6, Kd = 0), D2 tighter (a = 3 s; gains x2), D3 looser (a = 8 s; gains /2). "
         "`light` is the paper's parameter change: a 1.6 L engine in an 1100 kg car (closed throttle 5e-6 m2). "
         "Steps: solver steps of every ODE solve plus, for the inverse, the exponential steps of the throttle "
-        "zero dynamics and the grid solver's steps in brake phases (the compiled SP path: its fixed sub-steps); "
+        "zero dynamics and the Rosenbrock sub-steps in brake phases; "
         "DE counts its Picard sweeps over the grid plus the input evaluation, as the paper does. RHS "
         "evaluations of the vectorised parts count one per node.",
         "",
@@ -122,13 +119,13 @@ def page() -> str:
         "",
         "Where a target is missed, what limits it (profile: `python bench/bench_compiled.py`): the hybrid "
         "inverse (`invdyn.inverse`, SP and FP) is compiled (`invdyn.engine`, instantiated per model by "
-        "codegen); its time goes to the brake phases' Rosenbrock sub-steps (FP: a 3-state matrix exponential "
-        "each), to the throttle phases' exponential steps (four solutions of psi^-1 per step) and to locating "
-        "the phase ends by bisection. SP's batch kernel (`invdyn.batch`) is specialised to SP and about four "
-        "times faster; it runs SP sweeps and SP's inverse FMU until the engine catches up. A forward FMU's "
+        "codegen) and runs every power train's runs, sweeps (in parallel batches) and inverse FMUs; its time "
+        "goes to the brake phases' Rosenbrock sub-steps (FP: a 3-state matrix exponential each), to the "
+        "throttle phases' exponential steps (two to five solutions of psi^-1 per step) and to locating the "
+        "phase ends by bisection. A forward FMU's "
         "step through fmpy is bounded by the Python bridge: the inverse "
         "FMU's read-off step, which computes nothing, costs about 40 us; the forward step's own work (RK4 "
-        "and the outputs) is about 40 us more. The compiled SP run on a 1 Hz cycle "
+        "and the outputs) is about 40 us more. The SP run on a 1 Hz cycle "
         "(FTP-75, UDDS) spends most of its time building the smoothed cycle (one kernel term per breakpoint "
         "and grid point); a sweep builds it once per cycle. An FMU's first instantiation in a process "
         "imports numpy, numba and the package and loads numba's cache.",
@@ -141,7 +138,7 @@ def page() -> str:
         "gear fed open loop to the forward FMU: the worst |v_forward - v_inverse| per model and cycle, and the "
         "property checker's figures of the same run (`invdyn check`): the largest excess beyond the cycle's "
         "tolerance band (where the engine cannot follow: saturation), the time the throttle is clamped, the "
-        "gear changes. The SP inverse FMU runs the batch kernel (`invdyn.batch`), FP the hybrid inverse.",
+        "gear changes. Both inverse FMUs run the compiled hybrid inverse.",
         "",
         _include(RESULTS / "corpus_round_trip.md", "python bench/corpus_round_trip.py"),
         "",

@@ -1,8 +1,7 @@
 """FMU ``StiffPowertrainInverse``: the stiff power train driven through a cycle by inversion.
 
-By default on SP's compiled batch kernel (``invdyn.batch``); ``solver = walker`` runs the hybrid
-inverse every power train runs (``invdyn.inverse``); ``build_fmus.py`` ships both numba caches in
-the FMU. Behaviour common to the power trains:
+On the compiled hybrid inverse every power train runs (``invdyn.inverse``; ``build_fmus.py``
+ships its numba cache in the FMU). Behaviour common to the power trains:
 ``_powertrain_slaves.PowertrainInverseSlave``. Variables: :data:`invdyn.fmu_spec.INVERSE`.
 """
 from _slave_support import bind_package
@@ -10,13 +9,13 @@ from _slave_support import bind_package
 bind_package("invdyn")  # before the package imports, in every slave file: see _slave_support
 
 from _powertrain_slaves import PowertrainInverseSlave  # noqa: E402
-from invdyn.batch import simulate_inverse_compiled  # noqa: E402
 from invdyn.fmu_spec import INVERSE  # noqa: E402
 from invdyn.inverse import simulate_inverse  # noqa: E402
 from invdyn.results import INVERSE_OUTPUTS  # noqa: E402
 from invdyn.sp import SPParams  # noqa: E402
 
-SOLVERS = {"compiled": simulate_inverse_compiled, "walker": simulate_inverse}
+#: the values of ``solver`` that setups written for earlier versions set: one algorithm now
+SOLVERS = {"compiled": simulate_inverse, "walker": simulate_inverse}
 
 
 class StiffPowertrainInverse(PowertrainInverseSlave):

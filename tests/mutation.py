@@ -8,9 +8,9 @@
 Each mutant replaces one exact piece of source text (it must occur exactly once), regenerates
 the generated inverse modules where the model definition changed, runs the tests named for it
 (``-x``: the first failure is enough) and puts everything back, also on Ctrl-C. A mutant is
-*caught* when those tests fail. By default the tests that compare the compiled SP kernel with
-the hybrid inverse (two implementations of the same phase logic, ``TWIN``) are left out: the physics has to
-be caught by tests against independent answers. Exit status 1 when a mutant survives.
+*caught* when those tests fail. By default the tests that compare two paths through the same
+implementation (``TWIN``) are left out: the physics has to be caught by tests against
+independent answers. Exit status 1 when a mutant survives.
 
 Grow the list: when a bug slips through to a user, add it here with the test that now catches it.
 """
@@ -27,9 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "invdyn"
 GENERATED = PACKAGE / "generated"
 
-#: Tests that compare the compiled SP kernel (batch.py) with the hybrid inverse (inverse.py): they
-#: catch a bug in one twin, not a bug in the physics both restate.
-TWIN = ("tests/test_compiled_inverse.py", "tests/test_sweep_batch.py",
+#: Tests that compare two paths through the one hybrid inverse (a batch with solo runs, an FMU
+#: with the in-process run): they catch a bug in one path, not a bug in the physics both run.
+TWIN = ("tests/test_inverse_batch.py",
         "tests/test_fmus.py::test_inverse_fmu_matches_in_process_nedc",
         "tests/test_fmus.py::test_inverse_fmu_parameters_reach_the_model")
 

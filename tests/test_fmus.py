@@ -105,10 +105,10 @@ def _simulate_logged(path, **kwargs):
 
 @pytest.fixture(scope="module")
 def nedc_reference():
-    """The in-process inverse simulation of NEDC with the default parameters and solver."""
-    from invdyn.batch import simulate_inverse_compiled
+    """The in-process inverse simulation of NEDC with the default parameters."""
+    from invdyn.inverse import simulate_inverse
 
-    return simulate_inverse_compiled(load_cycle("NEDC"), SPParams(), a=5.0, dt=0.1)
+    return simulate_inverse(load_cycle("NEDC"), SPParams(), a=5.0, dt=0.1)
 
 
 # --------------------------------------------------------------------------- the descriptions
@@ -249,8 +249,8 @@ def test_inverse_outputs_valid_after_initialisation(fmu_paths, unzipped, nedc_re
 
 @pytest.mark.parametrize("solver", ["compiled", "walker"])
 def test_inverse_fmu_parameters_reach_the_model(fmu_paths, solver):
-    """Non-default a, dt, a km/h parameter, the cycle and each solver: the FMU runs what it was given."""
-    from invdyn.batch import simulate_inverse_compiled
+    """Non-default a, dt, a km/h parameter, the cycle and each value of ``solver`` that setups
+    set (both the one hybrid inverse now): the FMU runs what it was given."""
     from invdyn.inverse import simulate_inverse
 
     start_values = {"cycle": "HWFET", "a": 3.0, "dt": 0.2, "vehicle_mass": 1200.0,
@@ -258,8 +258,7 @@ def test_inverse_fmu_parameters_reach_the_model(fmu_paths, solver):
     res = simulate_fmu(str(fmu_paths[INV]), stop_time=300.0, step_size=0.2, output_interval=0.2,
                        start_values=start_values)
     params = SPParams().replace(vehicle_mass=1200.0, upshift_speeds=(20.0, 34.0, 53.0, 73.0))
-    run = {"compiled": simulate_inverse_compiled, "walker": simulate_inverse}[solver]
-    ref = run(load_cycle("HWFET"), params, a=3.0, dt=0.2)
+    ref = simulate_inverse(load_cycle("HWFET"), params, a=3.0, dt=0.2)
     for name in ("v_ref", "A_eff", "fuel_mass", "distance"):
         expected = np.array([sample(ref, t)[name] for t in res["time"]])
         scale = float(np.max(np.abs(expected)))

@@ -11,7 +11,6 @@ import pytest
 from fmpy import simulate_fmu
 
 from invdyn import fp, sp
-from invdyn.batch import simulate_inverse_compiled
 from invdyn.cli import forward_input_signal
 from invdyn.cycles import CycleError, load_cycle, read_cycle_csv, with_rest_at_ends
 from invdyn.cyclegen import PROFILES, generate_cycle, with_shift_sequence
@@ -58,13 +57,6 @@ def test_a_launch_prescribed_late_waits_in_neutral(tmp_path, model):
     assert r.saturations and r.saturations[0].start <= r.t[waiting][0] + 0.1
     check = check_run(r, cycle, P)
     assert check.ok, check.summary()
-
-
-def test_compiled_sp_runs_a_prescribed_sequence_on_the_hybrid_inverse():
-    cycle = load_cycle("NEDC_gears")
-    r = simulate_inverse_compiled(cycle, MODELS["SP"])
-    assert r.stats["engine"] == "hybrid inverse (prescribed gears)"
-    np.testing.assert_array_equal(r.gear, _prescribed_on(r.t, cycle))
 
 
 def test_forward_pid_follows_the_prescribed_gears():

@@ -11,7 +11,6 @@ import pytest
 from fmpy import simulate_fmu
 
 from invdyn import fp, sp
-from invdyn.batch import simulate_inverse_compiled
 from invdyn.cli import forward_input_signal, main
 from invdyn.cycles import KMH, Cycle, CycleError, read_cycle_csv, with_rest_at_ends
 from invdyn.cyclegen import PROFILES, generate_cycle, with_hills, with_road_profile, with_shift_sequence
@@ -233,13 +232,6 @@ def test_a_sharp_grade_ramp_keeps_the_round_trip_at_level_road_accuracy():
         assert np.max(np.abs(replay_forward(r, P) - r.v)) < 0.1 * KMH, model
 
 
-def test_the_compiled_sp_runs_a_graded_cycle_on_the_hybrid_inverse():
-    cycle = on_grade(cruise(), 2.0)
-    r = simulate_inverse_compiled(cycle, MODELS["SP"])
-    assert r.stats["engine"] == "hybrid inverse (road grade)"
-    assert np.max(r.road_grade) == pytest.approx(math.atan(0.02), rel=1e-12)
-
-
 def test_a_hill_start_holds_the_vehicle_and_never_rolls_back():
     """Rest on a 8 % uphill, then a launch: at rest the brake holds (the vehicle neither rolls
     back nor has a negative speed anywhere), and the open-loop replay follows."""
@@ -338,13 +330,14 @@ def test_the_replay_holds_the_grade_of_each_step():
     assert np.max(np.abs(replay_forward(r, MODELS["SP"]) - r.v)) > 10 * ROUND_TRIP
 
 
-def test_a_sweep_over_a_graded_cycle_runs_each_case_on_the_hybrid_inverse(tmp_path):
-    """A sweep whose cycle is a file with a grade column: the SP cases run solo (the compiled
-    batch has no grade), and heavier vehicles use more fuel on the climb, as on level road."""
+def test_a_sweep_over_a_graded_cycle_runs_each_case_in_the_batch(tmp_path):
+    """A sweep whose cycle is a file with a grade column: the SP cases run in the batch (the
+    hybrid inverse takes the grade), and heavier vehicles use more fuel on the climb, as on
+    level road."""
     from invdyn import sweep
     path = _write(tmp_path, "climb.csv", "time,speed,grade\n0,0,0\n10,0,3\n30,50,3\n150,50,3\n170,0,3\n180,0,3\n")
     cases = sweep.grid_cases("SP", [str(path)], "inverse", [sweep.parse_grid_spec("SP", "vehicle_mass=1100,1700")])
-    assert not any(sweep._batchable(c, "auto") for c in cases)
+    assert all(sweep._batchable(c, "auto") for c in cases)
     summary = sweep.run_sweep(cases, tmp_path / "out.csv", progress=False, workers=1)
     _, rows = sweep.read_rows(tmp_path / "out.csv")
     assert summary.computed == 2 and all(r["status"] == "ok" for r in rows)

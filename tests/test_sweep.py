@@ -117,7 +117,7 @@ def test_dask_local_cluster_gives_the_serial_rows(tmp_path):
         _, a = sweep.read_rows(tmp_path / f"{k}_serial.csv")
         _, b = sweep.read_rows(tmp_path / f"{k}_dask.csv")
         assert _strip(a) == _strip(b)
-        assert {r["engine"] for r in a} == ({"batch"} if k == "sp" else {"solo"})
+        assert {r["engine"] for r in a} == {"batch"}
         assert all(r["status"] == "ok" for r in a)
 
 
@@ -156,13 +156,19 @@ def test_cases_times_cycles(tmp_path):
 
 
 def test_solo_cases_on_local_processes_equal_one_process(tmp_path):
-    """Without Dask, solo cases (here FP) run on local processes: same rows as one process."""
+    """Without Dask, solo cases (here FP's inverse with ``engine="solo"``) run on local
+    processes: same rows as one process, and as the batch."""
     short = tmp_path / "short.csv"
     short.write_text("time,speed\n0,0\n8,0\n20,30\n40,30\n52,0\n60,0\n")
     cases = sweep.grid_cases("FP", [str(short)], "inverse", [("driveshaft_stiffness", [3000.0, 3600.0, 5000.0])])
-    one = sweep.run_sweep(cases, tmp_path / "one.csv", workers=1, progress=False)
-    two = sweep.run_sweep(cases, tmp_path / "two.csv", workers=2, progress=False)
-    assert one.computed == two.computed == 3
+    one = sweep.run_sweep(cases, tmp_path / "one.csv", workers=1, progress=False, engine="solo")
+    two = sweep.run_sweep(cases, tmp_path / "two.csv", workers=2, progress=False, engine="solo")
+    batch = sweep.run_sweep(cases, tmp_path / "batch.csv", progress=False)
+    assert one.computed == two.computed == batch.computed == 3
     _, a = sweep.read_rows(tmp_path / "one.csv")
     _, b = sweep.read_rows(tmp_path / "two.csv")
-    assert _strip(a) == _strip(b) and {r["engine"] for r in a} == {"solo"}
+    _, c = sweep.read_rows(tmp_path / "batch.csv")
+    assert _strip(a) == _strip(b) and {r["engine"] for r in a} == {"solo"} and {r["engine"] for r in c} == {"batch"}
+    for solo, batched in zip(a, c):     # the same compiled run_case: round-off (tests/test_inverse_batch.py)
+        for name in ("fuel_l_per_100km", "max_tracking_error_kmh", "band_excess_kmh", "saturation_time_s"):
+            assert float(batched[name]) == pytest.approx(float(solo[name]), rel=1e-12, abs=1e-12), name

@@ -543,8 +543,8 @@ def main(argv: list[str] | None = None) -> int:
     swp = sub.add_parser("sweep", help="design-space sweep: a parameter grid or a CSV of cases x cycles",
                          description="Run many cases and write one row per case (fuel L/100 km, CO2 g/km, max tracking "
                                      "error, band excess, saturation time, engine, status, run time) to --out, as they "
-                                     "finish; then a PNG of fuel vs the swept parameters and a ranking table. SP inverse "
-                                     "cases run on the compiled batch path, the rest solo. Example: invdyn sweep --grid "
+                                     "finish; then a PNG of fuel vs the swept parameters and a ranking table. Inverse "
+                                     "cases run as compiled batches, forward cases solo. Example: invdyn sweep --grid "
                                      "a=4,5 wheel_radius=0.28:0.36:5 --out sweep.csv",
                          )
     swp.add_argument("--model", choices=POWERTRAINS, default="SP", help=_model_help(POWERTRAINS))
@@ -567,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
                      help="local worker processes: the LocalCluster's, or the solo cases' without Dask (default 2)")
     swp.add_argument("--chunk-size", type=int, default=250, help="batch cases per unit of work (default 250)")
     swp.add_argument("--engine", choices=("auto", "batch", "solo"), default="auto",
-                     help="auto/batch: SP inverse cases on the batch path (default); solo: every case on its own")
+                     help="auto/batch: inverse cases in compiled batches (default); solo: every case on its own")
     swp.add_argument("--rank-by", metavar="NAME", help="report: rank this swept parameter's values by fuel ...")
     swp.add_argument("--across", metavar="NAME", help="... for each value of this one (consistency of the ranking)")
     swp.add_argument("--report", metavar="PNG", help="report plot (default: --out with .png)")

@@ -337,9 +337,8 @@ INVERSE = FmuSpec(
             "Internal time grid of the inverse simulation; outputs are linear between grid points",
             start=0.1, min=1e-3, max=1.0),
         Var("solver", "parameter", "fixed", "String", None,
-            "Inverse solver: 'compiled' (SP's batch kernel on the grid; milliseconds per cycle) or "
-            "'walker' (the hybrid inverse every power train runs: mode switches located inside the grid "
-            "steps; tens of milliseconds per cycle); they agree to 1e-5 in fuel",
+            "Inverse solver, kept for setups that set it: 'compiled' and 'walker' both run the compiled "
+            "hybrid inverse every power train runs (milliseconds per cycle); any other value is an error",
             start="compiled"),
         *sp_parameter_vars(),
         *_output_vars(INVERSE_OUTPUTS),

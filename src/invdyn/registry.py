@@ -46,9 +46,6 @@ class ModelEntry:
         The :class:`~invdyn.forward.ForwardStepper` of a power train (the forward FMU, the
         open-loop replay, the forward PID); ``None`` where the forward model is integrated
         otherwise.
-    batch_inverse
-        Whether the compiled batch kernel (:mod:`invdyn.batch`) runs its inverse, so sweeps
-        batch its cases.
     precompile
         A statement that compiles the numba kernels its FMUs run (``build_fmus.py`` runs every
         entry's into the FMUs' numba cache); empty without any.
@@ -60,7 +57,6 @@ class ModelEntry:
     driven_by: str
     outputs: tuple = ()
     forward_stepper: type[ForwardStepper] | None = None
-    batch_inverse: bool = False
     precompile: str = ""
 
     def __post_init__(self):
@@ -84,10 +80,8 @@ class ModelEntry:
 
 
 REGISTRY: dict[str, ModelEntry] = {e.name: e for e in (
-    ModelEntry(sp.MODEL, INVERSE, FORWARD, "cycle", INVERSE_OUTPUTS, SPForwardStepper, batch_inverse=True,
-               precompile="from invdyn.batch import simulate_inverse_compiled; from invdyn.cycles import load_cycle; "
-                          "from invdyn.inverse import simulate_inverse; "
-                          "simulate_inverse_compiled(load_cycle('NEDC', builtin_dir='cycles')); "
+    ModelEntry(sp.MODEL, INVERSE, FORWARD, "cycle", INVERSE_OUTPUTS, SPForwardStepper,
+               precompile="from invdyn.cycles import load_cycle; from invdyn.inverse import simulate_inverse; "
                           "simulate_inverse(load_cycle('NEDC', builtin_dir='cycles')); "
                           "from invdyn.forward import SPForwardStepper; SPForwardStepper().step(0.0, 0.1, 1e-4, 0.0, 1)"),
     # one step in a driveline state compiles the whole kernel; these visit all three anyway

@@ -5,8 +5,9 @@ swept parameters (any field of the model's parameter dataclass, plus the driver 
 ``a`` for the inverse method and ``kp, ki, kd, brake_gain`` for the forward PID driver);
 everything not swept keeps its default. :func:`run_chunk` computes the rows of a list of cases
 and is the unit of work everywhere: in this process (the default), or on a Dask distributed
-cluster (``scheduler=``). SP inverse cases go through the compiled batch path
-(:mod:`invdyn.batch`) grouped by cycle and ``a``; the rest run solo.
+cluster (``scheduler=``). Inverse cases go through the compiled hybrid inverse's batch
+(:func:`invdyn.inverse.simulate_inverse_batch`) grouped by model, cycle, ``a`` and ``dt``;
+forward cases run solo.
 
 Rows are appended to the output CSV as chunks finish (flushed and fsynced), so an interrupted
 sweep keeps what it finished; ``resume=True`` reads the file back and computes only the cases
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import importlib
 import io
 import itertools
 import json
@@ -30,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .cycles import load_cycle, with_rest_at_ends
+from .inverse import InverseGrid, set_threads, simulate_inverse, simulate_inverse_batch
 from .registry import POWERTRAINS, REGISTRY
 from .results import co2_per_km, fuel_per_100km
 from .tracking import check_tracking
@@ -231,9 +234,9 @@ def _cycle(name):
 
 
 @lru_cache(maxsize=16)
-def _grid(cycle_name, a, dt):
-    from .batch import BatchGrid
-    return BatchGrid(_cycle(cycle_name), a, dt)
+def _grid(model, cycle_name, a, dt):
+    gen = importlib.import_module(REGISTRY[model].definition.engine)
+    return InverseGrid(_cycle(cycle_name), a, dt, gen.R)
 
 
 # ----------------------------------------------------------------------------- one case
@@ -260,7 +263,6 @@ def simulate_case(case: Case):
     params, drv = build(case.model, case.settings())
     cycle = _cycle(case.cycle)
     if case.method == "inverse":
-        from .inverse import simulate_inverse
         result = simulate_inverse(cycle, params, a=drv["a"], dt=case.dt)
     else:
         pid = PIDDriver(kp=drv["kp"], ki=drv["ki"], kd=drv["kd"], brake_gain=drv["brake_gain"])
@@ -290,11 +292,11 @@ def _solo_row(case: Case) -> dict:
 
 
 def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> list[dict]:
-    """Rows for ``cases``: SP inverse cases through the batch path (``engine`` ``auto`` or
-    ``batch``), everything else (and ``engine="solo"``) one solo simulation per case.
+    """Rows for ``cases``: inverse cases through the batch (``engine`` ``auto`` or ``batch``),
+    forward cases (and every case with ``engine="solo"``) one solo simulation per case.
 
     Pure: the same cases give the same rows (timing aside) wherever and however chunked.
-    ``threads`` limits the compiled batch kernel's threads (Dask workers: 1 each).
+    ``threads`` limits the batch's threads (Dask workers: 1 each).
     """
     rows = {}
     batchable = [c for c in cases if _batchable(c, engine)]
@@ -304,8 +306,9 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
             rows[c.index] = _solo_row(c)
     groups = {}
     for c in batchable:
-        groups.setdefault((c.cycle, float(c.settings().get("a", DRIVER_PARAMS["a"][2])), c.dt), []).append(c)
-    for (cycle_name, a, dt), group in groups.items():
+        groups.setdefault((c.model, c.cycle, float(c.settings().get("a", DRIVER_PARAMS["a"][2])), c.dt),
+                          []).append(c)
+    for (model, cycle_name, a, dt), group in groups.items():
         good, params = [], []
         for c in group:
             try:
@@ -315,10 +318,9 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
                 rows[c.index] = _row(c, {}, "batch", "error: " + str(exc), 0.0)
         if not good:
             continue
-        from .batch import simulate_inverse_batch
         if threads is not None:
-            _set_threads(threads)
-        res = simulate_inverse_batch(_cycle(cycle_name), params, a=a, dt=dt, grid=_grid(cycle_name, a, dt))
+            set_threads(threads)
+        res = simulate_inverse_batch(_cycle(cycle_name), params, a=a, dt=dt, grid=_grid(model, cycle_name, a, dt))
         for i, c in enumerate(good):
             fuel, dist = res.fuel_mass[i], res.distance[i]
             figs = {"fuel_l_per_100km": res.fuel_l_per_100km[i],
@@ -326,15 +328,8 @@ def run_chunk(cases: list, engine: str = "auto", threads: int | None = None) -> 
                     "max_tracking_error_kmh": res.max_deviation[i] / KMH, "band_excess_kmh": res.band_excess[i] / KMH,
                     "saturation_time_s": res.saturation_time[i]}
             status = "ok" if res.errors[i] is None else "error: " + res.errors[i]
-            if res.flags[i] == "fallback" and res.errors[i] is None:
-                status = "ok (solo fallback)"
-            rows[c.index] = _row(c, figs, res.engine[i], status, float(res.case_time[i]))
+            rows[c.index] = _row(c, figs, "batch", status, float(res.case_time[i]))
     return [rows[c.index] for c in cases]
-
-
-def _set_threads(threads):
-    from .batch import set_threads
-    set_threads(threads)
 
 
 # ----------------------------------------------------------------------------- the output file
@@ -414,12 +409,9 @@ class SweepSummary:
 
 
 def _batchable(case, engine) -> bool:
-    """Whether the compiled SP batch runs the case: SP inverse on a level cycle whose gears the
-    selector chooses (the kernel has neither prescribed gears nor a road grade; those cases run
-    solo)."""
-    batch = MODELS.get(case.model) is not None and REGISTRY[case.model].batch_inverse
-    cycle = _cycle(case.cycle) if engine != "solo" and batch and case.method == "inverse" else None
-    return cycle is not None and cycle.gear is None and cycle.road_grade is None
+    """Whether the batch runs the case: an inverse case of a power train (unless ``engine`` is
+    ``solo``)."""
+    return engine != "solo" and case.model in MODELS and case.method == "inverse"
 
 
 def _chunks(cases, chunk_size, solo_chunk, engine="auto"):
