@@ -1,9 +1,10 @@
 """The compiled hybrid inverse's own numerics (invdyn.engine, instantiated per model in
 generated/<model>_engine.py) against independent answers, and its accuracy by halving.
 
-Whole runs of the engine are checked elsewhere against physics (tests/test_physics_oracles.py),
-the forward replay (tests/test_roundtrip.py, the corpus in tests/test_robustness.py) and SP's
-batch kernel (tests/test_compiled_inverse.py); here are the pieces a run's accuracy rests on.
+Whole runs of the engine are checked elsewhere against physics (tests/test_physics_oracles.py)
+and the forward replay (tests/test_roundtrip.py, the corpus in tests/test_robustness.py), its
+batch against solo runs (tests/test_inverse_batch.py); here are the pieces a run's accuracy
+rests on.
 """
 from __future__ import annotations
 

@@ -52,7 +52,7 @@ N_COUNTS = 6
 @numba.njit(cache=True, _nrt=False)
 def shift_rule(gear, kmh, braking, wants_drive, stopping, n_gears, upshift, downshift, declutch, blocked):
     """The rule of :func:`select_gear` on plain numbers, written once: Python calls it through
-    :func:`select_gear`, the compiled batch kernel (:mod:`invdyn.batch`) compiles it with numba.
+    :func:`select_gear`, the compiled hybrid inverse (:mod:`invdyn.engine`) compiles it with numba.
     ``kmh``: the speed [km/h]; ``upshift``, ``downshift``: the shift speeds [km/h] (a sequence);
     ``declutch`` [km/h]; ``blocked``: the gear hold's (:func:`blocked_gear`)."""
     if gear == 0:
