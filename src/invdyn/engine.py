@@ -870,7 +870,7 @@ def _march(c, ev, ratios, ups, downs, ng, idle, lim, prescribed, wants, stopping
     xt: states; U: the forward inputs; Z: the forward step's state; S: the Rosenbrock step's;
     Bold: a saved blend; match: output derivatives)."""
     dt, P, Pf, VD, G, K = c[0], c[1], c[2], c[3], c[4], c[6]
-    events, counts = ev
+    counts = ev[1]
     x, xs, xt, U, Z, S, Bold, match = scratch
     n = VD.shape[1]
     ns = N_STATES
