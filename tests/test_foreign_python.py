@@ -262,7 +262,7 @@ def test_compiled_code_for_another_cpu_is_cached_once(foreign_python, host, trav
     assert logs[0].count("does not fit this machine") == 1 and "CPU generic here" in logs[0], logs[0]
     assert str(folder) in logs[0] and "compiles it once" in logs[0]
     assert "does not fit" not in logs[1], logs[1]  # said once; the debug message is off
-    assert list(folder.glob("invdyn/__pycache__/*.nbi"))
+    assert list(folder.glob("invdyn/**/__pycache__/*.nbi"))      # the engine, in invdyn/generated
     assert seconds[1] < seconds[0] / 2, seconds
     print(f"another CPU: first run {seconds[0]:.1f} s (compiles), second run {seconds[1]:.1f} s (loads)")
 
