@@ -100,6 +100,8 @@ def main(argv=None) -> int:
         throughput = {"SP": rows[-1]["cases_per_min"]}
         if args.fp_cases:
             fcases = grid(args.fp_cases, "FP")[: args.fp_cases]
+            fparams = [sweep.build("FP", c.settings())[0] for c in fcases[:2]]
+            simulate_inverse_batch(cycle, fparams, grid=grid_)            # compile / load the cache
             started = time.perf_counter()
             f = sweep.run_sweep(fcases, Path(tmp) / "fp.csv", progress=False, workers=args.workers)
             record("FP sweep, this process", f.computed, time.perf_counter() - started,
