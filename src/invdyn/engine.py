@@ -15,7 +15,12 @@
   brake, -1 for none), ``SWITCH_STATE`` (the driveline state whose switch margin applies, -1:
   none), ``DRIVELINE_OF`` / ``CLUTCH_OF``, ``HELD_AT_IDLE`` (the states the idle controller
   holds at idle), and ``N_STATES``, ``R`` (the highest relative degree), ``GRADE_AT`` (the held
-  indices of the road grade and its time derivatives), ``X_V``, ``X_P_I``, and the constants below.
+  indices of the road grade and its time derivatives), ``X_V``, ``X_P_I``, and the constants below;
+* ``numba`` (``prange``).
+
+The entry points: :func:`run_case`, one parameter set (its traces), and :func:`run_cases`, a
+batch of them in parallel (their figures). Everything but these two allocates nothing and is
+compiled without numba's reference counting (``codegen.NO_RUNTIME``).
 
 The phases, their modes and the rules between them are :mod:`invdyn.inverse`'s (its module
 docstring); here is how each is stepped along the output grid, one step at a time, each step

@@ -35,7 +35,8 @@ The algorithm is written once, compiled, in :mod:`invdyn.engine` (how each phase
 and where it ends); ``python -m invdyn.codegen`` instantiates it per model in
 ``generated/<model>_engine.py``. This module prepares what it runs on (the grid, the smoothed
 cycle and road grade with their derivatives, the parameter rows) and assembles the
-:class:`SimulationResult`.
+:class:`SimulationResult` of one run (:func:`simulate_inverse`) or the figures of a batch of
+parameter sets, run in parallel (:func:`simulate_inverse_batch`, the sweeps' path).
 """
 from __future__ import annotations
 
