@@ -44,15 +44,16 @@ def _bumps(u: np.ndarray, max_order: int) -> list:
     w = np.where(inside, (1.0 - u) * (1.0 + u), 1.0)
     phi = np.where(inside, np.exp(-1.0 / w), 0.0)
     out = [phi]
+    w2 = w * w                                  # powers by products: numpy's w**3 calls pow, 20x slower
     if max_order >= 1:
-        p = -2.0 * u / w**2                      # phi' = phi p
+        p = -2.0 * u / w2                       # phi' = phi p
         out.append(phi * p)
     if max_order >= 2:
-        dp = -2.0 * (w + 4.0 * u**2) / w**3
-        out.append(phi * (p**2 + dp))
+        dp = -2.0 * (w + 4.0 * u * u) / (w2 * w)
+        out.append(phi * (p * p + dp))
     if max_order >= 3:
-        ddp = -24.0 * u * (w + 2.0 * u**2) / w**4
-        out.append(phi * (p**3 + 3.0 * p * dp + ddp))
+        ddp = -24.0 * u * (w + 2.0 * u * u) / (w2 * w2)
+        out.append(phi * (p * p * p + 3.0 * p * dp + ddp))
     return out
 
 
@@ -128,17 +129,6 @@ def _tables_at(s: np.ndarray, a: float, ramp: bool = True):
     return u, cubic(phi0_c), cubic(phi1_c) if ramp else None
 
 
-def _smooth_step(s: np.ndarray, a: float) -> np.ndarray:
-    """K0(s) = int_{-inf}^{s} k: 0 below -a, 1 above a."""
-    return _tables_at(s, a, ramp=False)[1]
-
-
-def _smooth_ramp(s: np.ndarray, a: float) -> np.ndarray:
-    """R(s) = int k(sigma) max(s - sigma, 0) dsigma = s K0(s) - int_{-inf}^{s} sigma k."""
-    u, phi0, phi1 = _tables_at(s, a)
-    return a * (u * phi0 - phi1)
-
-
 def _search_sorted(tau: np.ndarray, x: np.ndarray, side: str) -> np.ndarray:
     """``np.searchsorted(tau, x, side)`` for a non-decreasing ``x`` (a time grid), by counting:
     each breakpoint is searched in ``x`` instead, and the counts are summed up. The same
@@ -212,9 +202,13 @@ class ImplicitDriver:
         def gather(values):
             return np.bincount(rows, weights=w * values, minlength=len(t))
 
-        out = [self.cycle_speed(t) + gather(_smooth_ramp(s, a) - np.maximum(s, 0.0))]
+        # the smooth step K0(s) = int_{-inf}^{s} k = Phi0(u) and the smoothed ramp
+        # R(s) = int k(sigma) max(s - sigma, 0) dsigma = s K0(s) - int_{-inf}^{s} sigma k
+        # = a (u Phi0(u) - Phi1(u)), u = s / a, from one look-up of the tables
+        u, step, phi1 = _tables_at(s, a)
+        out = [self.cycle_speed(t) + gather(a * (u * step - phi1) - np.maximum(s, 0.0))]
         if max_order >= 1:
-            out.append(self._cycle_slope(t, search) + gather(_smooth_step(s, a) - (s > 0.0)))
+            out.append(self._cycle_slope(t, search) + gather(step - (s > 0.0)))
         if max_order >= 2:      # kernel(s, a, r - 2), one exponential for all orders
             norm = _integral_tables()[0]
             phis = _bumps(np.asarray(s) / a, max_order - 2)
