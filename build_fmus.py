@@ -61,7 +61,7 @@ from invdyn.registry import REGISTRY, SPECS  # noqa: E402
 MODEL_DESCRIPTION = "modelDescription.xml"
 
 #: The statement that compiles every numba kernel of the package's FMUs: each registry entry's
-#: ``precompile`` (SP: the batch inverse and the forward step; FP: the forward step).
+#: ``precompile`` (SP and FP: the hybrid inverse, the implicit driver and the forward step).
 #: numba keys its on-disk cache (``__pycache__/*.nbi``, ``*.nbc`` next to the source) by the
 #: source's content hash and the CPU, not by path or time, so the cache compiled at build time in
 #: the FMU's copy of the package stays valid wherever a host extracts the FMU: on a CPU like the

@@ -196,16 +196,16 @@ def test_cycle_end_holds_last_value(end_speed):
 
 def test_cost_linear_in_cycle_length(monkeypatch):
     # Count the (sample, breakpoint) pairs the closed form evaluates, through a pass-through spy
-    # on the kernel integrals' table look-up (no timing). With compact support the count is
-    # bounded per sample, so 4x the cycle with 4x the samples costs 4x, not 16x.
+    # on the compiled sum over them (no timing). With compact support the count is bounded per
+    # sample, so 4x the cycle with 4x the samples costs 4x, not 16x.
     calls = []
-    original = drv._tables_at
+    original = drv._kernel_sums
 
-    def spy(s, a, ramp=True):
-        calls.append(np.size(s))
-        return original(s, a, ramp)
+    def spy(t, lo, hi, *rest):
+        calls.append(int(np.sum(hi - lo)))
+        return original(t, lo, hi, *rest)
 
-    monkeypatch.setattr(drv, "_tables_at", spy)
+    monkeypatch.setattr(drv, "_kernel_sums", spy)
     a, period = 5.0, ECE_TIME[-1]
 
     def pairs(repeats):

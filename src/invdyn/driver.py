@@ -19,8 +19,10 @@ built with the exact derivatives (error below 1e-12). No numerical differentiati
 """
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 MAX_ORDER = 4
@@ -37,24 +39,40 @@ def bump(u: np.ndarray, order: int = 0) -> np.ndarray:
     return _bumps(u, order)[order]
 
 
-def _bumps(u: np.ndarray, max_order: int) -> list:
-    """[phi, phi', ..., phi^(max_order)] at u (max_order <= 3), sharing the exponential."""
-    u = np.asarray(u, dtype=float)
-    inside = np.abs(u) < 1.0
-    w = np.where(inside, (1.0 - u) * (1.0 + u), 1.0)
-    phi = np.where(inside, np.exp(-1.0 / w), 0.0)
-    out = [phi]
-    w2 = w * w                                  # powers by products: numpy's w**3 calls pow, 20x slower
-    if max_order >= 1:
-        p = -2.0 * u / w2                       # phi' = phi p
-        out.append(phi * p)
+@numba.njit(cache=True)
+def _bump_terms(u, max_order):
+    """(phi, phi', phi'', phi''') at one u, those above ``max_order`` (<= 3) left 0, sharing
+    the exponential; all 0 outside |u| < 1."""
+    if not abs(u) < 1.0:
+        return 0.0, 0.0, 0.0, 0.0
+    w = (1.0 - u) * (1.0 + u)
+    phi = math.exp(-1.0 / w)
+    w2 = w * w                                  # powers by products, as cheap as they come
+    p = -2.0 * u / w2                           # phi' = phi p
+    d2 = d3 = 0.0
     if max_order >= 2:
         dp = -2.0 * (w + 4.0 * u * u) / (w2 * w)
-        out.append(phi * (p * p + dp))
-    if max_order >= 3:
-        ddp = -24.0 * u * (w + 2.0 * u * u) / (w2 * w2)
-        out.append(phi * (p * p * p + 3.0 * p * dp + ddp))
-    return out
+        d2 = phi * (p * p + dp)
+        if max_order >= 3:
+            ddp = -24.0 * u * (w + 2.0 * u * u) / (w2 * w2)
+            d3 = phi * (p * p * p + 3.0 * p * dp + ddp)
+    return phi, phi * p, d2, d3
+
+
+@numba.njit(cache=True)
+def _bumps_into(u, max_order, out):
+    for i in range(u.shape[0]):
+        b = _bump_terms(u[i], max_order)
+        for r in range(max_order + 1):
+            out[r, i] = b[r]
+
+
+def _bumps(u: np.ndarray, max_order: int) -> list:
+    """[phi, phi', ..., phi^(max_order)] at u (max_order <= 3)."""
+    u = np.asarray(u, dtype=float)
+    out = np.empty((max_order + 1, u.size))
+    _bumps_into(np.ascontiguousarray(u).ravel(), max_order, out)
+    return [row.reshape(u.shape) for row in out]
 
 
 @lru_cache(maxsize=1)
@@ -97,36 +115,69 @@ def kernel(s: np.ndarray, a: float, order: int = 0) -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _table_arrays():
-    """The power-basis coefficients of the Hermite tables of Phi0 and Phi1, one contiguous
-    array per power (highest first), and their breakpoints."""
+    """The power-basis coefficients of the Hermite tables, one row per power (highest first),
+    Phi0's in rows 0-3 and Phi1's in rows 4-7, and their breakpoints."""
     _, phi0, phi1 = _integral_tables()
-    return ([np.ascontiguousarray(c) for c in phi0], [np.ascontiguousarray(c) for c in phi1],
-            np.linspace(-1.0, 1.0, phi0.shape[1] + 1))
+    return np.ascontiguousarray(np.vstack([phi0, phi1])), np.linspace(-1.0, 1.0, phi0.shape[1] + 1)
 
 
-def _tables_at(s: np.ndarray, a: float, ramp: bool = True):
-    """u = s/a clipped to [-1, 1], Phi0(u) and Phi1(u) (None unless ``ramp``): what scipy's
-    PPoly gives, bit for bit.
-
-    The table's breakpoints are uniform, so the interval of each point is computed (and
-    corrected by one where round-off puts it next door) instead of searched, and each cubic
-    is evaluated in the power basis in the order PPoly uses (c3 + c2 h + c1 h^2 + c0 h^3).
-    """
-    phi0_c, phi1_c, x = _table_arrays()
-    u = np.clip(np.asarray(s, dtype=float) / a, -1.0, 1.0)
-    last = len(x) - 2
-    i = ((u + 1.0) * (0.5 * (last + 1))).astype(np.intp)
-    np.clip(i, 0, last, out=i)
-    i -= x[i] > u
-    i += (x[i + 1] <= u) & (i < last)
+@numba.njit(cache=True)
+def _table_point(u, C, x):
+    """Phi0(u) and Phi1(u) at u in [-1, 1] from the tables (C, x) of :func:`_table_arrays`:
+    what scipy's PPoly gives, bit for bit. The breakpoints are uniform, so u's interval is
+    computed (and corrected by one where round-off puts it next door) instead of searched,
+    and each cubic is evaluated in the power basis in the order PPoly uses
+    (c3 + c2 h + c1 h^2 + c0 h^3)."""
+    last = x.shape[0] - 2
+    i = min(max(int((u + 1.0) * (0.5 * (last + 1))), 0), last)
+    if x[i] > u:
+        i -= 1
+    if x[i + 1] <= u and i < last:
+        i += 1
     h = u - x[i]
     h2 = h * h
     h3 = h2 * h
+    return (C[3, i] + C[2, i] * h + C[1, i] * h2 + C[0, i] * h3,
+            C[7, i] + C[6, i] * h + C[5, i] * h2 + C[4, i] * h3)
 
-    def cubic(c):
-        return c[3].take(i) + c[2].take(i) * h + c[1].take(i) * h2 + c[0].take(i) * h3
 
-    return u, cubic(phi0_c), cubic(phi1_c) if ramp else None
+@numba.njit(cache=True)
+def _tables_into(s, a, C, x, out):
+    for i in range(s.shape[0]):
+        u = min(max(s[i] / a, -1.0), 1.0)
+        out[0, i] = u
+        out[1, i], out[2, i] = _table_point(u, C, x)
+
+
+def _tables_at(s: np.ndarray, a: float):
+    """u = s/a clipped to [-1, 1], Phi0(u) and Phi1(u)."""
+    s = np.asarray(s, dtype=float)
+    out = np.empty((3, s.size))
+    _tables_into(np.ascontiguousarray(s).ravel(), float(a), *_table_arrays(), out)
+    return tuple(row.reshape(s.shape) for row in out)
+
+
+@numba.njit(cache=True)
+def _kernel_sums(t, lo, hi, tau, ds, a, max_order, C, x, den, out):
+    """out[r, i] = sum over the breakpoints j in [lo_i, hi_i) of ds_j times the order-r term at
+    s = t_i - tau_j: R(s) - max(s, 0) (r = 0), K0(s) - H(s) (r = 1), k^(r-2)(s) = phi^(r-2)(s/a)
+    / den_r (r >= 2); the smooth step K0(s) = Phi0(u) and the smoothed ramp
+    R(s) = int k(sigma) max(s - sigma, 0) dsigma = s K0(s) - int_{-inf}^{s} sigma k
+    = a (u Phi0(u) - Phi1(u)), u = s / a clipped to [-1, 1]. In breakpoint order, as
+    numpy's bincount of the same terms would add them."""
+    for i in range(t.shape[0]):
+        for j in range(lo[i], hi[i]):
+            s = t[i] - tau[j]
+            w = ds[j]
+            u = min(max(s / a, -1.0), 1.0)
+            phi0, phi1 = _table_point(u, C, x)
+            out[0, i] += w * (a * (u * phi0 - phi1) - max(s, 0.0))
+            if max_order >= 1:
+                out[1, i] += w * (phi0 - (1.0 if s > 0.0 else 0.0))
+            if max_order >= 2:
+                b = _bump_terms(s / a, max_order - 2)
+                for r in range(2, max_order + 1):
+                    out[r, i] += w * (b[r - 2] / den[r])
 
 
 def _search_sorted(tau: np.ndarray, x: np.ndarray, side: str) -> np.ndarray:
@@ -187,34 +238,20 @@ class ImplicitDriver:
         """[v_d, v_d', ..., v_d^(max_order)] at the times ``t`` [s]; units m/s, m/s2, m/s3, ..."""
         if not 0 <= max_order <= MAX_ORDER:
             raise ValueError(f"max_order must be in 0..{MAX_ORDER}")
-        t = np.atleast_1d(np.asarray(t, dtype=float))
+        t = np.ascontiguousarray(np.atleast_1d(np.asarray(t, dtype=float)))
         a, tau, ds = self.a, self._tau, self._ds
-        # all (sample, breakpoint) pairs closer than a: compact support makes this linear in size
+        # the breakpoints closer than a to each sample: compact support makes this linear in size
         search = _search_sorted if len(t) > 64 and bool(np.all(t[1:] >= t[:-1])) else np.searchsorted
-        lo = search(tau, t - a, side="right")
-        hi = search(tau, t + a, side="left")
-        counts = hi - lo
-        rows = np.repeat(np.arange(len(t)), counts)
-        cols = np.arange(len(rows)) + np.repeat(lo - (np.cumsum(counts) - counts), counts)
-        s = t[rows] - tau[cols]
-        w = ds[cols]
-
-        def gather(values):
-            return np.bincount(rows, weights=w * values, minlength=len(t))
-
-        # the smooth step K0(s) = int_{-inf}^{s} k = Phi0(u) and the smoothed ramp
-        # R(s) = int k(sigma) max(s - sigma, 0) dsigma = s K0(s) - int_{-inf}^{s} sigma k
-        # = a (u Phi0(u) - Phi1(u)), u = s / a, from one look-up of the tables
-        u, step, phi1 = _tables_at(s, a)
-        out = [self.cycle_speed(t) + gather(a * (u * step - phi1) - np.maximum(s, 0.0))]
+        lo = search(tau, t - a, side="right").astype(np.int64)
+        hi = search(tau, t + a, side="left").astype(np.int64)
+        sums = np.zeros((max_order + 1, len(t)))
+        # kernel(s, a, r - 2) = phi^(r-2)(s / a) / (C a^(r-1)), one exponential for all orders
+        den = np.array([_integral_tables()[0] * a ** (r - 1) for r in range(max_order + 1)])
+        _kernel_sums(t, lo, hi, tau, ds, a, max_order, *_table_arrays(), den, sums)
+        out = [self.cycle_speed(t) + sums[0]]
         if max_order >= 1:
-            out.append(self._cycle_slope(t, search) + gather(step - (s > 0.0)))
-        if max_order >= 2:      # kernel(s, a, r - 2), one exponential for all orders
-            norm = _integral_tables()[0]
-            phis = _bumps(np.asarray(s) / a, max_order - 2)
-            for r in range(2, max_order + 1):
-                out.append(gather(phis[r - 2] / (norm * a ** (r - 1))))
-        return out
+            out.append(self._cycle_slope(t, search) + sums[1])
+        return out + list(sums[2:])
 
     def __call__(self, t, order: int = 0) -> np.ndarray:
         """v_d^(order)(t). [m/s^(order+1)]"""
@@ -229,7 +266,7 @@ def smooth_step_down(x: np.ndarray, order: int = 0) -> np.ndarray:
     """
     x = np.asarray(x, dtype=float)
     if order == 0:
-        return 1.0 - _tables_at(np.atleast_1d(2.0 * x - 1.0), 1.0, ramp=False)[1].reshape(x.shape)
+        return 1.0 - _tables_at(np.atleast_1d(2.0 * x - 1.0), 1.0)[1].reshape(x.shape)
     u = np.clip(2.0 * x - 1.0, -1.0, 1.0)
     return -(2.0 ** order) * bump(u, order - 1) / _integral_tables()[0]
 
