@@ -6,6 +6,7 @@ import csv
 import pytest
 
 from invdyn import sweep
+from invdyn.fp import FPParams
 from invdyn.sweep import SweepError
 
 
@@ -172,3 +173,14 @@ def test_solo_cases_on_local_processes_equal_one_process(tmp_path):
     for solo, batched in zip(a, c):     # the same compiled run_case: round-off (tests/test_inverse_batch.py)
         for name in ("fuel_l_per_100km", "max_tracking_error_kmh", "band_excess_kmh", "saturation_time_s"):
             assert float(batched[name]) == pytest.approx(float(solo[name]), rel=1e-12, abs=1e-12), name
+
+
+def test_batch_and_solo_rows_count_the_same_clamped_time(tmp_path):
+    """FP on FTP-75 has two grid points at closed throttle with the brake off (CLOSED) and none
+    at wide open: both kinds of row count them as clamped, 0.2 s."""
+    cases = sweep.grid_cases("FP", ["FTP75"], "inverse", [("vehicle_mass", [FPParams().vehicle_mass])])
+    solo = sweep.run_sweep(cases, tmp_path / "solo.csv", progress=False, engine="solo", workers=1).rows
+    batch = sweep.run_sweep(cases, tmp_path / "batch.csv", progress=False).rows
+    assert solo[0]["engine"] == "solo" and batch[0]["engine"] == "batch"
+    assert solo[0]["saturation_time_s"] == pytest.approx(0.2, abs=1e-9)
+    assert batch[0]["saturation_time_s"] == pytest.approx(solo[0]["saturation_time_s"], abs=1e-9)

@@ -246,8 +246,8 @@ def figures(result, cycle, params, a: float) -> dict:
     dev = float(np.max(np.abs(result.v - cyc.speed_at(result.t))))
     tracking = result.stats.get("tracking") or check_tracking(cyc, result.t, result.v)
     dt = float(result.t[1] - result.t[0])
-    if "modes" in result.stats:
-        sat = result.stats["modes"].get("saturated", 0) * dt
+    if "modes" in result.stats:       # clamped: wide open, or closed with the brake off (as the batch's)
+        sat = (result.stats["modes"].get("saturated", 0) + result.stats["modes"].get("closed", 0)) * dt
     else:
         sat = float(np.sum(result.A_eff >= params.throttle_area_max * (1 - 1e-9))) * dt
     fuel, dist = float(result.fuel_mass[-1]), float(result.distance[-1])
