@@ -270,8 +270,9 @@ def _add_blend(t, B, ST, order, y):
 # derivatives, the smooth step's table, the workspace K and the rejoin time T [s]. K's rows:
 # the reference (Y = K[0:1], output 0's derivatives), the held values h, the generated
 # functions' output O, scratch W, and the blend B (on, t0, T, number of coefficients,
-# coefficients). One workspace, not five arrays: every call that passes an array pays for its
-# reference counting, and the hot leaves below take the arrays they need one by one.
+# coefficients). One workspace, not five arrays, and the hot leaves below take the arrays they
+# need one by one: fewer arguments per call. (This was shaped when every array passed also cost
+# numba's reference counting; codegen.NO_RUNTIME now compiles the engine without it.)
 
 def _ref(t, order, dt, VD, ST, K):
     """The reference y = v_d + blend and its derivatives up to ``order`` at t, into K[0]."""

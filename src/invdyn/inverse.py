@@ -302,27 +302,31 @@ def simulate_inverse_batch(cycle: Cycle, params: list, *, a: float = 5.0, dt: fl
     gen = importlib.import_module(rules0.model.engine)
     rejoin_time = _checked(rules0, rejoin_time, substeps)
     grid = _grid_for(cycle, a, dt, gen, grid)
-    rows, good = [], []
+    # per runnable case: _case_arrays' arrays, then _driver_wish's
+    cases = {name: [] for name in ("pp", "pf", "ratios", "ups", "downs", "idle", "x0", "wants", "stopping")}
+    good = []
     for i, P in enumerate(params):
         try:
             rules = rules_for(P)
             sp.check_prescribed_gears(grid.lead_cycle, P)
-            rows.append(_case_arrays(gen, rules, P) + _driver_wish(rules, grid, P) + (P.n_gears,))
+            for rows, value in zip(cases.values(), _case_arrays(gen, rules, P) + _driver_wish(rules, grid, P)):
+                rows.append(value)
             good.append(i)
         except ValueError as exc:
             result.errors[i] = str(exc).splitlines()[0]
     if good:
-        width = max(r[-1] for r in rows)
-        pp, pf, idle, x0, wants, stops = (np.array([r[j] for r in rows]) for j in (0, 1, 5, 6, 7, 8))
-        gears = [np.full((len(rows), width), fill) for fill in (0.0, np.inf, -np.inf)]
-        for j, r in enumerate(rows):
-            for table, values in zip(gears, r[2:5]):
+        n_gears = np.array([len(r) for r in cases["ratios"]], dtype=np.int64)
+        # the gear arrays padded to the most gears (ups/downs: no shift beyond the last gear)
+        gears = [np.full((len(good), n_gears.max()), fill) for fill in (0.0, np.inf, -np.inf)]
+        for table, name in zip(gears, ("ratios", "ups", "downs")):
+            for j, values in enumerate(cases[name]):
                 table[j, : len(values)] = values
-        figures = np.zeros((len(rows), len(CASE_FIGURES)))
+        pp, pf, idle, x0, wants, stopping = (np.array(cases[name]) for name in
+                                             ("pp", "pf", "idle", "x0", "wants", "stopping"))
+        figures = np.zeros((len(good), len(CASE_FIGURES)))
         vc = grid.lead_cycle.speed_at(grid.t)
-        gen.run_cases(pp, pf, *gears, np.array([r[-1] for r in rows], dtype=np.int64), idle, x0, dt, grid.VD,
-                      grid.G, grid.ST, grid.prescribed, wants, stops, rejoin_time, int(substeps),
-                      MAX_REJOIN_DEPARTURE, vc, grid.lower, grid.upper, figures)
+        gen.run_cases(pp, pf, *gears, n_gears, idle, x0, dt, grid.VD, grid.G, grid.ST, grid.prescribed, wants,
+                      stopping, rejoin_time, int(substeps), MAX_REJOIN_DEPARTURE, vc, grid.lower, grid.upper, figures)
         col = {name: figures[:, j] for j, name in enumerate(CASE_FIGURES)}
         for j, i in enumerate(good):
             if col["flag"][j] != OK:
